@@ -1,0 +1,448 @@
+"""The model bundle: the one place that knows its on-disk format.
+
+A bundle is a directory::
+
+    manifest.json   format version, normalisation, architecture, kernel, sigma,
+                    Lipschitz bound, fit record and quality report
+    network.onnx    the 1-Lipschitz network f: input ``points`` (n, 3) float32 in
+                    normalised coordinates; outputs ``value`` (n, 1) and
+                    ``gradient`` (n, 3)
+    detail.npz      the detail field d: ``centers`` (N, 3) float32 and
+                    ``weights`` (N,) float32, normalised coordinates
+    preview.png     optional picture of the field
+
+Conventions: the field is ``F(x) = f(x) + d(x)``, negative inside. Normalised
+coordinates ``x`` relate to the mesh's own ("world") coordinates by
+``world = center + scale * x`` and world distances are ``scale`` times
+normalised distances. Every length in the manifest names its unit in its key
+(``sigma_normalised``, ``sigma_world``, ...).
+
+The worker writes through :func:`write_bundle`; the service reads through
+:func:`read_bundle`, which validates everything (version, checksums, shapes,
+dtypes, finite values, ONNX input and output names) and raises
+:class:`BundleError` for a bad or tampered bundle. Nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import uuid
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .kernels import KERNELS
+
+FORMAT_VERSION = 1
+MANIFEST_FILE = "manifest.json"
+NETWORK_FILE = "network.onnx"
+DETAIL_FILE = "detail.npz"
+PREVIEW_FILE = "preview.png"
+REQUIRED_FILES = (MANIFEST_FILE, NETWORK_FILE, DETAIL_FILE)
+OPTIONAL_FILES = (PREVIEW_FILE,)
+
+ONNX_INPUT = "points"
+ONNX_VALUE = "value"
+ONNX_GRADIENT = "gradient"
+DETAIL_CENTERS = "centers"
+DETAIL_WEIGHTS = "weights"
+
+# Refuse bundles whose parts are larger than this (bytes, uncompressed).
+DEFAULT_MAX_BUNDLE_BYTES = 512 * 1024 * 1024
+
+
+class BundleError(ValueError):
+    """A bundle is missing, malformed, inconsistent or tampered with."""
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A validated bundle held in memory.
+
+    Attributes
+    ----------
+    path : Path or None
+      Directory it was read from.
+    manifest : dict
+      Parsed manifest.json.
+    network : bytes
+      The serialized ONNX model.
+    centers : (N, 3) float32
+      RBF centres, normalised coordinates.
+    weights : (N,) float32
+      RBF weights, normalised distance units.
+    """
+
+    path: Path | None
+    manifest: dict
+    network: bytes
+    centers: np.ndarray
+    weights: np.ndarray
+
+    @property
+    def name(self) -> str:
+        return str(self.manifest["name"])
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) float64: world position of the normalised origin."""
+        return np.asarray(self.manifest["normalisation"]["center"], dtype=np.float64)
+
+    @property
+    def scale(self) -> float:
+        """World length of one normalised unit."""
+        return float(self.manifest["normalisation"]["scale"])
+
+    @property
+    def kernel(self) -> str:
+        return str(self.manifest["detail"]["kernel"])
+
+    @property
+    def sigma(self) -> float:
+        """Support radius of every RBF, normalised units."""
+        return float(self.manifest["detail"]["sigma_normalised"])
+
+    @property
+    def lipschitz_bound(self) -> float:
+        """Certified upper bound K on |grad F| everywhere (unit-free)."""
+        return float(self.manifest["lipschitz_bound"])
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _fail(message: str) -> None:
+    raise BundleError(message)
+
+
+def _finite_number(value: Any, what: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(f"manifest: {what} must be a number")
+    number = float(value)
+    if not np.isfinite(number):
+        _fail(f"manifest: {what} must be finite")
+    if positive and number <= 0.0:
+        _fail(f"manifest: {what} must be positive")
+    return number
+
+
+def _vector3(value: Any, what: str) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3:
+        _fail(f"manifest: {what} must be a list of 3 numbers")
+    return np.array([_finite_number(v, what) for v in value])
+
+
+def validate_manifest(manifest: Any) -> dict:
+    """Check the manifest's schema and values; return it unchanged.
+
+    Raises
+    ------
+    BundleError
+      With a message naming the first offending key.
+    """
+    if not isinstance(manifest, dict):
+        _fail("manifest: must be a JSON object")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        _fail(f"manifest: unsupported format_version {version!r} (this build reads {FORMAT_VERSION})")
+    for key in ("name", "normalisation", "network", "detail", "lipschitz_bound"):
+        if key not in manifest:
+            _fail(f"manifest: missing key {key!r}")
+    if not isinstance(manifest["name"], str) or not manifest["name"]:
+        _fail("manifest: name must be a non-empty string")
+    norm = manifest["normalisation"]
+    if not isinstance(norm, dict):
+        _fail("manifest: normalisation must be an object")
+    _vector3(norm.get("center"), "normalisation.center")
+    _finite_number(norm.get("scale"), "normalisation.scale", positive=True)
+    network = manifest["network"]
+    if not isinstance(network, dict):
+        _fail("manifest: network must be an object")
+    if network.get("input") != ONNX_INPUT or network.get("outputs") != [ONNX_VALUE, ONNX_GRADIENT]:
+        _fail("manifest: network input/outputs must be 'points' -> ['value', 'gradient']")
+    detail = manifest["detail"]
+    if not isinstance(detail, dict):
+        _fail("manifest: detail must be an object")
+    if detail.get("kernel") not in KERNELS:
+        _fail(f"manifest: detail.kernel must be one of {list(KERNELS)}")
+    _finite_number(detail.get("sigma_normalised"), "detail.sigma_normalised", positive=True)
+    count = detail.get("count")
+    if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+        _fail("manifest: detail.count must be a non-negative integer")
+    bound = _finite_number(manifest["lipschitz_bound"], "lipschitz_bound")
+    if bound < 1.0:
+        _fail("manifest: lipschitz_bound must be >= 1")
+    for key, part in ((NETWORK_FILE, network), (DETAIL_FILE, detail)):
+        digest = part.get("sha256")
+        if not isinstance(digest, str) or len(digest) != 64:
+            _fail(f"manifest: missing sha256 for {key}")
+    return manifest
+
+
+def _validate_network(data: bytes) -> None:
+    import onnx  # noqa: PLC0415 - keep import of this module cheap
+
+    try:
+        model = onnx.load_model_from_string(data)
+        onnx.checker.check_model(model)
+    except Exception as exc:  # onnx raises several unrelated types
+        _fail(f"{NETWORK_FILE}: not a valid ONNX model ({exc.__class__.__name__})")
+    inputs = [i.name for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
+    outputs = [o.name for o in model.graph.output]
+    if inputs != [ONNX_INPUT]:
+        _fail(f"{NETWORK_FILE}: inputs must be ['{ONNX_INPUT}'], got {inputs}")
+    if sorted(outputs) != sorted([ONNX_VALUE, ONNX_GRADIENT]):
+        _fail(f"{NETWORK_FILE}: outputs must be {[ONNX_VALUE, ONNX_GRADIENT]}, got {outputs}")
+
+
+def _load_detail(data: bytes, count: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+            keys = set(archive.files)
+            if keys != {DETAIL_CENTERS, DETAIL_WEIGHTS}:
+                _fail(f"{DETAIL_FILE}: expected arrays {{centers, weights}}, got {sorted(keys)}")
+            centers = archive[DETAIL_CENTERS]
+            weights = archive[DETAIL_WEIGHTS]
+    except BundleError:
+        raise
+    except Exception as exc:
+        _fail(f"{DETAIL_FILE}: unreadable ({exc.__class__.__name__}: {exc})")
+    if centers.dtype != np.float32 or weights.dtype != np.float32:
+        _fail(f"{DETAIL_FILE}: centers and weights must be float32")
+    if centers.ndim != 2 or centers.shape[1] != 3:
+        _fail(f"{DETAIL_FILE}: centers must have shape (N, 3), got {centers.shape}")
+    if weights.shape != (centers.shape[0],):
+        _fail(f"{DETAIL_FILE}: weights must have shape ({centers.shape[0]},), got {weights.shape}")
+    if centers.shape[0] != count:
+        _fail(f"{DETAIL_FILE}: holds {centers.shape[0]} centres, manifest says {count}")
+    if not (np.isfinite(centers).all() and np.isfinite(weights).all()):
+        _fail(f"{DETAIL_FILE}: centers and weights must be finite")
+    return centers, weights
+
+
+def parse_bundle(files: dict[str, bytes], path: Path | None = None) -> Bundle:
+    """Validate a bundle given as ``{file name: bytes}`` and return it.
+
+    Raises
+    ------
+    BundleError
+      If anything is missing, unexpected, malformed or fails its checksum.
+    """
+    missing = [name for name in REQUIRED_FILES if name not in files]
+    if missing:
+        _fail(f"bundle: missing {', '.join(missing)}")
+    unexpected = sorted(set(files) - set(REQUIRED_FILES) - set(OPTIONAL_FILES))
+    if unexpected:
+        _fail(f"bundle: unexpected files {unexpected}")
+    try:
+        manifest = json.loads(files[MANIFEST_FILE].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        _fail(f"{MANIFEST_FILE}: not valid JSON ({exc})")
+    validate_manifest(manifest)
+    if sha256_bytes(files[NETWORK_FILE]) != manifest["network"]["sha256"]:
+        _fail(f"{NETWORK_FILE}: checksum mismatch (truncated or modified)")
+    if sha256_bytes(files[DETAIL_FILE]) != manifest["detail"]["sha256"]:
+        _fail(f"{DETAIL_FILE}: checksum mismatch (truncated or modified)")
+    _validate_network(files[NETWORK_FILE])
+    centers, weights = _load_detail(files[DETAIL_FILE], manifest["detail"]["count"])
+    return Bundle(path=path, manifest=manifest, network=files[NETWORK_FILE], centers=centers, weights=weights)
+
+
+def read_bundle(path: str | os.PathLike, *, max_bytes: int = DEFAULT_MAX_BUNDLE_BYTES) -> Bundle:
+    """Read and fully validate the bundle directory at ``path``.
+
+    Raises
+    ------
+    BundleError
+      If the directory is missing, too large, or holds a bad bundle.
+    """
+    root = Path(path)
+    if not root.is_dir():
+        _fail(f"bundle: {root} is not a directory")
+    files: dict[str, bytes] = {}
+    total = 0
+    for name in REQUIRED_FILES + OPTIONAL_FILES:
+        part = root / name
+        if part.is_file():
+            total += part.stat().st_size
+            if total > max_bytes:
+                _fail(f"bundle: larger than {max_bytes} bytes")
+            files[name] = part.read_bytes()
+    return parse_bundle(files, path=root)
+
+
+def encode_detail(centers: np.ndarray, weights: np.ndarray) -> bytes:
+    """Serialize the detail field as an uncompressed .npz (float32, no pickle)."""
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
+        **{
+            DETAIL_CENTERS: np.ascontiguousarray(centers, dtype=np.float32),
+            DETAIL_WEIGHTS: np.ascontiguousarray(weights, dtype=np.float32),
+        },
+    )
+    return buffer.getvalue()
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def install_directory(staged: Path, destination: Path) -> None:
+    """Move the fully written directory ``staged`` to ``destination`` atomically.
+
+    An existing ``destination`` is replaced as a whole: readers see either the
+    old or the new directory, never a mix. ``staged`` must be on the same
+    filesystem (a sibling).
+    """
+    destination = Path(destination)
+    if destination.exists():
+        retired = destination.parent / f".{destination.name}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(destination, retired)
+        try:
+            os.rename(staged, destination)
+        except OSError:
+            os.rename(retired, destination)
+            raise
+        shutil.rmtree(retired, ignore_errors=True)
+    else:
+        os.rename(staged, destination)
+
+
+def staging_directory(destination: Path) -> Path:
+    """A fresh hidden sibling of ``destination`` to write into before installing."""
+    destination = Path(destination)
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    staged = destination.parent / f".{destination.name}.tmp-{uuid.uuid4().hex[:8]}"
+    staged.mkdir()
+    return staged
+
+
+def write_bundle(
+    destination: str | os.PathLike,
+    manifest: dict,
+    network: bytes,
+    centers: np.ndarray,
+    weights: np.ndarray,
+    extra_files: dict[str, bytes] | None = None,
+) -> Bundle:
+    """Write a bundle atomically and return it as read back.
+
+    Fills in the checksums and the centre count, validates the result with the
+    same checks as :func:`read_bundle`, then writes into a hidden sibling
+    directory and renames it into place.
+
+    Parameters
+    ----------
+    destination : path
+      Bundle directory to create or replace.
+    manifest : dict
+      Manifest without checksums (they are computed here).
+    network : bytes
+      Serialized ONNX model.
+    centers : (N, 3) float
+      RBF centres, normalised coordinates.
+    weights : (N,) float
+      RBF weights.
+    extra_files : dict, optional
+      Optional files by name (only ``preview.png``).
+    """
+    detail = encode_detail(centers, weights)
+    manifest = json.loads(json.dumps(manifest))
+    manifest["format_version"] = FORMAT_VERSION
+    manifest["network"]["sha256"] = sha256_bytes(network)
+    manifest["network"]["file"] = NETWORK_FILE
+    manifest["network"]["bytes"] = len(network)
+    manifest["detail"]["sha256"] = sha256_bytes(detail)
+    manifest["detail"]["file"] = DETAIL_FILE
+    manifest["detail"]["bytes"] = len(detail)
+    manifest["detail"]["count"] = int(np.asarray(weights).shape[0])
+    files = {
+        MANIFEST_FILE: json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False).encode("utf-8"),
+        NETWORK_FILE: network,
+        DETAIL_FILE: detail,
+        **(extra_files or {}),
+    }
+    return write_bundle_files(destination, files)
+
+
+def bundle_to_zip(path: str | os.PathLike) -> bytes:
+    """Pack a bundle directory into zip bytes (files at the archive's root)."""
+    root = Path(path)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name in REQUIRED_FILES + OPTIONAL_FILES:
+            if (root / name).is_file():
+                archive.write(root / name, arcname=name)
+    return buffer.getvalue()
+
+
+def bundle_from_zip(data: bytes, *, max_bytes: int = DEFAULT_MAX_BUNDLE_BYTES) -> dict[str, bytes]:
+    """Unpack and validate zip bytes into ``{file name: bytes}``.
+
+    Accepts the bundle files at the archive's root or inside one top-level
+    folder. Refuses path traversal, links, unknown members, archives whose
+    uncompressed size exceeds ``max_bytes`` (zip bombs) and anything
+    :func:`parse_bundle` refuses.
+
+    Raises
+    ------
+    BundleError
+    """
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile as exc:
+        _fail(f"bundle: not a zip archive ({exc})")
+    with archive:
+        members = [m for m in archive.infolist() if not m.is_dir()]
+        if len(members) > len(REQUIRED_FILES) + len(OPTIONAL_FILES):
+            _fail("bundle: too many files in archive")
+        declared = sum(m.file_size for m in members)
+        if declared > max_bytes:
+            _fail(f"bundle: uncompressed size {declared} exceeds {max_bytes} bytes")
+        prefixes = {m.filename.rsplit("/", 1)[0] if "/" in m.filename else "" for m in members}
+        if len(prefixes) > 1 or any("/" in p for p in prefixes):
+            _fail("bundle: archive must hold the bundle files at its root or in one folder")
+        files: dict[str, bytes] = {}
+        for member in members:
+            name = member.filename.rsplit("/", 1)[-1]
+            if member.filename.startswith("/") or "\\" in member.filename or ".." in member.filename.split("/"):
+                _fail(f"bundle: unsafe path {member.filename!r}")
+            if (member.external_attr >> 16) & 0o170000 == 0o120000:
+                _fail(f"bundle: {member.filename!r} is a link")
+            if name not in REQUIRED_FILES + OPTIONAL_FILES:
+                _fail(f"bundle: unexpected file {member.filename!r}")
+            with archive.open(member) as handle:
+                content = handle.read(member.file_size + 1)
+            if len(content) != member.file_size:
+                _fail(f"bundle: {member.filename!r} does not match its declared size")
+            files[name] = content
+    parse_bundle(files)
+    return files
+
+
+def write_bundle_files(destination: str | os.PathLike, files: dict[str, bytes]) -> Bundle:
+    """Validate ``{file name: bytes}`` (e.g. from :func:`bundle_from_zip`) and install it atomically."""
+    bundle = parse_bundle(files)
+    destination = Path(destination)
+    staged = staging_directory(destination)
+    try:
+        for name, data in files.items():
+            _write_file(staged / name, data)
+        install_directory(staged, destination)
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)
+        raise
+    return Bundle(path=destination, manifest=bundle.manifest, network=bundle.network,
+                  centers=bundle.centers, weights=bundle.weights)

@@ -1,0 +1,39 @@
+"""The ``lipsdf`` command: ``fit``, ``serve`` and (later) ``worker`` subcommands.
+
+Heavy modules are imported only by the subcommand that needs them, so
+``lipsdf serve`` runs in an image without torch.
+"""
+
+from __future__ import annotations
+
+import sys
+
+USAGE = """usage: lipsdf <command> [options]
+
+commands:
+  fit     fit a mesh into a model bundle
+  serve   serve a store of bundles over HTTP
+
+Run 'lipsdf <command> --help' for a command's options."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in {"-h", "--help"}:
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command == "fit":
+        from worker.fit_cli import fit_main
+
+        return fit_main(rest)
+    if command == "serve":
+        from service.cli import serve_main
+
+        return serve_main(rest)
+    print(f"lipsdf: unknown command {command!r}\n{USAGE}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
