@@ -1,0 +1,372 @@
+"""The detail field ``d(x) = sum_i w_i phi(|x - c_i| / sigma)`` and its spatial lookup.
+
+Everything here is in normalised coordinates (the bundle's ``centers`` and
+``sigma_normalised``); the engine converts to and from world units.
+
+Two interchangeable lookups answer the same queries:
+
+- ``"grid"`` (default): a uniform grid of cell size about ``sigma`` over the
+  centres, walked by numba-compiled loops. Each query visits the 8-27 cells its
+  ball touches, so the cost per query is the number of centres in them.
+- ``"kdtree"``: scipy's ``cKDTree.query_ball_point`` plus numpy, the reference
+  the grid is checked and benchmarked against.
+
+Both compute in float64 and agree to rounding (summation order differs).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .kernels import check_kernel, dphi_over_r, phi
+
+INDEXES = ("grid", "kdtree")
+
+# Queries per chunk: bounds the temporary memory of the kd-tree path (the
+# neighbour lists) and of the float64 copies made for the grid path.
+CHUNK_POINTS = 65536
+
+# A dense grid needs one offset per cell; beyond this many cells the cell size
+# grows past sigma (more centres per cell, same results).
+MAX_GRID_CELLS = 1 << 22
+
+_KERNEL_CODES = {"quadratic": 0, "wendland-c2": 1}
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _kernel_terms(r, kernel_code):
+    """phi(r) and phi'(r) / r for one scaled radius r in [0, 1)."""
+    s = 1.0 - r
+    if kernel_code == 0:
+        value = s * s
+        factor = -2.0 * s / r if r > 0.0 else 0.0
+    else:
+        s2 = s * s
+        value = s2 * s2 * (4.0 * r + 1.0)
+        factor = -20.0 * s2 * s
+    return value, factor
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cell_range(coordinate, radius, origin, cell_size, dim):
+    """Inclusive range of cells along one axis that a ball can touch; empty if lo > hi."""
+    lo = math.floor((coordinate - radius - origin) / cell_size)
+    hi = math.floor((coordinate + radius - origin) / cell_size)
+    if hi < 0.0 or lo > dim - 1:
+        return 1, 0
+    return int(max(lo, 0.0)), int(min(hi, dim - 1.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_evaluate(points, centers, weights, cell_start, origin, cell_size, dims,
+                   sigma, kernel_code, want_gradient, values, gradients):
+    inv_sigma = 1.0 / sigma
+    inv_sigma2 = inv_sigma * inv_sigma
+    sigma2 = sigma * sigma
+    ny = dims[1]
+    nz = dims[2]
+    for q in range(points.shape[0]):
+        px = points[q, 0]
+        py = points[q, 1]
+        pz = points[q, 2]
+        x0, x1 = _cell_range(px, sigma, origin[0], cell_size, dims[0])
+        y0, y1 = _cell_range(py, sigma, origin[1], cell_size, dims[1])
+        z0, z1 = _cell_range(pz, sigma, origin[2], cell_size, dims[2])
+        value = 0.0
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        for ix in range(x0, x1 + 1):
+            for iy in range(y0, y1 + 1):
+                row = (ix * ny + iy) * nz
+                for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
+                    dx = px - centers[k, 0]
+                    dy = py - centers[k, 1]
+                    dz = pz - centers[k, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < sigma2:
+                        r = math.sqrt(d2) * inv_sigma
+                        term, factor = _kernel_terms(r, kernel_code)
+                        value += weights[k] * term
+                        if want_gradient:
+                            scale = weights[k] * factor * inv_sigma2
+                            gx += scale * dx
+                            gy += scale * dy
+                            gz += scale * dz
+        values[q] = value
+        if want_gradient:
+            gradients[q, 0] = gx
+            gradients[q, 1] = gy
+            gradients[q, 2] = gz
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_weight_sum(points, radii, centers, abs_weights, cell_start, origin, cell_size, dims, out):
+    ny = dims[1]
+    nz = dims[2]
+    for q in range(points.shape[0]):
+        px = points[q, 0]
+        py = points[q, 1]
+        pz = points[q, 2]
+        radius = radii[q]
+        r2 = radius * radius
+        x0, x1 = _cell_range(px, radius, origin[0], cell_size, dims[0])
+        y0, y1 = _cell_range(py, radius, origin[1], cell_size, dims[1])
+        z0, z1 = _cell_range(pz, radius, origin[2], cell_size, dims[2])
+        total = 0.0
+        for ix in range(x0, x1 + 1):
+            for iy in range(y0, y1 + 1):
+                row = (ix * ny + iy) * nz
+                for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
+                    dx = px - centers[k, 0]
+                    dy = py - centers[k, 1]
+                    dz = pz - centers[k, 2]
+                    if dx * dx + dy * dy + dz * dz <= r2:
+                        total += abs_weights[k]
+        out[q] = total
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_support(points, centers, cell_start, origin, cell_size, dims, sigma, out):
+    sigma2 = sigma * sigma
+    ny = dims[1]
+    nz = dims[2]
+    for q in range(points.shape[0]):
+        px = points[q, 0]
+        py = points[q, 1]
+        pz = points[q, 2]
+        x0, x1 = _cell_range(px, sigma, origin[0], cell_size, dims[0])
+        y0, y1 = _cell_range(py, sigma, origin[1], cell_size, dims[1])
+        z0, z1 = _cell_range(pz, sigma, origin[2], cell_size, dims[2])
+        inside = False
+        for ix in range(x0, x1 + 1):
+            if inside:
+                break
+            for iy in range(y0, y1 + 1):
+                if inside:
+                    break
+                row = (ix * ny + iy) * nz
+                for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
+                    dx = px - centers[k, 0]
+                    dy = py - centers[k, 1]
+                    dz = pz - centers[k, 2]
+                    if dx * dx + dy * dy + dz * dz < sigma2:
+                        inside = True
+                        break
+        out[q] = inside
+
+
+class DetailField:
+    """Sum of compactly supported radial basis functions.
+
+    ``d(x) = sum_i w_i phi(|x - c_i| / sigma)``; each term vanishes for
+    ``|x - c_i| >= sigma``, so ``d = 0`` and ``grad d = 0`` outside the
+    support (the union of the open balls ``B(c_i, sigma)``).
+
+    Parameters
+    ----------
+    centers : (N, 3) float
+      RBF centres, normalised coordinates. ``N = 0`` gives ``d = 0``.
+    weights : (N,) float
+      RBF weights, normalised distance units (signed).
+    sigma : float
+      Support radius, normalised units, > 0.
+    kernel : str
+      One of ``service.core.kernels.KERNELS``.
+    index : str
+      ``"grid"`` (numba uniform grid, default) or ``"kdtree"`` (cKDTree
+      baseline); both give the same results.
+    """
+
+    def __init__(self, centers, weights, sigma: float, kernel: str, index: str = "grid"):
+        centers = np.asarray(centers, dtype=np.float64)
+        weights = np.asarray(weights, dtype=np.float64)
+        if centers.ndim != 2 or centers.shape[1] != 3:
+            raise ValueError(f"centers must have shape (N, 3), got {centers.shape}")
+        if weights.shape != (centers.shape[0],):
+            raise ValueError(f"weights must have shape ({centers.shape[0]},), got {weights.shape}")
+        if not (np.isfinite(centers).all() and np.isfinite(weights).all()):
+            raise ValueError("centers and weights must be finite")
+        sigma = float(sigma)
+        if not (np.isfinite(sigma) and sigma > 0.0):
+            raise ValueError(f"sigma must be a positive finite number, got {sigma}")
+        if index not in INDEXES:
+            raise ValueError(f"unknown index {index!r}; expected one of {', '.join(INDEXES)}")
+        self.kernel = check_kernel(kernel)
+        self.sigma = sigma
+        self.index = index
+        self.count = int(centers.shape[0])
+        self.abs_weight_total = float(np.abs(weights).sum())
+        if index == "kdtree":
+            self.centers = centers
+            self.weights = weights
+            self._tree = cKDTree(centers) if self.count else None
+        else:
+            self._build_grid(centers, weights)
+
+    def _build_grid(self, centers: np.ndarray, weights: np.ndarray) -> None:
+        if self.count == 0:
+            origin = np.zeros(3)
+            cell_size = self.sigma
+            dims = np.ones(3, dtype=np.int64)
+        else:
+            origin = centers.min(axis=0)
+            extent = centers.max(axis=0) - origin
+            cell_size = self.sigma
+            cells_needed = np.prod(np.floor(extent / cell_size) + 1.0)
+            if cells_needed > MAX_GRID_CELLS:
+                cell_size *= float(np.cbrt(cells_needed / MAX_GRID_CELLS)) * 1.01
+            dims = (np.floor(extent / cell_size) + 1).astype(np.int64)
+        cells = np.minimum(np.floor((centers - origin) / cell_size).astype(np.int64), dims - 1)
+        linear = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        order = np.argsort(linear, kind="stable")
+        counts = np.bincount(linear, minlength=int(np.prod(dims)))
+        self.centers = np.ascontiguousarray(centers[order])
+        self.weights = np.ascontiguousarray(weights[order])
+        self._abs_weights = np.abs(self.weights)
+        self._cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._origin = origin.astype(np.float64)
+        self._cell_size = float(cell_size)
+        self._dims = dims
+
+    def _grid_args(self):
+        return self._cell_start, self._origin, self._cell_size, self._dims
+
+    @staticmethod
+    def _check_points(points) -> np.ndarray:
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError("points must be finite")
+        return points
+
+    def evaluate(self, points, gradient: bool = False):
+        """Detail field value (and gradient) at points.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Query points, normalised coordinates, finite.
+        gradient : bool
+          Also return ``grad d``.
+
+        Returns
+        -------
+        values : (n,) float64
+          ``d(x)``, normalised distance units (signed like F: adding it to
+          the network's value gives F).
+        gradients : (n, 3) float64
+          ``grad d(x)`` (unit-free), only when ``gradient`` is true. At a
+          quadratic kernel's centre (a cone) the term contributes 0.
+        """
+        points = self._check_points(points)
+        n = points.shape[0]
+        values = np.zeros(n)
+        gradients = np.zeros((n, 3)) if gradient else np.zeros((0, 3))
+        if self.count and n:
+            for start in range(0, n, CHUNK_POINTS):
+                stop = min(start + CHUNK_POINTS, n)
+                chunk = np.ascontiguousarray(points[start:stop], dtype=np.float64)
+                grad_out = gradients[start:stop] if gradient else gradients
+                if self.index == "grid":
+                    _grid_evaluate(chunk, self.centers, self.weights, *self._grid_args(), self.sigma,
+                                   _KERNEL_CODES[self.kernel], gradient, values[start:stop], grad_out)
+                else:
+                    self._kdtree_evaluate(chunk, gradient, values[start:stop], grad_out)
+        return (values, gradients) if gradient else values
+
+    def _kdtree_pairs(self, chunk: np.ndarray, radius) -> tuple[np.ndarray, np.ndarray]:
+        """(query index, centre index) of every pair with |x - c| <= radius."""
+        neighbours = self._tree.query_ball_point(chunk, radius, return_sorted=False)
+        lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(neighbours))
+        centre_index = np.fromiter((i for n in neighbours for i in n), dtype=np.int64, count=int(lengths.sum()))
+        query_index = np.repeat(np.arange(len(chunk)), lengths)
+        return query_index, centre_index
+
+    def _kdtree_evaluate(self, chunk, gradient, values_out, gradients_out) -> None:
+        query_index, centre_index = self._kdtree_pairs(chunk, self.sigma)
+        offsets = chunk[query_index] - self.centers[centre_index]
+        r = np.sqrt(np.einsum("ij,ij->i", offsets, offsets)) / self.sigma
+        inside = r < 1.0
+        query_index, centre_index, offsets, r = (
+            query_index[inside], centre_index[inside], offsets[inside], r[inside])
+        w = self.weights[centre_index]
+        values_out[:] = np.bincount(query_index, w * phi(r, self.kernel), minlength=len(chunk))
+        if gradient:
+            scale = w * dphi_over_r(r, self.kernel) / (self.sigma * self.sigma)
+            for axis in range(3):
+                gradients_out[:, axis] = np.bincount(query_index, scale * offsets[:, axis], minlength=len(chunk))
+
+    def support_mask(self, points) -> np.ndarray:
+        """Which points lie in the support (some centre strictly within sigma).
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Normalised coordinates.
+
+        Returns
+        -------
+        inside : (n,) bool
+          False means ``d`` and ``grad d`` vanish at the point.
+        """
+        points = self._check_points(points)
+        n = points.shape[0]
+        out = np.zeros(n, dtype=bool)
+        if not (self.count and n):
+            return out
+        for start in range(0, n, CHUNK_POINTS):
+            stop = min(start + CHUNK_POINTS, n)
+            chunk = np.ascontiguousarray(points[start:stop], dtype=np.float64)
+            if self.index == "grid":
+                _grid_support(chunk, self.centers, *self._grid_args(), self.sigma, out[start:stop])
+            else:
+                nearest, _ = self._tree.query(chunk, k=1)
+                out[start:stop] = nearest < self.sigma
+        return out
+
+    def local_weight_sum(self, points, radius) -> np.ndarray:
+        """Sum of ``|w_i|`` over centres within ``radius`` of each point.
+
+        With ``radius = sigma + rho`` this bounds ``|grad d|`` on the ball
+        ``B(x, rho)``: ``|grad d| <= MAX_ABS_DPHI[kernel] / sigma * sum``.
+        Centres at exactly ``radius`` are included (conservative).
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Normalised coordinates.
+        radius : float or (n,) float
+          Search radius per point, normalised units, >= 0. The cost grows with
+          the number of grid cells the ball covers, so keep it near sigma.
+
+        Returns
+        -------
+        sums : (n,) float64
+          Normalised distance units.
+        """
+        points = self._check_points(points)
+        n = points.shape[0]
+        radii = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
+        if not (np.isfinite(radii).all() and (radii >= 0.0).all()):
+            raise ValueError("radius must be finite and non-negative")
+        out = np.zeros(n)
+        if not (self.count and n):
+            return out
+        for start in range(0, n, CHUNK_POINTS):
+            stop = min(start + CHUNK_POINTS, n)
+            chunk = np.ascontiguousarray(points[start:stop], dtype=np.float64)
+            chunk_radii = np.ascontiguousarray(radii[start:stop])
+            if self.index == "grid":
+                _grid_weight_sum(chunk, chunk_radii, self.centers, self._abs_weights,
+                                 *self._grid_args(), out[start:stop])
+            else:
+                query_index, centre_index = self._kdtree_pairs(chunk, chunk_radii)
+                out[start:stop] = np.bincount(query_index, np.abs(self.weights[centre_index]),
+                                              minlength=len(chunk))
+        return out
