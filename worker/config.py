@@ -1,0 +1,102 @@
+"""Fit configuration: one frozen dataclass, and the presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from service.core.kernels import KERNELS
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    # --- training samples (paper 4.1) ---
+    samples: int = 500_000  # training points per epoch
+    uniform_fraction: float = 0.2  # share drawn uniformly in the padded box; the rest near the surface
+    surface_noise: float = 0.02  # std of the Gaussian offset of near-surface samples (normalised units)
+    # --- network (paper 3.1) ---
+    layers: int = 10  # SLL layers
+    width: int = 128  # hidden width H; inputs are zero-padded to H
+    groupsort: bool = False  # GroupSort2 between layers (the paper's code); plain SLL otherwise
+    # --- training ---
+    epochs: int = 300  # passes over the samples
+    batch_size: int = 2048  # points per optimiser step
+    muon_lr: float = 1e-4  # Muon learning rate for the square weight matrices
+    adam_lr: float = 1e-3  # AdamW learning rate for biases, q and the output layer
+    margin: float = 0.01  # hKR hinge margin m (normalised units)
+    lambdas: tuple[float, ...] = (10.0, 100.0, 1000.0)  # hKR hinge weight, one per equal share of the epochs
+    bf16: bool = False  # bf16 autocast of matmuls on CPU (AMX) / CUDA
+    # --- detail field (paper 3.2-3.4) ---
+    centers: int = 100_000  # RBF centres sampled on the surface
+    kernel: str = "quadratic"  # radial kernel: quadratic (paper) or wendland-c2
+    support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
+    prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
+    region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
+    solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
+    projection_steps: int = 200  # cap on safe projection steps onto f's zero set
+    # --- quality report ---
+    quality_samples: int = 50_000  # fresh points per quality measure
+    # --- run ---
+    seed: int = 0  # seeds sampling, initialisation and batching
+    device: str = "auto"  # auto (cuda if available), cpu or cuda
+    threads: int = 0  # torch CPU threads; 0 = all cores
+
+    def validate(self) -> "FitConfig":
+        """Return self, or raise ValueError naming the first bad option."""
+        positive_ints = ("samples", "layers", "width", "epochs", "batch_size", "centers", "projection_steps", "quality_samples")
+        for name in positive_ints:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.width < 3 or (self.groupsort and self.width % 2):
+            raise ValueError("width must be >= 3, and even with groupsort")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        positive_floats = ("muon_lr", "adam_lr", "margin", "support_scale", "solver_tolerance", "surface_noise")
+        for name in positive_floats:
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not value > 0 or value != value or value == float("inf"):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not 0.0 <= self.uniform_fraction <= 1.0:
+            raise ValueError("uniform_fraction must be in [0, 1]")
+        if not (isinstance(self.prune, (int, float)) and 0.0 <= self.prune < float("inf")):
+            raise ValueError(f"prune must be a non-negative number, got {self.prune!r}")
+        if not self.lambdas or any(not value > 0 for value in self.lambdas):
+            raise ValueError("lambdas must be positive")
+        if self.region_box is not None:
+            box = tuple(float(v) for v in self.region_box)
+            if len(box) != 6 or any(v != v or abs(v) == float("inf") for v in box):
+                raise ValueError("region_box must be 6 finite numbers XMIN YMIN ZMIN XMAX YMAX ZMAX")
+            if any(box[i] >= box[i + 3] for i in range(3)):
+                raise ValueError("region_box minimum must be below its maximum on every axis")
+        if self.threads < 0:
+            raise ValueError("threads must be >= 0")
+        return self
+
+    def replace(self, **changes) -> "FitConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["lambdas"] = list(self.lambdas)
+        data["region_box"] = None if self.region_box is None else list(self.region_box)
+        return data
+
+
+PRESETS: dict[str, FitConfig] = {
+    # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, 100k centres.
+    "paper": FitConfig(),
+    "default": FitConfig(),
+    "fast": FitConfig(),
+}
+
+
+def preset(name: str) -> FitConfig:
+    """The named preset; raise ValueError for an unknown name."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,197 @@
+"""ONNX export of the network with explicit value and gradient outputs.
+
+The graph is written op by op with ``onnx.helper`` from the trained weights,
+not traced from autograd. Per SLL layer, with the normaliser t baked in
+(``t > 0`` so ``relu(a) * t = relu(t * a)``)::
+
+    A = diag(t) W,  a = t * b,  B = 2 W
+    forward:   h = relu(z A^T + a);          z <- z - h B
+    backward:  g <- g - ((g A^T) * [h > 0]) B
+
+GroupSort2 between layers sorts channel pairs forward and routes each pair's
+gradient back through the same permutation. The output layer is a unit
+vector, so |gradient| <= 1 everywhere.
+
+Input ``points`` (n, 3) float32, normalised; outputs ``value`` (n, 1) and
+``gradient`` (n, 3), float32.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE
+
+OPSET = 17
+IR_VERSION = 8  # readable by onnxruntime >= 1.10
+
+
+class ExportError(RuntimeError):
+    """The exported graph disagrees with the torch model or breaks the Lipschitz bound."""
+
+
+class _Graph:
+    def __init__(self) -> None:
+        self.nodes: list[onnx.NodeProto] = []
+        self.initializers: list[onnx.TensorProto] = []
+        self._count = 0
+
+    def name(self, stem: str) -> str:
+        self._count += 1
+        return f"{stem}_{self._count}"
+
+    def const(self, stem: str, array: np.ndarray) -> str:
+        name = self.name(stem)
+        self.initializers.append(numpy_helper.from_array(np.asarray(array), name))
+        return name
+
+    def op(self, op_type: str, inputs: list[str], stem: str | None = None, outputs: int = 1, **attrs) -> list[str]:
+        names = [self.name(stem or op_type.lower()) for _ in range(outputs)]
+        self.nodes.append(helper.make_node(op_type, inputs, names, **attrs))
+        return names
+
+    def op1(self, op_type: str, inputs: list[str], stem: str | None = None, **attrs) -> str:
+        return self.op(op_type, inputs, stem, **attrs)[0]
+
+
+def _groupsort_forward(graph: _Graph, z: str, half: int) -> tuple[str, str]:
+    pairs = graph.op1("Reshape", [z, graph.const("pair_shape", np.array([-1, half, 2], dtype=np.int64))])
+    first, second = graph.op("Split", [pairs, graph.const("split", np.array([1, 1], dtype=np.int64))], outputs=2, axis=2)
+    in_order = graph.op1("LessOrEqual", [first, second], "in_order")
+    low = graph.op1("Min", [first, second])
+    high = graph.op1("Max", [first, second])
+    sorted_pairs = graph.op1("Concat", [low, high], axis=2)
+    flat = graph.op1("Reshape", [sorted_pairs, graph.const("flat_shape", np.array([-1, 2 * half], dtype=np.int64))])
+    return flat, in_order
+
+
+def _groupsort_backward(graph: _Graph, grad: str, in_order: str, half: int) -> str:
+    pairs = graph.op1("Reshape", [grad, graph.const("pair_shape", np.array([-1, half, 2], dtype=np.int64))])
+    low, high = graph.op("Split", [pairs, graph.const("split", np.array([1, 1], dtype=np.int64))], outputs=2, axis=2)
+    first = graph.op1("Where", [in_order, low, high])
+    second = graph.op1("Where", [in_order, high, low])
+    joined = graph.op1("Concat", [first, second], axis=2)
+    return graph.op1("Reshape", [joined, graph.const("flat_shape", np.array([-1, 2 * half], dtype=np.int64))])
+
+
+def build_onnx(arrays: dict) -> bytes:
+    """Serialize the network given by :meth:`LipschitzSDF.export_arrays`.
+
+    Returns
+    -------
+    model : bytes
+      An ONNX model (opset 17) with input ``points`` and outputs ``value``, ``gradient``.
+    """
+    width = int(arrays["width"])
+    groupsort = bool(arrays["groupsort"])
+    graph = _Graph()
+    z = graph.op1("Pad", [ONNX_INPUT, graph.const("pads", np.array([0, 0, 0, width - 3], dtype=np.int64))], "padded")
+    saved = []
+    for index, (weight, bias, t) in enumerate(zip(arrays["weights"], arrays["biases"], arrays["normalisers"])):
+        in_order = None
+        if index and groupsort:
+            z, in_order = _groupsort_forward(graph, z, width // 2)
+        scaled = graph.const(f"A{index}", (t[:, None] * weight).astype(np.float32))
+        shift = graph.const(f"a{index}", (t * bias).astype(np.float32))
+        expand = graph.const(f"B{index}", (2.0 * weight).astype(np.float32))
+        pre = graph.op1("Gemm", [z, scaled, shift], f"pre{index}", transB=1)
+        hidden = graph.op1("Relu", [pre], f"h{index}")
+        active = graph.op1("Cast", [graph.op1("Greater", [pre, graph.const("zero", np.float32(0.0))])],
+                           f"active{index}", to=TensorProto.FLOAT)
+        z = graph.op1("Sub", [z, graph.op1("MatMul", [hidden, expand])], f"z{index}")
+        saved.append((scaled, expand, active, in_order))
+    head = arrays["head"].astype(np.float32)
+    value = graph.op1("Add", [graph.op1("MatMul", [z, graph.const("head", head[:, None])]),
+                              graph.const("head_bias", np.array([arrays["head_bias"]], dtype=np.float32))])
+    graph.nodes.append(helper.make_node("Identity", [value], [ONNX_VALUE]))
+    # The backward sweep starts from the (constant) head vector; the first
+    # layer's product g A^T is then a constant too and needs no matmul.
+    grad = None
+    for scaled, expand, active, in_order in reversed(saved):
+        if grad is None:
+            scaled_head = graph.const("head_A", (numpy_helper.to_array(_find(graph, scaled)) @ head).astype(np.float32))
+            masked = graph.op1("Mul", [active, scaled_head])
+            grad = graph.op1("Sub", [graph.const("head_row", head[None, :]), graph.op1("MatMul", [masked, expand])])
+        else:
+            projected = graph.op1("Gemm", [grad, scaled], transB=1)
+            masked = graph.op1("Mul", [projected, active])
+            grad = graph.op1("Sub", [grad, graph.op1("MatMul", [masked, expand])])
+        if in_order is not None:
+            grad = _groupsort_backward(graph, grad, in_order, width // 2)
+    starts = graph.const("starts", np.array([0], dtype=np.int64))
+    ends = graph.const("ends", np.array([3], dtype=np.int64))
+    axes = graph.const("axes", np.array([1], dtype=np.int64))
+    graph.nodes.append(helper.make_node("Slice", [grad, starts, ends, axes], [ONNX_GRADIENT]))
+    model = helper.make_model(
+        helper.make_graph(
+            graph.nodes,
+            "lipschitz_sdf",
+            [helper.make_tensor_value_info(ONNX_INPUT, TensorProto.FLOAT, ["n", 3])],
+            [
+                helper.make_tensor_value_info(ONNX_VALUE, TensorProto.FLOAT, ["n", 1]),
+                helper.make_tensor_value_info(ONNX_GRADIENT, TensorProto.FLOAT, ["n", 3]),
+            ],
+            graph.initializers,
+        ),
+        opset_imports=[helper.make_opsetid("", OPSET)],
+        producer_name="lipsdf",
+    )
+    model.ir_version = IR_VERSION
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def _find(graph: _Graph, name: str) -> onnx.TensorProto:
+    return next(t for t in graph.initializers if t.name == name)
+
+
+def onnx_session(model: bytes, threads: int = 1):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+def verify_export(model, onnx_model: bytes, rng: np.random.Generator, *, count: int = 100_000,
+                  tolerance: float = 1e-5, norm_slack: float = 1e-4) -> dict:
+    """Compare the ONNX graph with the torch model and check |gradient| <= 1.
+
+    Parameters
+    ----------
+    model : LipschitzSDF
+    onnx_model : bytes
+    count : int
+      Random points, uniform in [-1.5, 1.5]^3 (normalised).
+
+    Returns
+    -------
+    report : dict
+      ``max_value_error``, ``max_gradient_error``, ``max_gradient_norm``.
+
+    Raises
+    ------
+    ExportError
+      If an error exceeds ``tolerance`` or a gradient norm exceeds 1 + ``norm_slack``.
+    """
+    import torch
+
+    points = rng.uniform(-1.5, 1.5, size=(count, 3)).astype(np.float32)
+    session = onnx_session(onnx_model, threads=max(1, torch.get_num_threads()))
+    value, gradient = session.run([ONNX_VALUE, ONNX_GRADIENT], {ONNX_INPUT: points})
+    with torch.no_grad():
+        reference_value, reference_gradient = model.value_and_gradient(torch.from_numpy(points))
+    report = {
+        "max_value_error": float(np.abs(value[:, 0] - reference_value.numpy()).max()),
+        "max_gradient_error": float(np.abs(gradient - reference_gradient.numpy()).max()),
+        "max_gradient_norm": float(np.linalg.norm(gradient.astype(np.float64), axis=1).max()),
+        "points": count,
+    }
+    if report["max_value_error"] > tolerance or report["max_gradient_error"] > tolerance:
+        raise ExportError(f"ONNX disagrees with torch: {report}")
+    if report["max_gradient_norm"] > 1.0 + norm_slack:
+        raise ExportError(f"ONNX gradient norm exceeds 1: {report['max_gradient_norm']}")
+    return report

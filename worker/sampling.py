@@ -1,0 +1,157 @@
+"""Training samples, inside/outside labels and RBF centre placement.
+
+All functions work in normalised coordinates (longest bbox side = 2) and are
+vectorised; every random draw comes from the ``numpy.random.Generator`` passed
+in, so a seed fixes the result.
+"""
+
+from __future__ import annotations
+
+import igl
+import numpy as np
+import trimesh
+
+# Padding of the uniform sampling box around [-1, 1]^3, normalised units.
+BOX_PADDING = 0.1
+
+
+def sample_surface(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Area-uniform random points on the surface.
+
+    Returns
+    -------
+    points : (count, 3) float64
+    """
+    points, _ = trimesh.sample.sample_surface(mesh, int(count), seed=rng)
+    return np.asarray(points, dtype=np.float64)
+
+
+def winding_inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Inside test by the generalized winding number (robust to holes and soups).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+
+    Returns
+    -------
+    inside : (n,) bool
+      True where the fast winding number (libigl, Barill et al. 2018) is >= 0.5.
+    """
+    vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    query = np.ascontiguousarray(points, dtype=np.float64)
+    return igl.fast_winding_number(vertices, faces, query) >= 0.5
+
+
+def training_samples(
+    mesh: trimesh.Trimesh,
+    count: int,
+    rng: np.random.Generator,
+    *,
+    uniform_fraction: float = 0.2,
+    noise: float = 0.02,
+    balance: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points and labels for the hKR loss (paper section 4.1).
+
+    ``uniform_fraction`` of the points are uniform in the padded box, the rest
+    are surface samples displaced by isotropic Gaussian noise of std ``noise``.
+    With ``balance`` the minority class is resampled (with jitter of the same
+    scale) so inside and outside are equally represented.
+
+    Returns
+    -------
+    points : (m, 3) float32
+    labels : (m,) float32
+      -1 inside, +1 outside (the sign convention of F).
+    """
+    n_uniform = int(round(count * uniform_fraction))
+    n_near = int(count) - n_uniform
+    low, high = -1.0 - BOX_PADDING, 1.0 + BOX_PADDING
+    uniform = rng.uniform(low, high, size=(n_uniform, 3))
+    near = sample_surface(mesh, n_near, rng) + rng.normal(0.0, noise, size=(n_near, 3))
+    points = np.concatenate([uniform, near])
+    inside = winding_inside(mesh, points)
+    if balance:
+        points, inside = _balance(mesh, points, inside, rng, noise)
+    labels = np.where(inside, -1.0, 1.0).astype(np.float32)
+    order = rng.permutation(len(points))
+    return points[order].astype(np.float32), labels[order]
+
+
+def _balance(mesh, points, inside, rng, noise):
+    n_in = int(inside.sum())
+    n_out = len(inside) - n_in
+    if n_in == 0 or n_out == 0 or n_in == n_out:
+        return points, inside
+    minority = inside if n_in < n_out else ~inside
+    deficit = abs(n_out - n_in)
+    source = points[minority]
+    extra = source[rng.integers(0, len(source), size=deficit)] + rng.normal(0.0, noise / 4.0, size=(deficit, 3))
+    extra_inside = winding_inside(mesh, extra)
+    keep = extra_inside == (n_in < n_out)
+    return np.concatenate([points, extra[keep]]), np.concatenate([inside, extra_inside[keep]])
+
+
+def _cell_keys(points: np.ndarray, cell: float) -> np.ndarray:
+    index = np.floor(points / cell).astype(np.int64) + (1 << 20)
+    return (index[:, 0] << 42) | (index[:, 1] << 21) | index[:, 2]
+
+
+def blue_noise_centers(
+    mesh: trimesh.Trimesh,
+    count: int,
+    rng: np.random.Generator,
+    *,
+    oversampling: int = 4,
+    region: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """About ``count`` well-spread surface points for the RBF centres.
+
+    Uniform random samples contain near-duplicates, which make the RBF matrix
+    ill-conditioned and slow conjugate gradients down. We draw
+    ``oversampling * count`` random candidates and keep, in each cell of a
+    uniform grid whose size is chosen (by bisection) to leave about ``count``
+    occupied cells, the candidate nearest the cell's centre.
+
+    Parameters
+    ----------
+    count : int
+      Target number of centres.
+    region : ((3,), (3,)) float, optional
+      Lower and upper corner of a box (normalised); only candidates inside it
+      are kept (a partial detail field, paper section 4.3).
+
+    Returns
+    -------
+    centers : (k, 3) float64
+      k is within a few percent of ``count`` (fewer if the region holds little
+      surface).
+    """
+    candidates = sample_surface(mesh, max(count * oversampling, count), rng)
+    if region is not None:
+        lower, upper = region
+        inside = np.all((candidates >= lower) & (candidates <= upper), axis=1)
+        candidates = candidates[inside]
+        # keep the candidate density the same as for the whole surface
+        count = max(1, int(round(count * inside.mean())))
+    if len(candidates) <= count:
+        return candidates
+    low, high = 1e-6, 2.0
+    for _ in range(40):
+        cell = np.sqrt(low * high)
+        occupied = np.unique(_cell_keys(candidates, cell)).size
+        if occupied > count:
+            low = cell
+        else:
+            high = cell
+        if abs(occupied - count) <= 0.01 * count:
+            break
+    keys = _cell_keys(candidates, cell)
+    offset = candidates / cell - np.floor(candidates / cell) - 0.5
+    distance = np.einsum("ij,ij->i", offset, offset)
+    order = np.lexsort((distance, keys))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = keys[order[1:]] != keys[order[:-1]]
+    return candidates[np.sort(order[first])]

@@ -1,0 +1,158 @@
+"""Training of the 1-Lipschitz network with the hKR loss (paper section 3.1).
+
+One visible loop: Muon on the square SLL weight matrices, AdamW on biases, q
+and the output layer; the hinge weight lambda steps through
+``config.lambdas`` over equal shares of the epochs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .config import FitConfig
+from .network import LipschitzSDF
+
+
+def hkr_loss(values: torch.Tensor, labels: torch.Tensor, margin: float, hinge_weight: float) -> torch.Tensor:
+    """Hinge-Kantorovich-Rubinstein loss: mean of ``-y f + lambda * relu(m - y f)``.
+
+    ``labels`` are -1 inside and +1 outside, so minimising it pushes f
+    negative inside, positive outside, and at least ``margin`` away from zero.
+    """
+    signed = labels * values
+    return (-signed + hinge_weight * torch.relu(margin - signed)).mean()
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu. Raise ValueError if cuda is asked for and absent."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but CUDA is not available")
+    return torch.device(name)
+
+
+def make_optimizers(model: LipschitzSDF, config: FitConfig) -> list[torch.optim.Optimizer]:
+    matrices = [layer.weight for layer in model.layers]
+    others = [p for name, p in model.named_parameters() if not any(p is m for m in matrices)]
+    adam = torch.optim.AdamW(others, lr=config.adam_lr, weight_decay=0.0)
+    if hasattr(torch.optim, "Muon"):
+        muon = torch.optim.Muon(matrices, lr=config.muon_lr, weight_decay=0.0)
+    else:  # torch < 2.9: no Muon; fall back to AdamW for the matrices too
+        muon = torch.optim.AdamW(matrices, lr=config.adam_lr, weight_decay=0.0)
+    return [muon, adam]
+
+
+def lr_factor(progress: float) -> float:
+    """Learning-rate multiplier: constant, then linear decay over the last 30%.
+
+    The decay lets the final epochs settle the zero level set instead of
+    jittering around it at full step size.
+    """
+    return 1.0 if progress < 0.7 else max(0.02, (1.0 - progress) / 0.3)
+
+
+@dataclass
+class TrainHistory:
+    epoch_loss: list[float] = field(default_factory=list)
+    epoch_seconds: list[float] = field(default_factory=list)
+    steps: int = 0
+
+
+def train_network(
+    points: np.ndarray,
+    labels: np.ndarray,
+    config: FitConfig,
+    *,
+    device: torch.device,
+    on_epoch: Callable[[int, float], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> tuple[LipschitzSDF, TrainHistory]:
+    """Train f on labelled points.
+
+    Parameters
+    ----------
+    points : (m, 3) float32
+      Normalised sample positions.
+    labels : (m,) float32
+      -1 inside, +1 outside.
+    on_epoch : callable, optional
+      Called as ``on_epoch(epoch_index, mean_loss)`` after every epoch.
+    should_stop : callable, optional
+      Polled every epoch; training stops early (cancellation) when it returns True.
+    """
+    torch.manual_seed(config.seed)
+    model = LipschitzSDF(config.layers, config.width, config.groupsort).to(device)
+    optimizers = make_optimizers(model, config)
+    base_lrs = [[group["lr"] for group in opt.param_groups] for opt in optimizers]
+    inputs = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)).to(device)
+    targets = torch.from_numpy(np.ascontiguousarray(labels, dtype=np.float32)).to(device)
+    count = inputs.shape[0]
+    steps_per_epoch = math.ceil(count / config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    shuffler = torch.Generator(device="cpu").manual_seed(config.seed)
+    autocast = (
+        torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        if config.bf16
+        else contextlib.nullcontext()
+    )
+    history = TrainHistory()
+    for epoch in range(config.epochs):
+        started = time.perf_counter()
+        hinge_weight = config.lambdas[min(epoch * len(config.lambdas) // config.epochs, len(config.lambdas) - 1)]
+        order = torch.randperm(count, generator=shuffler).to(device)
+        epoch_loss = torch.zeros((), device=device)
+        for step in range(steps_per_epoch):
+            factor = lr_factor(history.steps / total_steps)
+            for opt, lrs in zip(optimizers, base_lrs):
+                for group, lr in zip(opt.param_groups, lrs):
+                    group["lr"] = lr * factor
+            batch = order[step * config.batch_size : (step + 1) * config.batch_size]
+            with autocast:
+                values = model(inputs[batch])
+            loss = hkr_loss(values.float(), targets[batch], config.margin, hinge_weight)
+            for opt in optimizers:
+                opt.zero_grad(set_to_none=True)
+            loss.backward()
+            for opt in optimizers:
+                opt.step()
+            epoch_loss += loss.detach()
+            history.steps += 1
+        history.epoch_loss.append(float(epoch_loss) / steps_per_epoch)
+        history.epoch_seconds.append(time.perf_counter() - started)
+        if on_epoch is not None:
+            on_epoch(epoch, history.epoch_loss[-1])
+        if should_stop is not None and should_stop():
+            break
+    model.eval()
+    return model.cpu(), history
+
+
+def evaluate_network(model: LipschitzSDF, points: np.ndarray, *, chunk: int = 65536) -> tuple[np.ndarray, np.ndarray]:
+    """f and grad f at points with the explicit gradient sweep.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+      Normalised coordinates.
+
+    Returns
+    -------
+    values : (n,) float64
+    gradients : (n, 3) float64
+    """
+    points = np.asarray(points, dtype=np.float32)
+    values = np.empty(len(points))
+    gradients = np.empty((len(points), 3))
+    for start in range(0, len(points), chunk):
+        value, grad = model.value_and_gradient(torch.from_numpy(points[start : start + chunk]))
+        values[start : start + chunk] = value.numpy()
+        gradients[start : start + chunk] = grad.numpy()
+    return values, gradients
