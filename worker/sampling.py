@@ -44,43 +44,47 @@ def winding_inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     return igl.fast_winding_number(vertices, faces, query) >= 0.5
 
 
-def training_samples(
+def draw_training_points(
     mesh: trimesh.Trimesh,
     count: int,
     rng: np.random.Generator,
     *,
     uniform_fraction: float = 0.2,
     noise: float = 0.02,
-    balance: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Points and labels for the hKR loss (paper section 4.1).
+) -> np.ndarray:
+    """Unlabelled training points (paper section 4.1).
 
     ``uniform_fraction`` of the points are uniform in the padded box, the rest
     are surface samples displaced by isotropic Gaussian noise of std ``noise``.
-    With ``balance`` the minority class is resampled (with jitter of the same
-    scale) so inside and outside are equally represented.
 
     Returns
     -------
-    points : (m, 3) float32
-    labels : (m,) float32
-      -1 inside, +1 outside (the sign convention of F).
+    points : (count, 3) float64
     """
     n_uniform = int(round(count * uniform_fraction))
     n_near = int(count) - n_uniform
-    low, high = -1.0 - BOX_PADDING, 1.0 + BOX_PADDING
-    uniform = rng.uniform(low, high, size=(n_uniform, 3))
+    uniform = rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(n_uniform, 3))
     near = sample_surface(mesh, n_near, rng) + rng.normal(0.0, noise, size=(n_near, 3))
-    points = np.concatenate([uniform, near])
-    inside = winding_inside(mesh, points)
-    if balance:
-        points, inside = _balance(mesh, points, inside, rng, noise)
-    labels = np.where(inside, -1.0, 1.0).astype(np.float32)
-    order = rng.permutation(len(points))
-    return points[order].astype(np.float32), labels[order]
+    return np.concatenate([uniform, near])
 
 
-def _balance(mesh, points, inside, rng, noise):
+def balance_classes(
+    mesh: trimesh.Trimesh,
+    points: np.ndarray,
+    inside: np.ndarray,
+    rng: np.random.Generator,
+    noise: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Add jittered copies of the minority class until inside ~ outside.
+
+    Copies are jittered by ``noise / 4`` and relabelled by winding number, so
+    a copy that crossed the surface keeps its true label (and is dropped).
+
+    Returns
+    -------
+    points : (m, 3) float64
+    inside : (m,) bool
+    """
     n_in = int(inside.sum())
     n_out = len(inside) - n_in
     if n_in == 0 or n_out == 0 or n_in == n_out:

@@ -1,0 +1,337 @@
+"""The fitting pipeline: mesh in, bundle out.
+
+Stages, in order, each reported to an optional :class:`Reporter`: loading,
+sampling, labelling, training, exporting, detail field (projection, matrix,
+solve, pruning), quality report, writing. The bundle is written atomically at
+the very end, so a failed or cancelled fit leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
+from service.core.detail import DetailField
+from service.core.kernels import MAX_ABS_DPHI
+
+from . import detail as detail_fit
+from .config import FitConfig
+from .export import build_onnx, onnx_session, verify_export
+from .mesh import NormalisedMesh, load_mesh
+from .quality import quality_report
+from .sampling import balance_classes, blue_noise_centers, draw_training_points, sample_surface, winding_inside
+from .train import evaluate_network, resolve_device, train_network
+
+# Share of the overall progress bar each stage takes (for the CPU default preset).
+STAGE_WEIGHTS = {
+    "loading": 0.01,
+    "sampling": 0.01,
+    "labelling": 0.01,
+    "training": 0.62,
+    "exporting": 0.03,
+    "detail": 0.22,
+    "quality": 0.08,
+    "writing": 0.02,
+}
+STAGES = tuple(STAGE_WEIGHTS)
+
+
+class FitCancelled(RuntimeError):
+    """The fit was stopped by its caller (job cancellation)."""
+
+
+class FitError(ValueError):
+    """The fit cannot proceed with this input and configuration."""
+
+
+class Reporter:
+    """Receives progress; subclass or pass callbacks. Overall progress never decreases."""
+
+    def __init__(self, on_update: Callable[[str, float, float, str], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> None:
+        self._on_update = on_update
+        self._should_stop = should_stop
+        self.overall = 0.0
+        self.stage = None
+
+    def update(self, stage: str, fraction: float, message: str = "") -> None:
+        """Report ``fraction`` (0..1) of ``stage`` done; raise FitCancelled if asked to stop."""
+        done_before = sum(STAGE_WEIGHTS[s] for s in STAGES[: STAGES.index(stage)])
+        self.overall = max(self.overall, min(1.0, done_before + STAGE_WEIGHTS[stage] * min(max(fraction, 0.0), 1.0)))
+        self.stage = stage
+        if self._on_update is not None:
+            self._on_update(stage, fraction, self.overall, message)
+        if self._should_stop is not None and self._should_stop():
+            raise FitCancelled("fit cancelled")
+
+    def stopping(self) -> bool:
+        return bool(self._should_stop and self._should_stop())
+
+
+@dataclass(frozen=True)
+class FitResult:
+    bundle: Bundle
+    summary: dict
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._stage = None
+        self._started = 0.0
+
+    def start(self, stage: str) -> None:
+        self.stop()
+        self._stage, self._started = stage, time.perf_counter()
+
+    def stop(self) -> None:
+        if self._stage is not None:
+            self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + time.perf_counter() - self._started
+            self._stage = None
+
+
+def _onnx_field(session) -> detail_fit.FieldFunction:
+    def field(points: np.ndarray):
+        chunks_v, chunks_g = [], []
+        for start in range(0, len(points), 65536):
+            value, gradient = session.run([ONNX_VALUE, ONNX_GRADIENT],
+                                          {ONNX_INPUT: np.ascontiguousarray(points[start : start + 65536], dtype=np.float32)})
+            chunks_v.append(value[:, 0].astype(np.float64))
+            chunks_g.append(gradient.astype(np.float64))
+        if not chunks_v:
+            return np.zeros(0), np.zeros((0, 3))
+        return np.concatenate(chunks_v), np.concatenate(chunks_g)
+
+    return field
+
+
+def _full_field(network_field, detail: DetailField) -> detail_fit.FieldFunction:
+    def field(points: np.ndarray):
+        value, gradient = network_field(points)
+        d_value, d_gradient = detail.evaluate(points, gradient=True)
+        return value + d_value, gradient + d_gradient
+
+    return field
+
+
+def _step_bound(detail: DetailField):
+    factor = MAX_ABS_DPHI[detail.kernel] / detail.sigma
+
+    def bound(points: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        return 1.0 + factor * detail.local_weight_sum(points, detail.sigma + radii)
+
+    return bound
+
+
+def _threads(config: FitConfig) -> int:
+    return config.threads or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
+             name: str | None = None, reporter: Reporter | None = None,
+             timings: dict[str, float] | None = None) -> FitResult:
+    """Fit ``mesh`` and write the bundle to ``destination`` (atomically).
+
+    Parameters
+    ----------
+    mesh : NormalisedMesh
+      From :func:`worker.mesh.load_mesh`.
+    destination : path
+      Bundle directory; created or replaced as a whole at the end.
+    config : FitConfig
+      Validated here.
+    name : str, optional
+      Model name for the manifest (default: the destination's name).
+    timings : dict, optional
+      Seconds of earlier stages (loading) to record with this fit's.
+
+    Raises
+    ------
+    FitError, FitCancelled, detail.SolverError, export.ExportError
+    """
+    config.validate()
+    reporter = reporter or Reporter()
+    destination = Path(destination)
+    timer = _Timer()
+    timer.seconds.update(timings or {})
+    rng = np.random.default_rng(config.seed)
+    threads = _threads(config)
+    torch.set_num_threads(threads)
+    device = resolve_device(config.device)
+    tm = mesh.trimesh
+
+    timer.start("sampling")
+    reporter.update("sampling", 0.0, f"{config.samples} training points")
+    points = draw_training_points(tm, config.samples, rng, uniform_fraction=config.uniform_fraction,
+                                  noise=config.surface_noise)
+    timer.start("labelling")
+    reporter.update("labelling", 0.0, "generalized winding numbers")
+    inside = winding_inside(tm, points)
+    points, inside = balance_classes(tm, points, inside, rng, config.surface_noise)
+    order = rng.permutation(len(points))
+    points = points[order].astype(np.float32)
+    labels = np.where(inside[order], -1.0, 1.0).astype(np.float32)
+    inside_fraction = float((labels < 0).mean())
+    if inside_fraction == 0.0:
+        raise FitError("no training point is inside the mesh (is it a flat or inside-out surface?)")
+
+    timer.start("training")
+    reporter.update("training", 0.0, f"{config.epochs} epochs on {device.type}")
+
+    def on_epoch(epoch: int, loss: float) -> None:
+        reporter.update("training", (epoch + 1) / config.epochs, f"epoch {epoch + 1}/{config.epochs} loss {loss:.5f}")
+
+    model, history = train_network(points, labels, config, device=device, on_epoch=on_epoch,
+                                   should_stop=reporter.stopping)
+    if reporter.stopping():
+        raise FitCancelled("fit cancelled")
+    surface_check = sample_surface(tm, 20_000, rng)
+    _, surface_gradients = evaluate_network(model, surface_check)
+    surface_grad_norm = np.linalg.norm(surface_gradients, axis=1)
+
+    timer.start("exporting")
+    reporter.update("exporting", 0.0, "ONNX with explicit gradient")
+    network = build_onnx(model.export_arrays())
+    export_check = verify_export(model, network, rng)
+    network_field = _onnx_field(onnx_session(network, threads=threads))
+
+    timer.start("detail")
+    region = None
+    if config.region_box is not None:
+        box = np.asarray(config.region_box, dtype=np.float64)
+        region = ((box[:3] - mesh.center) / mesh.scale, (box[3:] - mesh.center) / mesh.scale)
+    reporter.update("detail", 0.0, f"placing {config.centers} centres")
+    centers = blue_noise_centers(tm, config.centers, rng, region=region)
+    if len(centers) < 2:
+        raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
+    projection = detail_fit.project_to_zero_set(
+        network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
+        on_step=lambda fraction, message: reporter.update("detail", 0.3 * fraction, f"projection: {message}"))
+    distances = projection.distances
+    sigma = float(config.support_scale * max(distances.max(), 1e-5))
+    network_at_centers, _ = network_field(centers.astype(np.float32))
+    reporter.update("detail", 0.35, f"sparse matrix, sigma {sigma:.4g}")
+    matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
+    neighbours = detail_fit.mean_neighbours(matrix)
+
+    def on_iteration(fraction: float, message: str) -> None:
+        reporter.update("detail", 0.4 + 0.3 * fraction, message)
+
+    solve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
+                                     on_iteration=on_iteration)
+    del matrix
+    weights = solve.weights
+    pruning = None
+    if config.prune > 0.0:
+        keep = detail_fit.prune_mask(centers, weights, sigma, config.prune)
+        if keep.sum() < 2:
+            raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
+        centers, network_at_centers = centers[keep], network_at_centers[keep]
+        matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
+        reporter.update("detail", 0.75, f"re-solving with {len(centers)} centres")
+        resolve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
+                                           on_iteration=lambda f, m: reporter.update("detail", 0.75 + 0.15 * f, m))
+        pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
+                   "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
+                   "mean_neighbours": detail_fit.mean_neighbours(matrix)}
+        del matrix
+        weights = resolve.weights
+    reporter.update("detail", 0.95, "Lipschitz bound")
+    bound = detail_fit.lipschitz_bound(centers, weights, sigma, config.kernel)
+    # Stored weights are float32: the field the service evaluates is the rounded one.
+    centers32 = centers.astype(np.float32)
+    weights32 = weights.astype(np.float32)
+    bound = max(bound, detail_fit.lipschitz_bound(centers32.astype(np.float64), weights32, sigma, config.kernel))
+
+    timer.start("quality")
+    reporter.update("quality", 0.0, "against the input mesh")
+    detail = DetailField(centers32, weights32, sigma, config.kernel)
+    full_field = _full_field(network_field, detail)
+    quality = quality_report(tm, full_field, network_field, detail.support_mask, _step_bound(detail), rng,
+                             samples=config.quality_samples, tolerance=config.solver_tolerance)
+    residual_at_centers = np.abs(full_field(centers32)[0])
+
+    reporter.update("writing", 0.0, str(destination))
+    timer.stop()
+    network_bytes = len(network) + len(encode_detail(centers32, weights32))
+    quality["bundle_bytes"] = network_bytes
+    quality["mesh_bytes"] = mesh.source["bytes"]
+    quality["compression_ratio"] = mesh.source["bytes"] / network_bytes
+    manifest = {
+        "name": name or destination.name,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "units": "world = the input mesh's own units; normalised = longest bbox side spans 2",
+        "source": {k: v for k, v in mesh.source.items() if k != "bounds_world"},
+        "bounds_world": mesh.source["bounds_world"],
+        "normalisation": {"center": mesh.center.tolist(), "scale": float(mesh.scale),
+                          "convention": "world = center + scale * normalised"},
+        "network": {
+            "input": ONNX_INPUT, "outputs": [ONNX_VALUE, ONNX_GRADIENT],
+            "architecture": "SLL", "layers": config.layers, "width": config.width, "groupsort": config.groupsort,
+            "parameters": int(sum(p.numel() for p in model.parameters())),
+            "lipschitz": 1.0,
+            "export_check": export_check,
+        },
+        "detail": {
+            "kernel": config.kernel,
+            "sigma_normalised": sigma,
+            "sigma_world": sigma * mesh.scale,
+            "support_scale": config.support_scale,
+            "region_box_world": None if config.region_box is None else list(config.region_box),
+            "mean_neighbours": neighbours,
+        },
+        "lipschitz_bound": bound,
+        "fit": {
+            "config": config.to_dict(),
+            "device": device.type,
+            "threads": threads,
+            "torch": torch.__version__,
+            "timings_s": {k: round(v, 3) for k, v in timer.seconds.items()},
+            "training": {
+                "samples": int(len(points)), "inside_fraction": inside_fraction,
+                "steps": history.steps, "final_loss": history.epoch_loss[-1] if history.epoch_loss else None,
+                "surface_grad_norm": {"mean": float(surface_grad_norm.mean()), "min": float(surface_grad_norm.min()),
+                                      "p01": float(np.quantile(surface_grad_norm, 0.01))},
+            },
+            "projection": {
+                "steps": projection.steps,
+                "converged_fraction": float(projection.converged.mean()),
+                "max_residual_normalised": float(projection.residual.max()),
+                "distance_normalised": {
+                    "mean": float(distances.mean()), "p50": float(np.median(distances)),
+                    "p99": float(np.quantile(distances, 0.99)), "p999": float(np.quantile(distances, 0.999)),
+                    "max": float(distances.max()),
+                },
+            },
+            "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
+                       "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
+            "pruning": pruning,
+            "centers_placed": int(len(projection.points)),
+            "max_abs_F_at_centers_normalised": float(residual_at_centers.max()),
+        },
+        "quality": quality,
+    }
+    timer.start("writing")
+    bundle = write_bundle(destination, manifest, network, centers32, weights32)
+    timer.stop()
+    reporter.update("writing", 1.0, "done")
+    return FitResult(bundle=bundle, summary={"timings_s": {k: round(v, 3) for k, v in timer.seconds.items()}})
+
+
+def fit_file(path: str | Path, destination: str | Path, config: FitConfig, *,
+             name: str | None = None, reporter: Reporter | None = None) -> FitResult:
+    """Load a mesh file and fit it; see :func:`fit_mesh`."""
+    reporter = reporter or Reporter()
+    started = time.perf_counter()
+    reporter.update("loading", 0.0, str(path))
+    mesh = load_mesh(path)
+    loading = time.perf_counter() - started
+    return fit_mesh(mesh, destination, config, name=name, reporter=reporter, timings={"loading": loading})

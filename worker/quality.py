@@ -1,0 +1,111 @@
+"""Quality report of a fitted field against the input mesh.
+
+Distances to the mesh are exact point-to-triangle distances (libigl's AABB
+tree); inside/outside comes from the generalized winding number, so the
+report works on open meshes too. All lengths are normalised units (longest
+bbox side = 2).
+"""
+
+from __future__ import annotations
+
+import igl
+import numpy as np
+import trimesh
+
+from .detail import FieldFunction, project_to_zero_set
+from .sampling import BOX_PADDING, sample_surface, winding_inside
+
+
+def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Exact unsigned distance to the mesh's triangles.
+
+    points : (n, 3) float -> (n,) float64
+    """
+    squared, _, _ = igl.point_mesh_squared_distance(
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+        np.ascontiguousarray(mesh.faces, dtype=np.int64),
+    )
+    return np.sqrt(squared)
+
+
+def signed_mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Reference SDF: exact distance, negative where the winding number says inside.
+
+    points : (n, 3) float -> (n,) float64
+    """
+    return np.where(winding_inside(mesh, points), -1.0, 1.0) * mesh_distance(mesh, points)
+
+
+def _stats(values: np.ndarray) -> dict:
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return {"mean": None, "p99": None, "max": None}
+    return {"mean": float(values.mean()), "p99": float(np.quantile(values, 0.99)), "max": float(values.max())}
+
+
+def quality_report(
+    mesh: trimesh.Trimesh,
+    full_field: FieldFunction,
+    network_field: FieldFunction,
+    support_mask,
+    step_bound,
+    rng: np.random.Generator,
+    *,
+    samples: int = 50_000,
+    tolerance: float = 1e-6,
+) -> dict:
+    """Measure F = f + d against the mesh.
+
+    Parameters
+    ----------
+    full_field, network_field : callable
+      (n, 3) float32 -> (values, gradients) of F and of f.
+    support_mask : callable
+      (n, 3) -> (n,) bool, True where d may be non-zero.
+    step_bound : callable
+      (points, radii) -> (n,) local bound on |grad F| in those balls.
+
+    Returns
+    -------
+    report : dict
+      ``surface_abs_F`` (|F| on fresh surface samples), ``zero_set_to_mesh``
+      (distance of projected zero-set points to the mesh; catches spurious
+      bubbles), ``sign_agreement``, ``far_field_relative_error``,
+      ``max_grad_outside_support`` and ``network_surface_abs_f`` for
+      comparison, all in normalised units.
+    """
+    surface = sample_surface(mesh, samples, rng)
+    surface_values, _ = full_field(surface.astype(np.float32))
+    network_values, _ = network_field(surface.astype(np.float32))
+
+    near = sample_surface(mesh, samples // 2, rng) + rng.normal(0.0, 0.02, size=(samples // 2, 3))
+    box = rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(samples - samples // 2, 3))
+    projection = project_to_zero_set(full_field, np.concatenate([near, box]), tolerance=tolerance,
+                                     max_steps=300, step_bound=step_bound)
+    landed = projection.points[projection.converged]
+    zero_set_distance = mesh_distance(mesh, landed) if len(landed) else np.zeros(0)
+
+    uniform = rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(samples, 3))
+    values, gradients = full_field(uniform.astype(np.float32))
+    reference = signed_mesh_distance(mesh, uniform)
+    sign_agreement = float(np.mean((values < 0) == (reference < 0)))
+    diagonal = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    far = np.abs(reference) > 0.05 * diagonal
+    relative = np.abs(values[far] - reference[far]) / np.abs(reference[far])
+    outside = ~support_mask(uniform)
+    grad_norm = np.linalg.norm(gradients[outside], axis=1)
+    return {
+        "units": "normalised (longest bbox side = 2)",
+        "samples": int(samples),
+        "surface_abs_F": _stats(np.abs(surface_values)),
+        "network_surface_abs_f": _stats(np.abs(network_values)),
+        "zero_set_to_mesh": {
+            **_stats(zero_set_distance),
+            "points": int(len(landed)),
+            "not_converged": int((~projection.converged).sum()),
+        },
+        "sign_agreement": sign_agreement,
+        "far_field_relative_error": {**_stats(relative), "threshold": 0.05 * diagonal},
+        "max_grad_outside_support": float(grad_norm.max()) if grad_norm.size else None,
+    }
