@@ -617,3 +617,26 @@ def test_client_imports_without_server_or_worker_packages():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"
+
+
+# ---------------------------------------------------------------- example
+
+
+def test_collision_check_example_pushes_spheres_out(fake):
+    sys.path.insert(0, str(REPO / "examples"))
+    try:
+        import collision_check
+    finally:
+        sys.path.remove(str(REPO / "examples"))
+    with make_client(fake) as lipsdf:
+        result = collision_check.check(lipsdf.model(MODEL_ID), steps=20, spheres_per_link=4)
+    report = collision_check.summarize(result)
+    free = np.array(report["certified_free"])
+    assert free.any() and not free.all(), "the trajectory passes the model"
+    assert all((c > 0) == f for c, f in zip(report["min_clearance"], free))
+    assert result["centers"].shape == (20, 8, 3) and result["pushes"].shape == (20, 8, 3)
+    # For the analytic sphere the first-order push is exact: pushed spheres clear it by the margin.
+    pushed = result["centers"] + result["pushes"]
+    clearance = np.linalg.norm(pushed, axis=2) - SPHERE_RADIUS - result["radii"]
+    assert clearance[~result["certified_free"]].min() == pytest.approx(0.01)
+    assert (result["pushes"][result["certified_free"]] == 0).all()
