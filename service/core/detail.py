@@ -130,6 +130,51 @@ def _grid_weight_sum(points, radii, centers, abs_weights, cell_start, origin, ce
         out[q] = total
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _max_abs_dphi_between(r_lo, r_hi, kernel_code):
+    """max |phi'(r)| for r in [r_lo, r_hi] (0 <= r_lo < 1)."""
+    if kernel_code == 0:
+        return 2.0 * (1.0 - r_lo)  # |phi'| = 2 (1 - r), decreasing
+    peak = 0.25  # |phi'| = 20 r (1 - r)^3 rises to r = 1/4, then falls
+    r = peak if r_lo <= peak <= r_hi else (r_hi if r_hi < peak else r_lo)
+    s = 1.0 - r
+    return 20.0 * r * s * s * s
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_gradient_bound(points, radii, centers, abs_weights, cell_start, origin, cell_size, dims,
+                         sigma, kernel_code, out):
+    inv_sigma = 1.0 / sigma
+    ny = dims[1]
+    nz = dims[2]
+    for q in range(points.shape[0]):
+        px = points[q, 0]
+        py = points[q, 1]
+        pz = points[q, 2]
+        rho = radii[q]
+        reach = sigma + rho
+        reach2 = reach * reach
+        x0, x1 = _cell_range(px, reach, origin[0], cell_size, dims[0])
+        y0, y1 = _cell_range(py, reach, origin[1], cell_size, dims[1])
+        z0, z1 = _cell_range(pz, reach, origin[2], cell_size, dims[2])
+        total = 0.0
+        for ix in range(x0, x1 + 1):
+            for iy in range(y0, y1 + 1):
+                row = (ix * ny + iy) * nz
+                for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
+                    dx = px - centers[k, 0]
+                    dy = py - centers[k, 1]
+                    dz = pz - centers[k, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < reach2:
+                        distance = math.sqrt(d2)
+                        r_lo = max(distance - rho, 0.0) * inv_sigma
+                        if r_lo < 1.0:
+                            r_hi = min((distance + rho) * inv_sigma, 1.0)
+                            total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code)
+        out[q] = total * inv_sigma
+
+
 @numba.njit(cache=True, nogil=True)
 def _grid_support(points, centers, cell_start, origin, cell_size, dims, sigma, out):
     sigma2 = sigma * sigma
@@ -201,10 +246,13 @@ class DetailField:
         self.index = index
         self.count = int(centers.shape[0])
         self.abs_weight_total = float(np.abs(weights).sum())
+        # The kd-tree is built in both modes: it answers nearest-centre
+        # distances at any range, where the grid is fast only for balls of
+        # radius about sigma.
+        self._tree = cKDTree(centers) if self.count else None
         if index == "kdtree":
             self.centers = centers
             self.weights = weights
-            self._tree = cKDTree(centers) if self.count else None
         else:
             self._build_grid(centers, weights)
 
@@ -245,6 +293,20 @@ class DetailField:
             raise ValueError("points must be finite")
         return points
 
+    @staticmethod
+    def _check_radii(radius, n: int) -> np.ndarray:
+        radii = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
+        if not (np.isfinite(radii).all() and (radii >= 0.0).all()):
+            raise ValueError("radius must be finite and non-negative")
+        return radii
+
+    @staticmethod
+    def _chunks(points: np.ndarray):
+        """Yield (start, stop, contiguous float64 copy of points[start:stop])."""
+        for start in range(0, points.shape[0], CHUNK_POINTS):
+            stop = min(start + CHUNK_POINTS, points.shape[0])
+            yield start, stop, np.ascontiguousarray(points[start:stop], dtype=np.float64)
+
     def evaluate(self, points, gradient: bool = False):
         """Detail field value (and gradient) at points.
 
@@ -269,9 +331,7 @@ class DetailField:
         values = np.zeros(n)
         gradients = np.zeros((n, 3)) if gradient else np.zeros((0, 3))
         if self.count and n:
-            for start in range(0, n, CHUNK_POINTS):
-                stop = min(start + CHUNK_POINTS, n)
-                chunk = np.ascontiguousarray(points[start:stop], dtype=np.float64)
+            for start, stop, chunk in self._chunks(points):
                 grad_out = gradients[start:stop] if gradient else gradients
                 if self.index == "grid":
                     _grid_evaluate(chunk, self.centers, self.weights, *self._grid_args(), self.sigma,
@@ -320,15 +380,86 @@ class DetailField:
         out = np.zeros(n, dtype=bool)
         if not (self.count and n):
             return out
-        for start in range(0, n, CHUNK_POINTS):
-            stop = min(start + CHUNK_POINTS, n)
-            chunk = np.ascontiguousarray(points[start:stop], dtype=np.float64)
+        for start, stop, chunk in self._chunks(points):
             if self.index == "grid":
                 _grid_support(chunk, self.centers, *self._grid_args(), self.sigma, out[start:stop])
             else:
                 nearest, _ = self._tree.query(chunk, k=1)
                 out[start:stop] = nearest < self.sigma
         return out
+
+    def nearest_center_distance(self, points) -> np.ndarray:
+        """Distance from each point to its nearest centre (inf when N = 0).
+
+        ``d`` vanishes with its gradient on the open ball of radius
+        ``distance - sigma`` around the point, where ``F = f`` is 1-Lipschitz.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Normalised coordinates.
+
+        Returns
+        -------
+        distances : (n,) float64
+          Normalised units.
+        """
+        points = self._check_points(points)
+        if not self.count:
+            return np.full(points.shape[0], np.inf)
+        distances, _ = self._tree.query(np.asarray(points, dtype=np.float64), k=1)
+        return distances
+
+    def gradient_bound(self, points, radius) -> np.ndarray:
+        """Rigorous upper bound of ``|grad d|`` on each closed ball ``B(x, radius)``.
+
+        Each centre ``c`` contributes ``|w| max |phi'(r)| / sigma`` with the
+        maximum taken over the scaled radii ``r`` the ball can reach,
+        ``[(|x - c| - radius) / sigma, (|x - c| + radius) / sigma]``; this never
+        exceeds ``MAX_ABS_DPHI[kernel] / sigma * local_weight_sum(x, sigma + radius)``
+        and is usually about half of it. Zero when no centre is within
+        ``sigma + radius``.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Ball centres, normalised coordinates.
+        radius : float or (n,) float
+          Ball radii, normalised units, >= 0.
+
+        Returns
+        -------
+        bounds : (n,) float64
+          Unit-free; ``1 + bound`` bounds ``|grad F|`` on the ball.
+        """
+        points = self._check_points(points)
+        radii = self._check_radii(radius, points.shape[0])
+        out = np.zeros(points.shape[0])
+        if not (self.count and points.shape[0]):
+            return out
+        for start, stop, chunk in self._chunks(points):
+            chunk_radii = np.ascontiguousarray(radii[start:stop])
+            if self.index == "grid":
+                _grid_gradient_bound(chunk, chunk_radii, self.centers, self._abs_weights, *self._grid_args(),
+                                     self.sigma, _KERNEL_CODES[self.kernel], out[start:stop])
+            else:
+                out[start:stop] = self._kdtree_gradient_bound(chunk, chunk_radii)
+        return out
+
+    def _kdtree_gradient_bound(self, chunk: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        query_index, centre_index = self._kdtree_pairs(chunk, self.sigma + radii)
+        distance = np.linalg.norm(chunk[query_index] - self.centers[centre_index], axis=1)
+        rho = radii[query_index]
+        r_lo = np.maximum(distance - rho, 0.0) / self.sigma
+        r_hi = np.minimum((distance + rho) / self.sigma, 1.0)
+        if self.kernel == "quadratic":
+            slope = 2.0 * np.clip(1.0 - r_lo, 0.0, None)
+        else:
+            r = np.where(r_hi < 0.25, r_hi, np.where(r_lo > 0.25, r_lo, 0.25))
+            slope = 20.0 * r * np.clip(1.0 - r, 0.0, None) ** 3
+        slope = np.where(r_lo < 1.0, slope, 0.0)
+        contribution = np.abs(self.weights[centre_index]) * slope
+        return np.bincount(query_index, contribution, minlength=len(chunk)) / self.sigma
 
     def local_weight_sum(self, points, radius) -> np.ndarray:
         """Sum of ``|w_i|`` over centres within ``radius`` of each point.
@@ -352,15 +483,11 @@ class DetailField:
         """
         points = self._check_points(points)
         n = points.shape[0]
-        radii = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
-        if not (np.isfinite(radii).all() and (radii >= 0.0).all()):
-            raise ValueError("radius must be finite and non-negative")
+        radii = self._check_radii(radius, n)
         out = np.zeros(n)
         if not (self.count and n):
             return out
-        for start in range(0, n, CHUNK_POINTS):
-            stop = min(start + CHUNK_POINTS, n)
-            chunk = np.ascontiguousarray(points[start:stop], dtype=np.float64)
+        for start, stop, chunk in self._chunks(points):
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
                 _grid_weight_sum(chunk, chunk_radii, self.centers, self._abs_weights,

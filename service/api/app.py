@@ -1,0 +1,51 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service.config import Settings
+from service.core.engine import EngineConfig
+from service.core.store import ModelStore
+
+from .errors import install_error_handlers
+from .routes import router
+
+DESCRIPTION = """Signed distance queries on fitted lipsdf models (1-Lipschitz network + RBF detail field).
+
+All inputs and outputs are in the world units of the original mesh. Query bodies are JSON, or an
+`application/x-npy` array with options as query parameters; send `Accept: application/x-npz` for
+binary outputs. Errors are `{"error": {"code", "message"}}`. See docs/api.md."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app serving the store named in ``settings``.
+
+    One thread pool of ``settings.query_threads`` workers runs the chunks of
+    every query; it is shut down with the app.
+    """
+    settings = settings or Settings()
+    executor = ThreadPoolExecutor(settings.query_threads, thread_name_prefix="lipsdf-query")
+    store = ModelStore(
+        settings.store,
+        executor,
+        EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
+                     detail_index=settings.detail_index),
+        max_loaded=settings.max_loaded_models,
+        max_bundle_bytes=settings.max_bundle_bytes,
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        executor.shutdown(wait=False, cancel_futures=True)
+
+    app = FastAPI(title="lipsdf", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.store = store
+    install_error_handlers(app)
+    app.include_router(router)
+    return app

@@ -1,0 +1,62 @@
+"""The one mapping from errors to HTTP responses ``{"error": {"code", "message"}}``."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.core.errors import (InvalidBundle, InvalidInput, InvalidModelId, LipsdfError, ModelExists,
+                                 ModelNotFound, ModelUnavailable, PayloadTooLarge, UnsupportedMediaType)
+
+logger = logging.getLogger("lipsdf.service")
+
+STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
+    ModelNotFound: 404,
+    ModelExists: 409,
+    PayloadTooLarge: 413,
+    UnsupportedMediaType: 415,
+    InvalidInput: 422,
+    InvalidModelId: 422,
+    InvalidBundle: 422,
+    ModelUnavailable: 500,
+}
+
+HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
+
+
+def error_response(status: int, code: str, message: str, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+async def _domain_error(request: Request, exc: LipsdfError) -> JSONResponse:
+    status = STATUS_BY_ERROR.get(type(exc), 500)
+    # The rest of a refused body is not read: the connection cannot be reused.
+    headers = {"Connection": "close"} if status == 413 else None
+    return error_response(status, exc.code, exc.message, headers)
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    return error_response(exc.status_code, HTTP_CODES.get(exc.status_code, "http_error"), str(exc.detail),
+                          getattr(exc, "headers", None))
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    first = exc.errors()[0] if exc.errors() else {}
+    where = ".".join(str(part) for part in first.get("loc", ()))
+    return error_response(422, InvalidInput.code, f"{where}: {first.get('msg', 'invalid request')}")
+
+
+async def _unexpected_error(request: Request, exc: Exception) -> JSONResponse:
+    logger.exception("unhandled error on %s %s", request.method, request.url.path)
+    return error_response(500, "internal_error", "internal server error")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(LipsdfError, _domain_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(Exception, _unexpected_error)

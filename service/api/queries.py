@@ -1,0 +1,169 @@
+"""The five query endpoints as data: inputs, options, engine call, outputs.
+
+Each query takes its arrays from a JSON object (one key per array) or, in
+the binary transport, from one .npy array whose columns are the JSON arrays
+side by side (raycast: origin and direction, 6 columns). Options come from
+the JSON body, or from query parameters in the binary transport.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.core.engine import SdfModel
+from service.core.errors import InvalidInput
+
+Vector3 = list[float]
+
+
+@dataclass(frozen=True)
+class QuerySpec:
+    """One ``POST /v1/models/{id}/<path>`` query.
+
+    Attributes
+    ----------
+    path : str
+    summary : str
+    inputs : dict
+      JSON key -> number of columns, in the order the .npy columns hold them.
+    options : dict
+      Option name -> type (int or float) for parsing query parameters.
+    run : callable
+      ``run(model, arrays, options) -> (outputs by name, present rows or None)``.
+    request_model, response_model : pydantic models (for the OpenAPI docs).
+    """
+
+    path: str
+    summary: str
+    inputs: dict[str, int]
+    options: dict[str, type]
+    run: Callable[[SdfModel, dict, dict], tuple[dict[str, np.ndarray], np.ndarray | None]]
+    request_model: type[BaseModel]
+    response_model: type[BaseModel]
+
+    @property
+    def columns(self) -> int:
+        return sum(self.inputs.values())
+
+    def split_binary(self, array: np.ndarray) -> dict[str, np.ndarray]:
+        """The named input arrays from the .npy array's column blocks."""
+        arrays, start = {}, 0
+        for name, width in self.inputs.items():
+            arrays[name] = array[:, start:start + width]
+            start += width
+        return arrays
+
+    def parse_query_options(self, params) -> dict:
+        """Options from query-string values (binary transport)."""
+        options = {}
+        for name, raw in params.items():
+            kind = self.options.get(name)
+            if kind is None:
+                raise InvalidInput(f"unknown option {name!r} for {self.path} (options: {sorted(self.options) or 'none'})")
+            try:
+                options[name] = kind(raw)
+            except ValueError:
+                raise InvalidInput(f"option {name} must be {'an integer' if kind is int else 'a number'}, "
+                                   f"got {raw!r}") from None
+        return options
+
+    def split_json(self, payload: dict) -> tuple[dict, dict]:
+        """(input arrays as parsed JSON, options) from a JSON body; unknown keys are refused."""
+        missing = [name for name in self.inputs if name not in payload]
+        if missing:
+            raise InvalidInput(f"missing {', '.join(repr(m) for m in missing)} in the JSON body")
+        unknown = sorted(set(payload) - set(self.inputs) - set(self.options))
+        if unknown:
+            raise InvalidInput(f"unknown option(s) {unknown} for {self.path} (options: {sorted(self.options) or 'none'})")
+        arrays = {name: payload[name] for name in self.inputs}
+        options = {name: payload[name] for name in self.options if name in payload}
+        return arrays, options
+
+
+class PointsRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    points: list[Vector3] = Field(description="Query points, world coordinates.")
+
+
+class ClosestPointRequest(PointsRequest):
+    max_iterations: int | None = Field(None, description="Steps per point (default 64).")
+    tolerance: float | None = Field(None, description="World units on |F| for convergence (default 1e-5 * scale).")
+
+
+class RaycastRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    origins: list[Vector3] = Field(description="Ray origins, world coordinates.")
+    directions: list[Vector3] = Field(description="Ray directions (any non-zero length).")
+    max_distance: float | None = Field(None, description="World units along the normalised direction.")
+    tolerance: float | None = Field(None, description="World units on |F| at a hit (default 1e-5 * scale).")
+
+
+class ClearanceRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    spheres: list[list[float]] = Field(description="[x, y, z, radius] per sphere, world units, radius >= 0.")
+
+
+class ValueResponse(BaseModel):
+    distance: list[float] = Field(description="F, world units, negative inside.")
+
+
+class GradientResponse(ValueResponse):
+    gradient: list[Vector3] = Field(description="grad F (unit-free).")
+
+
+class ClosestPointResponse(BaseModel):
+    points: list[Vector3] = Field(description="Closest points on F = 0, world coordinates.")
+    distance: list[float] = Field(description="F at the query points, world units.")
+    converged: list[bool] = Field(description="|F(point)| <= tolerance.")
+
+
+class RaycastResponse(BaseModel):
+    hit: list[bool]
+    t: list[float | None] = Field(description="World distance along the normalised direction; null for misses.")
+    points: list[Vector3 | None] = Field(description="Hit points, world; null for misses.")
+    normals: list[Vector3 | None] = Field(description="Unit normals (grad F direction); null for misses.")
+
+
+class ClearanceResponse(BaseModel):
+    clearance: list[float] = Field(description="F(centre) - radius, world units.")
+    certified_free: list[bool] = Field(description="True only if the closed sphere provably misses the model.")
+
+
+def _value(model, arrays, options):
+    return {"distance": model.value(arrays["points"])}, None
+
+
+def _gradient(model, arrays, options):
+    distance, gradient = model.gradient(arrays["points"])
+    return {"distance": distance, "gradient": gradient}, None
+
+
+def _closest_point(model, arrays, options):
+    points, distance, converged = model.closest_point(arrays["points"], **options)
+    return {"points": points, "distance": distance, "converged": converged}, None
+
+
+def _raycast(model, arrays, options):
+    hit, t, points, normals = model.raycast(arrays["origins"], arrays["directions"], **options)
+    return {"hit": hit, "t": t, "points": points, "normals": normals}, hit
+
+
+def _clearance(model, arrays, options):
+    clearance, free = model.clearance(arrays["spheres"])
+    return {"clearance": clearance, "certified_free": free}, None
+
+
+QUERIES = (
+    QuerySpec("value", "Signed distance F", {"points": 3}, {}, _value, PointsRequest, ValueResponse),
+    QuerySpec("gradient", "F and its gradient", {"points": 3}, {}, _gradient, PointsRequest, GradientResponse),
+    QuerySpec("closest-point", "Closest points on the surface", {"points": 3},
+              {"max_iterations": int, "tolerance": float}, _closest_point, ClosestPointRequest, ClosestPointResponse),
+    QuerySpec("raycast", "First ray hits", {"origins": 3, "directions": 3},
+              {"max_distance": float, "tolerance": float}, _raycast, RaycastRequest, RaycastResponse),
+    QuerySpec("clearance", "Sphere clearance and collision certificate", {"spheres": 4}, {},
+              _clearance, ClearanceRequest, ClearanceResponse),
+)

@@ -1,0 +1,119 @@
+"""HTTP routes: thin adapters from requests to the store and the engine.
+
+Everything CPU-bound (loading, validating, querying, encoding) runs off the
+event loop.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+
+from .queries import QUERIES, QuerySpec
+from .transport import JSON_TYPE, NPY_TYPE, NPZ_TYPE, media_type, read_json, read_npy, read_upload, respond
+
+router = APIRouter()
+
+BINARY_BODY = {"schema": {"type": "string", "format": "binary"}}
+
+
+@router.get("/healthz", summary="The process is alive")
+async def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="Every stored model validates and can be loaded")
+async def readyz(request: Request) -> JSONResponse:
+    ready, problems = await run_in_threadpool(request.app.state.store.check_ready)
+    return JSONResponse({"status": "ready" if ready else "not ready", "problems": problems},
+                        status_code=200 if ready else 503)
+
+
+@router.get("/v1/models", summary="List the models in the store")
+async def list_models(request: Request) -> dict:
+    return {"models": await run_in_threadpool(request.app.state.store.list_models)}
+
+
+@router.post("/v1/models", status_code=201, summary="Upload a zipped bundle",
+             openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+                 "type": "object", "required": ["bundle"], "properties": {
+                     "bundle": {"type": "string", "format": "binary", "description": "The bundle as a zip"},
+                     "model_id": {"type": "string", "description": "Id to store it under (default: its name)"},
+                     "overwrite": {"type": "boolean", "description": "Replace an existing model"}}}}}}})
+async def upload_model(request: Request) -> JSONResponse:
+    settings = request.app.state.settings
+    data, fields = await read_upload(request, settings.max_upload_bytes)
+    overwrite = fields.get("overwrite", "false").strip().lower()
+    if overwrite not in {"true", "false", "1", "0"}:
+        raise InvalidInput("overwrite must be true or false")
+    summary = await run_in_threadpool(request.app.state.store.install_zip, data, fields.get("model_id") or None,
+                                      overwrite in {"true", "1"})
+    return JSONResponse(summary, status_code=201)
+
+
+@router.get("/v1/models/{model_id}", summary="The model's manifest")
+async def get_manifest(model_id: str, request: Request) -> dict:
+    return await run_in_threadpool(request.app.state.store.manifest, model_id)
+
+
+@router.delete("/v1/models/{model_id}", status_code=204, summary="Delete a model")
+async def delete_model(model_id: str, request: Request) -> Response:
+    await run_in_threadpool(request.app.state.store.delete, model_id)
+    return Response(status_code=204)
+
+
+@router.get("/v1/models/{model_id}/bundle", summary="Download the bundle as a zip",
+            response_class=Response, responses={200: {"content": {"application/zip": BINARY_BODY}}})
+async def download_bundle(model_id: str, request: Request) -> Response:
+    data = await run_in_threadpool(request.app.state.store.bundle_zip, model_id)
+    return Response(data, media_type="application/zip",
+                    headers={"Content-Disposition": f'attachment; filename="{model_id}.zip"'})
+
+
+async def _read_query(request: Request, spec: QuerySpec) -> tuple[dict, dict]:
+    """The query's input arrays and options, from JSON or the binary transport."""
+    settings = request.app.state.settings
+    kind = media_type(request)
+    if kind == NPY_TYPE:
+        array = await read_npy(request, settings.max_request_bytes, settings.max_points, spec.columns)
+        return spec.split_binary(array), spec.parse_query_options(request.query_params)
+    if kind != JSON_TYPE:
+        raise UnsupportedMediaType(f"Content-Type must be {JSON_TYPE} or {NPY_TYPE}, got {kind or 'none'!r}")
+    if request.query_params:
+        raise InvalidInput("options of a JSON request go in its body, not in the query string")
+    arrays, options = spec.split_json(await read_json(request, settings.max_request_bytes))
+    for name, rows in arrays.items():
+        if isinstance(rows, list) and len(rows) > settings.max_points:
+            raise PayloadTooLarge(f"{len(rows)} {name} exceed the limit of {settings.max_points} per request")
+    return arrays, options
+
+
+def _query_route(spec: QuerySpec):
+    async def query(model_id: str, request: Request) -> Response:
+        store = request.app.state.store
+        await run_in_threadpool(store.manifest, model_id)  # 404 before reading the body
+        arrays, options = await _read_query(request, spec)
+        model = await run_in_threadpool(store.get_model, model_id)
+        outputs, present = await run_in_threadpool(spec.run, model, arrays, options)
+        return await respond(request, outputs, present)
+
+    query.__name__ = spec.path.replace("-", "_")
+    return query
+
+
+for _spec in QUERIES:
+    router.add_api_route(
+        f"/v1/models/{{model_id}}/{_spec.path}",
+        _query_route(_spec),
+        methods=["POST"],
+        summary=_spec.summary,
+        response_model=None,
+        responses={200: {"content": {JSON_TYPE: {"schema": _spec.response_model.model_json_schema()},
+                                     NPZ_TYPE: BINARY_BODY}}},
+        openapi_extra={"requestBody": {"required": True, "content": {
+            JSON_TYPE: {"schema": _spec.request_model.model_json_schema()},
+            NPY_TYPE: BINARY_BODY}}},
+    )

@@ -1,0 +1,198 @@
+"""Request bodies in, responses out: JSON and the binary .npy/.npz transport.
+
+Sizes are enforced while the body streams in: a declared ``Content-Length``
+over the limit, or an .npy header announcing more rows than allowed, is
+refused before the rest of the body is read. Binary arrays are never turned
+into Python lists.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+from collections.abc import AsyncIterator
+
+import numpy as np
+from fastapi import Request
+from fastapi.responses import JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartException, MultiPartParser
+
+from service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+
+JSON_TYPE = "application/json"
+NPY_TYPE = "application/x-npy"
+NPZ_TYPE = "application/x-npz"
+MULTIPART_TYPE = "multipart/form-data"
+
+NPY_MAGIC = b"\x93NUMPY"
+MAX_NPY_HEADER_BYTES = 64 * 1024
+
+
+def media_type(request: Request) -> str:
+    """The request's content type without parameters, lower case ('' when absent)."""
+    return request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+
+
+def wants_npz(request: Request) -> bool:
+    return NPZ_TYPE in request.headers.get("accept", "").lower()
+
+
+def _declared_length(request: Request, limit: int) -> int | None:
+    declared = request.headers.get("content-length")
+    if declared is None:
+        return None
+    try:
+        length = int(declared)
+    except ValueError:
+        raise InvalidInput("Content-Length must be an integer") from None
+    if length > limit:
+        raise PayloadTooLarge(f"request body of {length} bytes exceeds the limit of {limit} bytes")
+    return length
+
+
+async def limited_stream(request: Request, limit: int) -> AsyncIterator[bytes]:
+    """The body's chunks, refusing (413) as soon as more than ``limit`` bytes arrive."""
+    _declared_length(request, limit)
+    received = 0
+    async for chunk in request.stream():
+        received += len(chunk)
+        if received > limit:
+            raise PayloadTooLarge(f"request body exceeds the limit of {limit} bytes")
+        yield chunk
+
+
+async def read_json(request: Request, limit: int) -> dict:
+    """Parse a JSON object body of at most ``limit`` bytes (parsed off the event loop)."""
+    body = bytearray()
+    async for chunk in limited_stream(request, limit):
+        body += chunk
+    try:
+        payload = await run_in_threadpool(json.loads, body)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InvalidInput(f"body is not valid JSON ({exc})") from None
+    if not isinstance(payload, dict):
+        raise InvalidInput("body must be a JSON object")
+    return payload
+
+
+def _parse_npy_header(data: bytes | bytearray):
+    """(shape, dtype, fortran_order, header_bytes) of an .npy prefix, or None if it is incomplete."""
+    if len(data) < 10:
+        return None
+    if bytes(data[:6]) != NPY_MAGIC:
+        raise InvalidInput("body is not an .npy file (bad magic)")
+    major = data[6]
+    if major == 1:
+        start, length = 10, struct.unpack("<H", bytes(data[8:10]))[0]
+    elif major == 2:
+        if len(data) < 12:
+            return None
+        start, length = 12, struct.unpack("<I", bytes(data[8:12]))[0]
+    else:
+        raise InvalidInput(f"unsupported .npy format version {major}")
+    if length > MAX_NPY_HEADER_BYTES:
+        raise InvalidInput(".npy header too large")
+    if len(data) < start + length:
+        return None
+    reader = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+    try:
+        shape, fortran_order, dtype = reader(io.BytesIO(bytes(data[8:start + length])),
+                                             max_header_size=MAX_NPY_HEADER_BYTES)
+    except ValueError as exc:
+        raise InvalidInput(f"bad .npy header ({exc})") from None
+    return shape, dtype, fortran_order, start + length
+
+
+async def read_npy(request: Request, limit: int, max_rows: int, columns: int) -> np.ndarray:
+    """Read an .npy body holding a float32/float64 ``(n, columns)`` array.
+
+    The header is checked first: a wrong dtype or shape is refused (422) and
+    more than ``max_rows`` rows (413) before the payload is read.
+    """
+    chunks = limited_stream(request, limit).__aiter__()
+    head = bytearray()
+    parsed = None
+    while parsed is None:
+        try:
+            head += await chunks.__anext__()
+        except StopAsyncIteration:
+            raise InvalidInput("truncated .npy body") from None
+        parsed = _parse_npy_header(head)
+    shape, dtype, fortran_order, header_bytes = parsed
+    if dtype.kind != "f" or dtype.itemsize not in (4, 8):
+        raise InvalidInput(f".npy array must be float32 or float64, got {dtype}")
+    if len(shape) != 2 or shape[1] != columns:
+        raise InvalidInput(f".npy array must have shape (n, {columns}), got {shape}")
+    if shape[0] > max_rows:
+        raise PayloadTooLarge(f"{shape[0]} rows exceed the limit of {max_rows} per request")
+    payload = bytearray(shape[0] * columns * dtype.itemsize)
+    view = memoryview(payload)
+    filled = min(len(head) - header_bytes, len(payload))
+    view[:filled] = head[header_bytes:header_bytes + filled]
+    extra = len(head) - header_bytes - filled
+    async for chunk in chunks:
+        if extra or filled + len(chunk) > len(payload):
+            extra += len(chunk)
+            continue
+        view[filled:filled + len(chunk)] = chunk
+        filled += len(chunk)
+    if extra:
+        raise InvalidInput(".npy body has trailing bytes after the array")
+    if filled != len(payload):
+        raise InvalidInput(f"truncated .npy body ({filled} of {len(payload)} payload bytes)")
+    return np.frombuffer(payload, dtype=dtype).reshape(shape, order="F" if fortran_order else "C")
+
+
+async def read_upload(request: Request, limit: int) -> tuple[bytes, dict[str, str]]:
+    """The ``bundle`` file and the text fields of a multipart upload of at most ``limit`` bytes."""
+    if media_type(request) != MULTIPART_TYPE:
+        raise UnsupportedMediaType(f"uploads must be {MULTIPART_TYPE} with a 'bundle' file")
+    parser = MultiPartParser(request.headers, limited_stream(request, limit), max_files=1, max_fields=8)
+    try:
+        form = await parser.parse()
+    except MultiPartException as exc:
+        raise InvalidInput(f"bad multipart body: {exc.message}") from None
+    try:
+        upload = form.get("bundle")
+        if not isinstance(upload, UploadFile):
+            raise InvalidInput("multipart field 'bundle' (the zipped bundle file) is required")
+        data = await upload.read()
+        fields = {key: value for key, value in form.multi_items() if isinstance(value, str)}
+    finally:
+        await form.close()
+    return data, fields
+
+
+def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
+    """Uncompressed .npz of the named arrays."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def _json_ready(array: np.ndarray, present: np.ndarray | None):
+    """Array as nested lists, with rows where ``present`` is false as null."""
+    if array.dtype == bool:
+        return array.tolist()
+    values = array.tolist()
+    if present is not None and not present.all():
+        for index in np.flatnonzero(~present):
+            values[index] = None
+    return values
+
+
+def _render(outputs: dict[str, np.ndarray], as_npz: bool, present: np.ndarray | None) -> Response:
+    if as_npz:
+        return Response(encode_npz(outputs), media_type=NPZ_TYPE)
+    return JSONResponse({name: _json_ready(array, present) for name, array in outputs.items()})
+
+
+async def respond(request: Request, outputs: dict[str, np.ndarray], present: np.ndarray | None = None) -> Response:
+    """Encode query outputs as JSON (rows where ``present`` is false as null) or, if accepted, .npz.
+
+    Encoding runs off the event loop.
+    """
+    return await run_in_threadpool(_render, outputs, wants_npz(request), present)

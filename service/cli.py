@@ -1,0 +1,44 @@
+"""``lipsdf serve``: run the HTTP query service over a store of bundles."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pydantic import ValidationError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lipsdf serve",
+        description="Serve the model bundles in a store directory over HTTP. Every option can also be set "
+                    "through the environment (LIPSDF_STORE, LIPSDF_HOST, ...); options given here win.")
+    parser.add_argument("--store", type=Path, metavar="DIR", help="directory of bundles (default: ./store)")
+    parser.add_argument("--host", help="address to listen on (default: 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="TCP port (default: 8000)")
+    parser.add_argument("--query-threads", type=int, metavar="N", help="threads running query chunks (default: CPU cores)")
+    parser.add_argument("--onnx-threads", type=int, metavar="N", help="onnxruntime threads per chunk (default: 1)")
+    parser.add_argument("--max-points", type=int, metavar="N", help="most points per request (default: 2000000)")
+    parser.add_argument("--max-loaded-models", type=int, metavar="N", help="models kept loaded (default: 4)")
+    parser.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"],
+                        help="log level (default: info)")
+    return parser
+
+
+def serve_main(argv: list[str]) -> int:
+    """Entry point of ``lipsdf serve``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    from service.config import Settings  # noqa: PLC0415 - keep --help fast
+
+    overrides = {name: value for name, value in vars(args).items() if value is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        print(f"lipsdf serve: invalid configuration:\n{exc}")
+        return 2
+    import uvicorn  # noqa: PLC0415
+
+    from service.api import create_app  # noqa: PLC0415
+
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level)
+    return 0

@@ -1,0 +1,555 @@
+"""Query engine: one loaded bundle answering batched queries in world units.
+
+Numpy in, numpy out; no web framework. Inputs and outputs are in the mesh's
+own ("world") coordinates: points are normalised on the way in
+(``x = (X - center) / scale``), distances are scaled back on the way out
+(``scale * F``), gradients and normals are unit-free.
+
+The field is ``F = f + d``, negative inside: ``f`` is the 1-Lipschitz
+network (onnxruntime), ``d`` the compactly supported detail field. The
+geometric queries step only as far as a rigorous bound allows: the open ball
+of radius ``a = nearest-centre distance - sigma`` around a point misses the
+detail support, so ``F = f`` is 1-Lipschitz there, and beyond it
+``|grad F| <= Lambda = min(K, 1 + DetailField.gradient_bound)`` on the ball
+the step stays in. The guarantees hold up to the float32 rounding of the
+network.
+
+Large batches are split into chunks of ``chunk_points`` rows that run on a
+shared thread pool, so memory stays bounded and concurrent requests share the
+configured number of cores.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import Executor
+from dataclasses import dataclass
+
+import numpy as np
+
+from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
+from .detail import DetailField
+from .errors import InvalidInput
+
+# Closest point: default iteration cap and tolerance on |F| (normalised units,
+# about 100x the float32 rounding of the network near unit coordinates).
+DEFAULT_MAX_ITERATIONS = 64
+MAX_ITERATIONS_LIMIT = 10_000
+DEFAULT_TOLERANCE_NORMALISED = 1e-5
+# Newton steps are tried only this close to the surface (in multiples of
+# sigma) and never longer than this multiple of |F|; a Newton step that does
+# not reduce |F| is undone and replaced by a safe step.
+NEWTON_ZONE_SIGMAS = 1.0
+NEWTON_MAX_STEP_FACTOR = 2.0
+
+# Ray marching: steps per ray before giving up (reported as a miss).
+MAX_RAY_STEPS = 2000
+BISECTION_STEPS = 40
+# Hits are searched in the model's domain: the box around the mesh bounds
+# (or [-1, 1]^3 and the centres) padded by this much plus sigma, normalised.
+DOMAIN_PADDING = 0.1
+
+# Safe steps look for the local bound on balls at most this many sigmas
+# beyond the support-free radius, keeping grid lookups small.
+BOUND_REACH_SIGMAS = 2.0
+
+
+def build_value_only_network(network: bytes) -> bytes:
+    """The network without the nodes that only feed its ``gradient`` output.
+
+    onnxruntime runs every node of a graph whatever outputs are requested, so
+    value-only queries get this pruned copy (about half the work).
+    """
+    import onnx  # noqa: PLC0415 - only needed at model load
+
+    model = onnx.load_model_from_string(network)
+    graph = model.graph
+    if any(attribute.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS)
+           for node in graph.node for attribute in node.attribute):
+        return network  # control flow: implicit inputs, keep the graph whole
+    needed = {ONNX_VALUE}
+    kept = []
+    for node in reversed(graph.node):
+        if needed.intersection(node.output):
+            kept.append(node)
+            needed.update(name for name in node.input if name)
+    kept.reverse()
+    value_output = [output for output in graph.output if output.name == ONNX_VALUE]
+    initializers = [tensor for tensor in graph.initializer if tensor.name in needed]
+    pruned = onnx.helper.make_graph(kept, graph.name + "_value", list(graph.input), value_output, initializers)
+    pruned_model = onnx.helper.make_model(pruned, opset_imports=model.opset_import, ir_version=model.ir_version)
+    return pruned_model.SerializeToString()
+
+
+def check_array(values, columns: int, name: str) -> np.ndarray:
+    """Validate a batch as a finite float64 ``(n, columns)`` array.
+
+    An empty list or array is accepted as ``(0, columns)``.
+
+    Raises
+    ------
+    InvalidInput
+      Wrong shape, non-numeric or non-finite values.
+    """
+    try:
+        array = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"{name} must be an array of numbers with shape (n, {columns})") from None
+    if array.size == 0 and array.ndim <= 2 and (array.ndim < 2 or array.shape[1] in (0, columns)):
+        return np.zeros((0, columns))
+    if array.ndim != 2 or array.shape[1] != columns:
+        raise InvalidInput(f"{name} must have shape (n, {columns}), got {tuple(array.shape)}")
+    if not np.isfinite(array).all():
+        raise InvalidInput(f"{name} must be finite (no NaN or inf)")
+    return array
+
+
+def _positive_option(value, name: str, *, allow_none: bool = True) -> float | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InvalidInput(f"{name} must be a number")
+    number = float(value)
+    if not (math.isfinite(number) and number > 0.0):
+        raise InvalidInput(f"{name} must be a positive finite number, got {value!r}")
+    return number
+
+
+def _iterations_option(value) -> int:
+    if value is None:
+        return DEFAULT_MAX_ITERATIONS
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InvalidInput("max_iterations must be an integer")
+    if not 1 <= int(value) <= MAX_ITERATIONS_LIMIT:
+        raise InvalidInput(f"max_iterations must be between 1 and {MAX_ITERATIONS_LIMIT}, got {value}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """How a model runs.
+
+    Attributes
+    ----------
+    onnx_threads : int
+      onnxruntime intra-op threads per session (chunks already run in
+      parallel on the executor, so 1 is usually best).
+    chunk_points : int
+      Rows per chunk (onnxruntime is fastest around 1k-10k).
+    detail_index : str
+      ``"grid"`` or ``"kdtree"`` (see ``DetailField``).
+    """
+
+    onnx_threads: int = 1
+    chunk_points: int = 8192
+    detail_index: str = "grid"
+
+
+class SdfModel:
+    """A loaded bundle: network sessions, detail field and the queries.
+
+    Parameters
+    ----------
+    bundle : Bundle
+      Validated bundle (``read_bundle``).
+    executor : concurrent.futures.Executor
+      Pool the chunks of every query run on (shared between models).
+    config : EngineConfig
+    """
+
+    def __init__(self, bundle: Bundle, executor: Executor, config: EngineConfig = EngineConfig()):
+        import onnxruntime as ort  # noqa: PLC0415 - keep the module importable without it
+
+        self.manifest = bundle.manifest
+        self.center = bundle.center
+        self.scale = bundle.scale
+        self.sigma = bundle.sigma
+        self.lipschitz_bound = bundle.lipschitz_bound
+        self.detail = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel,
+                                  index=config.detail_index)
+        self._executor = executor
+        self._chunk_points = max(1, int(config.chunk_points))
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = max(1, int(config.onnx_threads))
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        providers = ["CPUExecutionProvider"]
+        self._full_session = ort.InferenceSession(bundle.network, options, providers=providers)
+        self._value_session = ort.InferenceSession(build_value_only_network(bundle.network), options,
+                                                   providers=providers)
+        self._domain_lo, self._domain_hi = self._domain_box(bundle)
+
+    def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
+        bounds = self.manifest.get("bounds_world")
+        try:
+            lo = (np.asarray(bounds["min"], dtype=np.float64) - self.center) / self.scale
+            hi = (np.asarray(bounds["max"], dtype=np.float64) - self.center) / self.scale
+            if lo.shape != (3,) or hi.shape != (3,) or not np.isfinite([lo, hi]).all():
+                raise ValueError
+        except (TypeError, KeyError, ValueError):
+            lo, hi = -np.ones(3), np.ones(3)
+        if bundle.centers.shape[0]:
+            lo = np.minimum(lo, bundle.centers.min(axis=0))
+            hi = np.maximum(hi, bundle.centers.max(axis=0))
+        pad = DOMAIN_PADDING + self.sigma
+        return lo - pad, hi + pad
+
+    # ---------------------------------------------------------------- field
+    def _network(self, x: np.ndarray, gradient: bool):
+        points = {ONNX_INPUT: np.ascontiguousarray(x, dtype=np.float32)}
+        if gradient:
+            value, grad = self._full_session.run([ONNX_VALUE, ONNX_GRADIENT], points)
+            return value[:, 0].astype(np.float64), grad.astype(np.float64)
+        (value,) = self._value_session.run([ONNX_VALUE], points)
+        return value[:, 0].astype(np.float64)
+
+    def field(self, x: np.ndarray, gradient: bool = False):
+        """F (and grad F) at normalised points, in the calling thread.
+
+        Parameters
+        ----------
+        x : (m, 3) float
+          Normalised coordinates.
+        gradient : bool
+
+        Returns
+        -------
+        values : (m,) float64
+          F, normalised units, negative inside.
+        gradients : (m, 3) float64
+          grad F (unit-free), only when ``gradient`` is true.
+        """
+        if x.shape[0] == 0:
+            return (np.zeros(0), np.zeros((0, 3))) if gradient else np.zeros(0)
+        if gradient:
+            f, grad_f = self._network(x, True)
+            d, grad_d = self.detail.evaluate(x, gradient=True)
+            return f + d, grad_f + grad_d
+        return self._network(x, False) + self.detail.evaluate(x)
+
+    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray) -> np.ndarray:
+        """Radius of a ball around each point certified to hold no zero of F.
+
+        With ``a = max(nearest-centre distance - sigma, 0)`` (support-free,
+        1-Lipschitz) and ``Lambda`` bounding ``|grad F|`` on ``B(x, rho)``:
+        ``|F(y)| >= |F(x)| - min(|y - x|, a) - Lambda (|y - x| - a)_+``, so
+        ``s = min(a + (|F| - a) / Lambda, rho)`` is safe (``s = |F|`` when
+        ``|F| <= a``). Outside the support this is the plain 1-Lipschitz step.
+
+        Parameters
+        ----------
+        x : (m, 3) float
+          Normalised points.
+        abs_value : (m,) float
+          ``|F(x)|``, normalised units.
+
+        Returns
+        -------
+        radius : (m,) float64
+          Normalised units, ``<= |F(x)|``.
+        """
+        radius = np.array(abs_value, dtype=np.float64)
+        if self.detail.count == 0 or x.shape[0] == 0:
+            return radius
+        support_free = np.maximum(self.detail.nearest_center_distance(x) - self.sigma, 0.0)
+        near = radius > support_free
+        if near.any():
+            value, free = radius[near], support_free[near]
+            rho = np.minimum(value, free + BOUND_REACH_SIGMAS * self.sigma)
+            bound = np.minimum(1.0 + self.detail.gradient_bound(x[near], rho), self.lipschitz_bound)
+            radius[near] = np.minimum(free + (value - free) / bound, rho)
+        return radius
+
+    # -------------------------------------------------------------- helpers
+    def _to_normalised(self, points: np.ndarray) -> np.ndarray:
+        return (points - self.center) / self.scale
+
+    def _to_world(self, x: np.ndarray) -> np.ndarray:
+        return self.center + self.scale * x
+
+    def _map_chunks(self, function, *arrays):
+        """Run ``function`` on row chunks of ``arrays`` on the executor; concatenate results.
+
+        ``function`` returns a tuple of arrays whose first axis matches the chunk's.
+        """
+        n = arrays[0].shape[0]
+        bounds = [(start, min(start + self._chunk_points, n)) for start in range(0, n, self._chunk_points)]
+        if not bounds:
+            return function(*(array[:0] for array in arrays))
+        futures = [self._executor.submit(function, *(array[start:stop] for array in arrays))
+                   for start, stop in bounds]
+        parts = [future.result() for future in futures]
+        return tuple(np.concatenate([part[i] for part in parts]) for i in range(len(parts[0])))
+
+    # -------------------------------------------------------------- queries
+    def value(self, points) -> np.ndarray:
+        """Signed distance estimate F.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          World coordinates.
+
+        Returns
+        -------
+        distance : (n,) float64
+          ``scale * F``, world units, negative inside.
+        """
+        points = check_array(points, 3, "points")
+
+        def run(chunk):
+            return (self.field(self._to_normalised(chunk)) * self.scale,)
+
+        return self._map_chunks(run, points)[0]
+
+    def gradient(self, points):
+        """F and its gradient.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          World coordinates.
+
+        Returns
+        -------
+        distance : (n,) float64
+          World units, negative inside.
+        gradient : (n, 3) float64
+          ``grad F`` (unit-free: the same in world and normalised units).
+        """
+        points = check_array(points, 3, "points")
+
+        def run(chunk):
+            value, grad = self.field(self._to_normalised(chunk), gradient=True)
+            return value * self.scale, grad
+
+        return self._map_chunks(run, points)
+
+    def closest_point(self, points, max_iterations: int | None = None, tolerance: float | None = None):
+        """Project points onto the zero set of F.
+
+        Safe steps ``x <- x - s sign(F) grad F / |grad F|`` with ``s`` from
+        :meth:`zero_free_radius` cannot jump over the surface; within
+        ``NEWTON_ZONE_SIGMAS`` sigmas of it a Newton step (length
+        ``|F| / |grad F|``, capped at ``NEWTON_MAX_STEP_FACTOR |F|``) is
+        tried instead and undone if it does not reduce ``|F|``.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          World coordinates.
+        max_iterations : int, optional
+          Steps per point (default 64).
+        tolerance : float, optional
+          World units; a point has converged when ``|F| <= tolerance``
+          (default ``1e-5 * scale``).
+
+        Returns
+        -------
+        closest : (n, 3) float64
+          World coordinates of the last iterate.
+        distance : (n,) float64
+          F at the query point, world units.
+        converged : (n,) bool
+          ``|F(closest)| <= tolerance``.
+        """
+        points = check_array(points, 3, "points")
+        iterations = _iterations_option(max_iterations)
+        tolerance = _positive_option(tolerance, "tolerance")
+        tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
+
+        def run(chunk):
+            x, value, converged = self._closest_normalised(self._to_normalised(chunk), iterations, tol)
+            return self._to_world(x), value * self.scale, converged
+
+        return self._map_chunks(run, points)
+
+    def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float):
+        x = x0.copy()
+        value, grad = self.field(x, gradient=True)
+        start_value = value.copy()
+        converged = np.abs(value) <= tol
+        active = ~converged
+        newton_allowed = np.ones(len(x), dtype=bool)
+        for _ in range(iterations):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                break
+            xa, fa, ga = x[idx], value[idx], grad[idx]
+            norm = np.linalg.norm(ga, axis=1)
+            stuck = norm == 0.0
+            active[idx[stuck]] = False
+            if stuck.any():
+                keep = ~stuck
+                idx, xa, fa, ga, norm = idx[keep], xa[keep], fa[keep], ga[keep], norm[keep]
+            abs_f = np.abs(fa)
+            safe = self.zero_free_radius(xa, abs_f)
+            newton = np.minimum(abs_f / norm, NEWTON_MAX_STEP_FACTOR * abs_f)
+            use_newton = newton_allowed[idx] & (abs_f <= NEWTON_ZONE_SIGMAS * self.sigma) & (newton > safe)
+            step = np.where(use_newton, newton, safe)
+            x_new = xa - (np.sign(fa) * step / norm)[:, None] * ga
+            f_new, g_new = self.field(x_new, gradient=True)
+            failed = use_newton & ~(np.abs(f_new) < abs_f)
+            ok = ~failed
+            x[idx[ok]], value[idx[ok]], grad[idx[ok]] = x_new[ok], f_new[ok], g_new[ok]
+            newton_allowed[idx] = ok
+            done = np.abs(value[idx]) <= tol
+            converged[idx[done]] = True
+            active[idx[done]] = False
+        return x, start_value, converged
+
+    def raycast(self, origins, directions, max_distance: float | None = None, tolerance: float | None = None):
+        """First crossing of F's zero set along each ray.
+
+        Sphere tracing with steps from :meth:`zero_free_radius`, so a step
+        never passes a zero: a reported ``t`` is never beyond the first
+        crossing. A hit is reported where ``|F| <= tolerance``; a sign change
+        (float rounding) is bracketed and bisected, keeping the near end. The
+        search stops at ``max_distance`` and where the ray leaves the model's
+        domain box (the mesh bounds padded by 0.1 normalised units plus
+        sigma).
+
+        Parameters
+        ----------
+        origins : (n, 3) float
+          World coordinates.
+        directions : (n, 3) float
+          Any non-zero length; normalised here.
+        max_distance : float, optional
+          World units along the normalised direction (default: unbounded).
+        tolerance : float, optional
+          World units on ``|F|`` at the hit (default ``1e-5 * scale``).
+
+        Returns
+        -------
+        hit : (n,) bool
+        t : (n,) float64
+          World distance from the origin to the hit; NaN for misses.
+        points : (n, 3) float64
+          Hit points, world; NaN rows for misses.
+        normals : (n, 3) float64
+          Unit ``grad F`` at the hit; NaN rows for misses.
+        """
+        origins = check_array(origins, 3, "origins")
+        directions = check_array(directions, 3, "directions")
+        if origins.shape != directions.shape:
+            raise InvalidInput(f"origins and directions must have the same shape, got {origins.shape} "
+                               f"and {directions.shape}")
+        lengths = np.linalg.norm(directions, axis=1)
+        if (lengths == 0.0).any():
+            raise InvalidInput("directions must have non-zero length")
+        max_distance = _positive_option(max_distance, "max_distance")
+        tolerance = _positive_option(tolerance, "tolerance")
+        t_max = math.inf if max_distance is None else max_distance / self.scale
+        tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
+        units = directions / lengths[:, None]
+
+        def run(o, u):
+            hit, t, x = self._raycast_normalised(self._to_normalised(o), u, t_max, tol)
+            normals = np.full((len(o), 3), np.nan)
+            points = np.full((len(o), 3), np.nan)
+            if hit.any():
+                _, grad = self.field(x[hit], gradient=True)
+                norm = np.linalg.norm(grad, axis=1, keepdims=True)
+                normals[hit] = grad / np.where(norm > 0.0, norm, 1.0)
+                points[hit] = self._to_world(x[hit])
+            return hit, np.where(hit, t * self.scale, np.nan), points, normals
+
+        return self._map_chunks(run, origins, units)
+
+    def _ray_domain(self, o: np.ndarray, u: np.ndarray, t_max: float):
+        """Per ray, the parameter interval [t_enter, t_exit] inside the domain box (t_enter > t_exit: none)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inverse = 1.0 / u
+            t_lo = (self._domain_lo - o) * inverse
+            t_hi = (self._domain_hi - o) * inverse
+        near = np.where(np.isnan(t_lo), -np.inf, np.minimum(t_lo, t_hi))
+        far = np.where(np.isnan(t_hi), np.inf, np.maximum(t_lo, t_hi))
+        # Axis-parallel rays outside a slab produce +-inf of the same sign: never inside.
+        t_enter = np.maximum(near.max(axis=1), 0.0)
+        t_exit = np.minimum(far.min(axis=1), t_max)
+        return t_enter, t_exit
+
+    def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float):
+        n = len(o)
+        t, t_exit = self._ray_domain(o, u, t_max)
+        hit = np.zeros(n, dtype=bool)
+        active = t <= t_exit
+        start_sign = np.zeros(n)
+        first = np.flatnonzero(active)
+        start_sign[first] = np.sign(self.field(o[first] + t[first, None] * u[first]))
+        t_previous = t.copy()
+        for _ in range(MAX_RAY_STEPS):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                break
+            x = o[idx] + t[idx, None] * u[idx]
+            value = self.field(x)
+            crossed = np.sign(value) != start_sign[idx]
+            close = np.abs(value) <= tol
+            if crossed.any():
+                rays = idx[crossed]
+                t[rays] = self._bisect_crossing(o[rays], u[rays], t_previous[rays], t[rays], start_sign[rays])
+            ended = crossed | close
+            hit[idx[ended]] = True
+            active[idx[ended]] = False
+            marching = ~ended
+            idx, x, value = idx[marching], x[marching], value[marching]
+            t_previous[idx] = t[idx]
+            t[idx] += self.zero_free_radius(x, np.abs(value))
+            left = t[idx] > t_exit[idx]
+            active[idx[left]] = False
+        return hit, t, o + t[:, None] * u
+
+    def _bisect_crossing(self, o, u, t_near, t_far, start_sign):
+        """Shrink brackets [t_near, t_far] around a sign change; return the near end (never beyond it)."""
+        for _ in range(BISECTION_STEPS):
+            middle = 0.5 * (t_near + t_far)
+            same = np.sign(self.field(o + middle[:, None] * u)) == start_sign
+            t_near = np.where(same, middle, t_near)
+            t_far = np.where(same, t_far, middle)
+        return t_near
+
+    def clearance(self, spheres):
+        """Signed clearance of spheres and a certificate that they are free.
+
+        Parameters
+        ----------
+        spheres : (n, 4) float
+          Centre (world) and radius (world units, >= 0).
+
+        Returns
+        -------
+        clearance : (n,) float64
+          ``scale * F(centre) - radius``, world units (negative: the sphere
+          reaches into the model, by this estimate).
+        certified_free : (n,) bool
+          True only if F > 0 on the whole closed sphere, proven with
+          ``F(c) > min(r, a) + Lambda (r - a)_+`` (``a``: support-free radius,
+          ``Lambda``: bound on ``|grad F|`` on the ball).
+        """
+        spheres = check_array(spheres, 4, "spheres")
+        if (spheres[:, 3] < 0.0).any():
+            raise InvalidInput("sphere radii must be non-negative")
+
+        def run(chunk):
+            c = self._to_normalised(chunk[:, :3])
+            radius = chunk[:, 3] / self.scale
+            value = self.field(c)
+            return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value)
+
+        return self._map_chunks(run, spheres)
+
+    def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray) -> np.ndarray:
+        free = value > radius
+        idx = np.flatnonzero(free)
+        if idx.size == 0 or self.detail.count == 0:
+            return free
+        support_free = np.maximum(self.detail.nearest_center_distance(c[idx]) - self.sigma, 0.0)
+        reaches_support = radius[idx] > support_free
+        if reaches_support.any():
+            near = idx[reaches_support]
+            a = support_free[reaches_support]
+            bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
+            free[near] = value[near] > a + bound * (radius[near] - a)
+        return free

@@ -1,0 +1,56 @@
+"""Domain errors of the query service.
+
+The core raises these; the HTTP layer maps each ``code`` to a status in one
+place (``service.api.errors``). Messages are meant for the client: they say
+what was wrong with the request, never dump internals.
+"""
+
+from __future__ import annotations
+
+
+class LipsdfError(Exception):
+    """Base class: ``code`` is a stable machine-readable identifier."""
+
+    code = "error"
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+class ModelNotFound(LipsdfError):
+    code = "model_not_found"
+
+
+class ModelExists(LipsdfError):
+    code = "model_exists"
+
+
+class InvalidModelId(LipsdfError):
+    code = "invalid_model_id"
+
+
+class InvalidBundle(LipsdfError):
+    """An uploaded bundle is malformed, tampered with or unsafe."""
+
+    code = "invalid_bundle"
+
+
+class ModelUnavailable(LipsdfError):
+    """A stored bundle exists but cannot be loaded (corrupted on disk)."""
+
+    code = "model_unavailable"
+
+
+class InvalidInput(LipsdfError):
+    """Wrong shape, non-finite values, zero-length direction, negative radius, bad option."""
+
+    code = "invalid_input"
+
+
+class PayloadTooLarge(LipsdfError):
+    code = "payload_too_large"
+
+
+class UnsupportedMediaType(LipsdfError):
+    code = "unsupported_media_type"

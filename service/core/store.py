@@ -1,0 +1,285 @@
+"""The model store: a directory of bundle directories.
+
+Each model is a bundle directory directly under the store root and its id is
+the directory's name, so ``lipsdf fit mesh.obj --out STORE/bunny`` makes
+model ``bunny``; new directories are picked up on the next request, no
+restart needed. Names starting with '.' are staging or retired directories
+of atomic installs and are ignored.
+
+Loaded models (onnxruntime sessions and the detail index) are kept in a
+small LRU; a model whose directory was replaced (new inode or manifest) is
+reloaded on its next use. Every write goes through the bundle module's
+atomic install, so a bad upload never leaves a partial model behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import threading
+import uuid
+from collections import OrderedDict
+from concurrent.futures import Executor
+from pathlib import Path
+
+from .bundle import (DEFAULT_MAX_BUNDLE_BYTES, MANIFEST_FILE, BundleError, bundle_from_zip, bundle_to_zip,
+                     read_bundle, write_bundle_files)
+from .engine import EngineConfig, SdfModel
+from .errors import InvalidBundle, InvalidModelId, ModelExists, ModelNotFound, ModelUnavailable
+
+MODEL_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+def check_model_id(model_id: str) -> str:
+    """Return ``model_id`` if it is a URL-safe directory name, else raise InvalidModelId."""
+    if not isinstance(model_id, str) or not MODEL_ID_PATTERN.match(model_id):
+        raise InvalidModelId(
+            f"model id {model_id!r} is not URL-safe: use 1-128 letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit")
+    return model_id
+
+
+def _stamp(directory: Path) -> tuple[int, int, int] | None:
+    """Identity of a bundle directory's current version (changes when it is replaced)."""
+    try:
+        manifest = (directory / MANIFEST_FILE).stat()
+        return directory.stat().st_ino, manifest.st_ino, manifest.st_mtime_ns
+    except OSError:
+        return None
+
+
+def model_summary(model_id: str, manifest: dict) -> dict:
+    """The listing entry of a model: identity, world bounds, sigma, K, sizes, quality.
+
+    Lengths name their unit; ``bounds_world`` is null when the manifest has none.
+    """
+    detail = manifest.get("detail", {})
+    network = manifest.get("network", {})
+    scale = manifest.get("normalisation", {}).get("scale")
+    sigma = detail.get("sigma_normalised")
+    sigma_world = detail.get("sigma_world")
+    if sigma_world is None and isinstance(sigma, (int, float)) and isinstance(scale, (int, float)):
+        sigma_world = sigma * scale
+    return {
+        "id": model_id,
+        "name": manifest.get("name"),
+        "created": manifest.get("created"),
+        "source": manifest.get("source"),
+        "bounds_world": manifest.get("bounds_world"),
+        "normalisation": manifest.get("normalisation"),
+        "kernel": detail.get("kernel"),
+        "detail_count": detail.get("count"),
+        "sigma_normalised": sigma,
+        "sigma_world": sigma_world,
+        "lipschitz_bound": manifest.get("lipschitz_bound"),
+        "sizes": {"network_bytes": network.get("bytes"), "detail_bytes": detail.get("bytes")},
+        "quality": manifest.get("quality"),
+    }
+
+
+class ModelStore:
+    """Bundles under ``root``, loaded on demand.
+
+    Parameters
+    ----------
+    root : path
+      Store directory (created if missing).
+    executor : Executor
+      Thread pool the loaded models run their chunks on.
+    engine_config : EngineConfig
+    max_loaded : int
+      Models kept loaded (least recently used are dropped).
+    max_bundle_bytes : int
+      Largest uncompressed bundle accepted from an upload.
+    """
+
+    def __init__(self, root, executor: Executor, engine_config: EngineConfig = EngineConfig(),
+                 max_loaded: int = 4, max_bundle_bytes: int = DEFAULT_MAX_BUNDLE_BYTES):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._executor = executor
+        self._engine_config = engine_config
+        self._max_loaded = max(1, int(max_loaded))
+        self._max_bundle_bytes = int(max_bundle_bytes)
+        self._loaded: OrderedDict[str, tuple[tuple, SdfModel]] = OrderedDict()
+        self._manifests: dict[str, tuple[tuple, dict]] = {}
+        self._validated: dict[str, tuple[tuple, str | None]] = {}
+        self._lock = threading.Lock()
+        self._load_locks: dict[str, threading.Lock] = {}
+        self._write_lock = threading.Lock()
+
+    # ------------------------------------------------------------ reading
+    def _directory(self, model_id: str) -> Path:
+        check_model_id(model_id)
+        directory = self.root / model_id
+        if not directory.is_dir():
+            raise ModelNotFound(f"no model {model_id!r}")
+        return directory
+
+    def model_ids(self) -> list[str]:
+        """Ids of the bundle directories in the store, sorted."""
+        try:
+            entries = list(os.scandir(self.root))
+        except OSError:
+            return []
+        return sorted(e.name for e in entries
+                      if not e.name.startswith(".") and MODEL_ID_PATTERN.match(e.name) and e.is_dir())
+
+    def manifest(self, model_id: str) -> dict:
+        """Parsed manifest of a model (cached until the directory changes).
+
+        Raises
+        ------
+        ModelNotFound, ModelUnavailable
+        """
+        directory = self._directory(model_id)
+        stamp = _stamp(directory)
+        cached = self._manifests.get(model_id)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        try:
+            manifest = json.loads((directory / MANIFEST_FILE).read_text(encoding="utf-8"))
+            if not isinstance(manifest, dict):
+                raise ValueError("not an object")
+        except (OSError, ValueError) as exc:
+            raise ModelUnavailable(f"model {model_id!r} has an unreadable manifest ({exc.__class__.__name__})") from None
+        self._manifests[model_id] = (stamp, manifest)
+        return manifest
+
+    def list_models(self) -> list[dict]:
+        """Summaries of every model whose manifest can be read (see :func:`model_summary`)."""
+        summaries = []
+        for model_id in self.model_ids():
+            try:
+                summaries.append(model_summary(model_id, self.manifest(model_id)))
+            except (ModelNotFound, ModelUnavailable):
+                continue  # deleted meanwhile, or broken: /readyz reports the latter
+        return summaries
+
+    def get_model(self, model_id: str) -> SdfModel:
+        """The loaded model, loading (and validating) its bundle if needed.
+
+        Raises
+        ------
+        ModelNotFound
+          No such directory.
+        ModelUnavailable
+          The bundle on disk does not validate.
+        """
+        directory = self._directory(model_id)
+        stamp = _stamp(directory)
+        with self._lock:
+            cached = self._loaded.get(model_id)
+            if cached is not None and cached[0] == stamp:
+                self._loaded.move_to_end(model_id)
+                return cached[1]
+            load_lock = self._load_locks.setdefault(model_id, threading.Lock())
+        with load_lock:
+            with self._lock:
+                cached = self._loaded.get(model_id)
+                if cached is not None and cached[0] == stamp:
+                    return cached[1]
+            try:
+                bundle = read_bundle(directory)
+            except BundleError as exc:
+                if not directory.is_dir():
+                    raise ModelNotFound(f"no model {model_id!r}") from None
+                raise ModelUnavailable(f"model {model_id!r} cannot be loaded: {exc}") from None
+            model = SdfModel(bundle, self._executor, self._engine_config)
+            with self._lock:
+                self._loaded[model_id] = (stamp, model)
+                self._loaded.move_to_end(model_id)
+                while len(self._loaded) > self._max_loaded:
+                    self._loaded.popitem(last=False)
+            return model
+
+    def loaded_ids(self) -> list[str]:
+        """Ids currently held in the LRU, least recently used first."""
+        with self._lock:
+            return list(self._loaded)
+
+    def bundle_zip(self, model_id: str) -> bytes:
+        """The model's bundle packed as zip bytes."""
+        return bundle_to_zip(self._directory(model_id))
+
+    def check_ready(self) -> tuple[bool, dict[str, str]]:
+        """Validate every bundle (cached per directory version).
+
+        Returns
+        -------
+        ready : bool
+          The store is readable and every model validates.
+        problems : dict
+          Model id -> reason, for the models that do not validate.
+        """
+        if not os.access(self.root, os.R_OK | os.X_OK):
+            return False, {"": f"store {self.root} is not readable"}
+        problems = {}
+        for model_id in self.model_ids():
+            directory = self.root / model_id
+            stamp = _stamp(directory)
+            cached = self._validated.get(model_id)
+            if cached is None or cached[0] != stamp:
+                try:
+                    read_bundle(directory)
+                    cached = (stamp, None)
+                except BundleError as exc:
+                    cached = (stamp, str(exc))
+                self._validated[model_id] = cached
+            if cached[1] is not None:
+                problems[model_id] = cached[1]
+        return not problems, problems
+
+    # ------------------------------------------------------------ writing
+    def install_zip(self, data: bytes, model_id: str | None = None, overwrite: bool = False) -> dict:
+        """Validate a zipped bundle and install it atomically.
+
+        Parameters
+        ----------
+        data : bytes
+          The zip archive.
+        model_id : str, optional
+          Id to install under (default: the bundle's manifest name).
+        overwrite : bool
+          Replace an existing model (as a whole) instead of refusing.
+
+        Returns
+        -------
+        summary : dict
+          The new model's listing entry.
+
+        Raises
+        ------
+        InvalidBundle, InvalidModelId, ModelExists
+        """
+        try:
+            files = bundle_from_zip(data, max_bytes=self._max_bundle_bytes)
+            manifest = json.loads(files[MANIFEST_FILE].decode("utf-8"))
+        except BundleError as exc:
+            raise InvalidBundle(str(exc)) from None
+        model_id = check_model_id(manifest["name"] if model_id is None else model_id)
+        destination = self.root / model_id
+        with self._write_lock:
+            if destination.exists() and not overwrite:
+                raise ModelExists(f"model {model_id!r} already exists (pass overwrite=true to replace it)")
+            try:
+                bundle = write_bundle_files(destination, files)
+            except BundleError as exc:
+                raise InvalidBundle(str(exc)) from None
+        return model_summary(model_id, bundle.manifest)
+
+    def delete(self, model_id: str) -> None:
+        """Remove a model: renamed aside atomically, then deleted."""
+        directory = self._directory(model_id)
+        retired = self.root / f".{model_id}.deleted-{uuid.uuid4().hex[:8]}"
+        with self._write_lock:
+            try:
+                os.rename(directory, retired)
+            except FileNotFoundError:
+                raise ModelNotFound(f"no model {model_id!r}") from None
+        with self._lock:
+            self._loaded.pop(model_id, None)
+        self._manifests.pop(model_id, None)
+        shutil.rmtree(retired, ignore_errors=True)
