@@ -654,7 +654,15 @@ class BaseClient:
                     )
                 )
             else:
-                requests.append(RequestSpec("POST", path, json={**spec.json_body(chunk), **options}))
+                try:
+                    body = json.dumps({**spec.json_body(chunk), **options}, allow_nan=False)
+                except ValueError:
+                    raise errors.InvalidInputError(
+                        "NaN or infinity in the input: JSON cannot carry them (and the server refuses them)"
+                    ) from None
+                requests.append(
+                    RequestSpec("POST", path, headers={"Content-Type": "application/json"}, content=body.encode())
+                )
         return QueryPlan(query=query, requests=requests, rows=sizes, binary=binary)
 
     # -- jobs

@@ -640,3 +640,11 @@ def test_collision_check_example_pushes_spheres_out(fake):
     clearance = np.linalg.norm(pushed, axis=2) - SPHERE_RADIUS - result["radii"]
     assert clearance[~result["certified_free"]].min() == pytest.approx(0.01)
     assert (result["pushes"][result["certified_free"]] == 0).all()
+
+
+def test_json_transport_refuses_non_finite_input_before_sending(fake):
+    with make_client(fake, transport="json") as lipsdf:
+        model = lipsdf.model(MODEL_ID)
+        with pytest.raises(errors.InvalidInputError, match="NaN"):
+            model.value([[0.0, np.inf, 0.0]])
+    assert len(fake.requests) == 1
