@@ -25,7 +25,7 @@ from ._base import (
     RequestSpec,
     Transport,
 )
-from .models import Clearance, ClosestPoints, Gradient, JobStatus, ModelSummary, RayHits, _JobBase, _ModelBase
+from .models import Clearance, ClosestPoints, Gradient, ModelSummary, RayHits, _JobBase, _ModelBase
 
 # Indirection so that tests can observe backoff without waiting.
 _sleep = asyncio.sleep
@@ -212,7 +212,8 @@ class AsyncClient(BaseClient):
 
     async def jobs(self, state: str | None = None) -> list[AsyncJob]:
         """Jobs, newest first, optionally only those in ``state``."""
-        return [AsyncJob(self, status) for status in self._parse_job_list(await self._json(self._list_jobs_request(state)))]
+        body = await self._json(self._list_jobs_request(state))
+        return [AsyncJob(self, status) for status in self._parse_job_list(body)]
 
 
 class AsyncModel(_ModelBase):

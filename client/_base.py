@@ -373,7 +373,10 @@ class RetryPolicy:
         return max(wait, retry_after or 0.0)
 
 
-def retry_delay_for_status(policy: RetryPolicy, spec: RequestSpec, attempt: int, error: errors.APIError) -> float | None:
+def retry_delay_for_status(
+    policy: RetryPolicy, spec: RequestSpec, attempt: int, error: errors.APIError
+) -> float | None:
+    """Seconds to wait before resending after an error status, or None when it must not be retried."""
     if not spec.idempotent or error.status_code not in RETRY_STATUSES:
         return None
     return policy.delay(attempt, error.retry_after)
@@ -440,8 +443,12 @@ def save_bundle(data: bytes, path: str | os.PathLike) -> Path:
     destination.parent.mkdir(parents=True, exist_ok=True)
     staged = destination.parent / f".{destination.name}.part-{uuid.uuid4().hex[:8]}"
     if destination.suffix.lower() == ".zip":
-        staged.write_bytes(data)
-        os.replace(staged, destination)
+        try:
+            staged.write_bytes(data)
+            os.replace(staged, destination)
+        except BaseException:
+            staged.unlink(missing_ok=True)
+            raise
         return destination
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
@@ -725,4 +732,5 @@ def finished_job_model_id(status: JobStatus) -> str:
         return status.model_id
     if status.state == "cancelled":
         raise errors.JobCancelledError(f"job {status.id} was cancelled", job=status)
-    raise errors.JobFailedError(f"job {status.id} failed: {status.error or status.message or 'no reason given'}", job=status)
+    reason = status.error or status.message or "no reason given"
+    raise errors.JobFailedError(f"job {status.id} failed: {reason}", job=status)

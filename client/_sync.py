@@ -21,7 +21,7 @@ from ._base import (
     RequestSpec,
     Transport,
 )
-from .models import Clearance, ClosestPoints, Gradient, JobStatus, ModelSummary, RayHits, _JobBase, _ModelBase
+from .models import Clearance, ClosestPoints, Gradient, ModelSummary, RayHits, _JobBase, _ModelBase
 
 # Indirection so that tests can observe backoff without waiting.
 _sleep = time.sleep
@@ -204,7 +204,8 @@ class Client(BaseClient):
 
     def jobs(self, state: str | None = None) -> list[Job]:
         """Jobs, newest first, optionally only those in ``state``."""
-        return [Job(self, status) for status in self._parse_job_list(self._json(self._list_jobs_request(state)))]
+        body = self._json(self._list_jobs_request(state))
+        return [Job(self, status) for status in self._parse_job_list(body)]
 
 
 class Model(_ModelBase):

@@ -15,7 +15,7 @@ All spheres of the whole trajectory go to the server as one batch (the client
 splits it into chunks and reassembles it), so this is one clearance query and
 one gradient query however long the trajectory is.
 
-Usage::
+Needs only the client (``pip install 'lipsdf[client]'``). Usage::
 
     lipsdf serve --store STORE &
     python examples/collision_check.py http://127.0.0.1:8000 bunny [--steps 40] [--json]
@@ -26,13 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
-
-from client import Client  # noqa: E402
+from client import Client
 
 
 def model_frame(info: dict) -> tuple[np.ndarray, float]:

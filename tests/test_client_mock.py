@@ -538,7 +538,8 @@ def test_wait_with_tqdm(fake, sleeps, capsys):
 
 
 def test_wait_raises_the_jobs_error(fake, sleeps):
-    fake.job_states = [job_json("job-1", "failed", 0.3, "labelling", error={"code": "fit_failed", "message": "mesh is not watertight"})]
+    reason = {"code": "fit_failed", "message": "mesh is not watertight"}
+    fake.job_states = [job_json("job-1", "failed", 0.3, "labelling", error=reason)]
     with make_client(fake) as lipsdf:
         job = lipsdf.fit(b"v", file_type="obj")
         with pytest.raises(errors.JobFailedError, match="mesh is not watertight") as caught:
