@@ -507,7 +507,7 @@ class ProgressDisplay:
             total=100,
             desc=label,
             file=self._stream,
-            bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]",
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}{postfix}]",
         )
 
     def update(self, status: JobStatus) -> None:
@@ -516,7 +516,8 @@ class ProgressDisplay:
         percent = 100.0 * min(max(status.progress, 0.0), 1.0)
         stage = status.stage or status.state
         if self._bar is not None:
-            self._bar.set_description(f"{self._label} {stage}", refresh=False)
+            self._bar.set_description_str(f"{self._label} {stage}", refresh=False)
+            self._bar.set_postfix_str(status.message or "", refresh=False)
             self._bar.n = round(percent, 1)
             self._bar.refresh()
             return
