@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
+from scipy.spatial.distance import cdist
 
 from service.core.bundle import write_bundle
 from service.core.kernels import MAX_ABS_DPHI, phi
@@ -97,7 +98,6 @@ def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str 
     x = np.asarray(x, dtype=np.float64)
     value = np.linalg.norm(x, axis=1) - SPHERE_RADIUS
     if centers is not None and len(centers):
-        c = np.asarray(centers, np.float64)
-        r = np.linalg.norm(x[:, None, :] - c[None, :, :], axis=2) / sigma
+        r = cdist(x, np.asarray(centers, np.float64)) / sigma
         value = value + phi(r, kernel) @ np.asarray(weights, np.float64)
     return value

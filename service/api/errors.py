@@ -9,14 +9,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.core.errors import (InvalidBundle, InvalidInput, InvalidModelId, LipsdfError, ModelExists,
-                                 ModelNotFound, ModelUnavailable, PayloadTooLarge, UnsupportedMediaType)
+from service.core.errors import (InvalidBundle, InvalidInput, InvalidModelId, LipsdfError, ModelNotFound,
+                                 ModelUnavailable, PayloadTooLarge, UnsupportedMediaType)
 
 logger = logging.getLogger("lipsdf.service")
 
 STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
     ModelNotFound: 404,
-    ModelExists: 409,
     PayloadTooLarge: 413,
     UnsupportedMediaType: 415,
     InvalidInput: 422,

@@ -37,21 +37,17 @@ async def list_models(request: Request) -> dict:
     return {"models": await run_in_threadpool(request.app.state.store.list_models)}
 
 
-@router.post("/v1/models", status_code=201, summary="Upload a zipped bundle",
+@router.post("/v1/models", status_code=201, summary="Upload a zipped bundle (replaces a model of the same id)",
+             responses={200: {"description": "An existing model was replaced"}},
              openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
                  "type": "object", "required": ["bundle"], "properties": {
                      "bundle": {"type": "string", "format": "binary", "description": "The bundle as a zip"},
-                     "model_id": {"type": "string", "description": "Id to store it under (default: its name)"},
-                     "overwrite": {"type": "boolean", "description": "Replace an existing model"}}}}}}})
+                     "model_id": {"type": "string", "description": "Id to store it under (default: its name)"}}}}}}})
 async def upload_model(request: Request) -> JSONResponse:
-    settings = request.app.state.settings
-    data, fields = await read_upload(request, settings.max_upload_bytes)
-    overwrite = fields.get("overwrite", "false").strip().lower()
-    if overwrite not in {"true", "false", "1", "0"}:
-        raise InvalidInput("overwrite must be true or false")
-    summary = await run_in_threadpool(request.app.state.store.install_zip, data, fields.get("model_id") or None,
-                                      overwrite in {"true", "1"})
-    return JSONResponse(summary, status_code=201)
+    data, fields = await read_upload(request, request.app.state.settings.max_upload_bytes)
+    summary, created = await run_in_threadpool(request.app.state.store.install_zip, data,
+                                               fields.get("model_id") or None)
+    return JSONResponse(summary, status_code=201 if created else 200)
 
 
 @router.get("/v1/models/{model_id}", summary="The model's manifest")

@@ -22,10 +22,6 @@ class ModelNotFound(LipsdfError):
     code = "model_not_found"
 
 
-class ModelExists(LipsdfError):
-    code = "model_exists"
-
-
 class InvalidModelId(LipsdfError):
     code = "invalid_model_id"
 

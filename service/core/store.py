@@ -27,7 +27,7 @@ from pathlib import Path
 from .bundle import (DEFAULT_MAX_BUNDLE_BYTES, MANIFEST_FILE, BundleError, bundle_from_zip, bundle_to_zip,
                      read_bundle, write_bundle_files)
 from .engine import EngineConfig, SdfModel
-from .errors import InvalidBundle, InvalidModelId, ModelExists, ModelNotFound, ModelUnavailable
+from .errors import InvalidBundle, InvalidModelId, ModelNotFound, ModelUnavailable
 
 MODEL_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -233,8 +233,12 @@ class ModelStore:
         return not problems, problems
 
     # ------------------------------------------------------------ writing
-    def install_zip(self, data: bytes, model_id: str | None = None, overwrite: bool = False) -> dict:
+    def install_zip(self, data: bytes, model_id: str | None = None) -> tuple[dict, bool]:
         """Validate a zipped bundle and install it atomically.
+
+        An existing model of the same id is replaced as a whole (readers see
+        the old bundle or the new one, never a mix), so repeating an upload
+        is harmless. Nothing is written unless the bundle validates.
 
         Parameters
         ----------
@@ -242,17 +246,17 @@ class ModelStore:
           The zip archive.
         model_id : str, optional
           Id to install under (default: the bundle's manifest name).
-        overwrite : bool
-          Replace an existing model (as a whole) instead of refusing.
 
         Returns
         -------
         summary : dict
           The new model's listing entry.
+        created : bool
+          False when an existing model was replaced.
 
         Raises
         ------
-        InvalidBundle, InvalidModelId, ModelExists
+        InvalidBundle, InvalidModelId
         """
         try:
             files = bundle_from_zip(data, max_bytes=self._max_bundle_bytes)
@@ -262,13 +266,12 @@ class ModelStore:
         model_id = check_model_id(manifest["name"] if model_id is None else model_id)
         destination = self.root / model_id
         with self._write_lock:
-            if destination.exists() and not overwrite:
-                raise ModelExists(f"model {model_id!r} already exists (pass overwrite=true to replace it)")
+            created = not destination.exists()
             try:
                 bundle = write_bundle_files(destination, files)
             except BundleError as exc:
                 raise InvalidBundle(str(exc)) from None
-        return model_summary(model_id, bundle.manifest)
+        return model_summary(model_id, bundle.manifest), created
 
     def delete(self, model_id: str) -> None:
         """Remove a model: renamed aside atomically, then deleted."""

@@ -1,0 +1,351 @@
+"""Engine against exact oracles: an analytic sphere network plus optional detail field."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import onnx
+import pytest
+
+from service.core.bundle import read_bundle
+from service.core.detail import DetailField
+from service.core.engine import EngineConfig, SdfModel, build_value_only_network
+from service.core.errors import InvalidInput
+from service.core.kernels import MAX_ABS_DPHI
+from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle, oracle_field, sphere_network
+
+CENTER = np.array([1.0, -2.0, 0.5])
+SCALE = 2.0
+WORLD_RADIUS = SPHERE_RADIUS * SCALE
+
+
+@pytest.fixture(scope="module")
+def executor():
+    with ThreadPoolExecutor(2) as pool:
+        yield pool
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory, executor):
+    """Sphere of world radius 1 around CENTER, no detail field."""
+    bundle = make_sphere_bundle(tmp_path_factory.mktemp("plain") / "sphere", center=CENTER, scale=SCALE)
+    return SdfModel(bundle, executor, EngineConfig(chunk_points=64))
+
+
+@pytest.fixture(scope="module", params=["quadratic", "wendland-c2"])
+def bumpy(request, tmp_path_factory, executor):
+    """Sphere with a random signed detail field: (model, oracle in world units)."""
+    centers, weights, sigma = bumpy_detail()
+    bundle = make_sphere_bundle(tmp_path_factory.mktemp("bumpy") / "bumpy", center=CENTER, scale=SCALE,
+                                centers=centers, weights=weights, sigma=sigma, kernel=request.param)
+    model = SdfModel(bundle, executor, EngineConfig(chunk_points=128))
+
+    def oracle(points_world):
+        x = (np.asarray(points_world) - CENTER) / SCALE
+        return SCALE * oracle_field(x, centers, weights, sigma, request.param)
+
+    return model, oracle
+
+
+def random_points(rng, n, spread=1.6):
+    return CENTER + rng.uniform(-spread, spread, size=(n, 3))
+
+
+# ------------------------------------------------------------------ detail field
+
+@pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])
+def test_grid_matches_kdtree_baseline(kernel):
+    rng = np.random.default_rng(1)
+    centers = rng.uniform(-1, 1, size=(3000, 3))
+    weights = rng.normal(scale=0.01, size=3000)
+    grid = DetailField(centers, weights, 0.08, kernel)
+    tree = DetailField(centers, weights, 0.08, kernel, index="kdtree")
+    points = np.vstack([centers[:50], rng.uniform(-1.3, 1.3, size=(3000, 3))])
+    radii = rng.uniform(0.0, 0.2, size=len(points))
+    value_grid, gradient_grid = grid.evaluate(points, gradient=True)
+    value_tree, gradient_tree = tree.evaluate(points, gradient=True)
+    assert np.abs(value_tree).max() > 1e-3
+    np.testing.assert_allclose(value_grid, value_tree, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(gradient_grid, gradient_tree, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(grid.evaluate(points), value_tree, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(grid.support_mask(points), tree.support_mask(points))
+    np.testing.assert_allclose(grid.local_weight_sum(points, radii), tree.local_weight_sum(points, radii), atol=1e-13)
+    np.testing.assert_allclose(grid.gradient_bound(points, radii), tree.gradient_bound(points, radii), atol=1e-11)
+    np.testing.assert_array_equal(grid.nearest_center_distance(points), tree.nearest_center_distance(points))
+
+
+@pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])
+def test_detail_matches_brute_force_and_finite_differences(kernel):
+    rng = np.random.default_rng(2)
+    centers = rng.uniform(-0.5, 0.5, size=(400, 3))
+    weights = rng.normal(scale=0.02, size=400)
+    sigma = 0.2
+    field = DetailField(centers, weights, sigma, kernel)
+    points = rng.uniform(-0.7, 0.7, size=(300, 3))
+    values, gradients = field.evaluate(points, gradient=True)
+    brute = oracle_field(points, centers, weights, sigma, kernel) - (np.linalg.norm(points, axis=1) - SPHERE_RADIUS)
+    np.testing.assert_allclose(values, brute, atol=1e-12)
+    h = 1e-6
+    for axis in range(3):
+        step = np.zeros(3)
+        step[axis] = h
+        numeric = (field.evaluate(points + step) - field.evaluate(points - step)) / (2 * h)
+        np.testing.assert_allclose(gradients[:, axis], numeric, atol=1e-6)
+    inside = np.linalg.norm(points[:, None] - centers[None], axis=2).min(axis=1) < sigma
+    np.testing.assert_array_equal(field.support_mask(points), inside)
+
+
+@pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])
+def test_gradient_bound_is_rigorous_and_tighter_than_weight_sum(kernel):
+    rng = np.random.default_rng(3)
+    centers = rng.uniform(-0.3, 0.3, size=(200, 3))
+    weights = rng.normal(scale=0.02, size=200)
+    sigma = 0.15
+    field = DetailField(centers, weights, sigma, kernel)
+    balls = rng.uniform(-0.4, 0.4, size=(40, 3))
+    radii = rng.uniform(0.0, 0.1, size=40)
+    bound = field.gradient_bound(balls, radii)
+    loose = MAX_ABS_DPHI[kernel] / sigma * field.local_weight_sum(balls, sigma + radii)
+    assert (bound <= loose + 1e-12).all() and bound.sum() < 0.9 * loose.sum()
+    for centre, radius, limit in zip(balls, radii, bound):
+        directions = rng.normal(size=(2000, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        samples = centre + directions * radius * rng.uniform(0, 1, size=(2000, 1)) ** (1 / 3)
+        _, gradients = field.evaluate(samples, gradient=True)
+        assert np.linalg.norm(gradients, axis=1).max() <= limit + 1e-12
+
+
+def test_empty_detail_field_is_zero():
+    field = DetailField(np.zeros((0, 3)), np.zeros(0), 0.1, "quadratic")
+    points = np.random.default_rng(0).normal(size=(5, 3))
+    values, gradients = field.evaluate(points, gradient=True)
+    assert not values.any() and not gradients.any()
+    assert not field.support_mask(points).any()
+    assert not field.local_weight_sum(points, 1.0).any()
+    assert np.isinf(field.nearest_center_distance(points)).all()
+
+
+def test_detail_field_refuses_bad_input():
+    field = DetailField(np.zeros((1, 3)), np.ones(1), 0.1, "quadratic")
+    with pytest.raises(ValueError):
+        field.evaluate(np.zeros((2, 2)))
+    with pytest.raises(ValueError):
+        field.evaluate(np.array([[np.nan, 0, 0]]))
+    with pytest.raises(ValueError):
+        field.local_weight_sum(np.zeros((1, 3)), -1.0)
+    with pytest.raises(ValueError):
+        DetailField(np.zeros((1, 3)), np.ones(1), 0.0, "quadratic")
+    with pytest.raises(ValueError):
+        DetailField(np.zeros((1, 3)), np.ones(1), 0.1, "gaussian")
+
+
+def test_value_only_network_drops_the_gradient_branch():
+    import onnxruntime as ort
+
+    full = sphere_network()
+    pruned = build_value_only_network(full)
+    model = onnx.load_model_from_string(pruned)
+    onnx.checker.check_model(model)
+    assert [o.name for o in model.graph.output] == ["value"]
+    assert len(model.graph.node) < len(onnx.load_model_from_string(full).graph.node)
+    points = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)
+    value_full, _ = ort.InferenceSession(full).run(["value", "gradient"], {"points": points})
+    (value_pruned,) = ort.InferenceSession(pruned).run(["value"], {"points": points})
+    np.testing.assert_array_equal(value_full, value_pruned)
+
+
+# ------------------------------------------------------------------ exact sphere
+
+def test_value_and_gradient_exact(plain):
+    points = random_points(np.random.default_rng(4), 500)
+    offsets = points - CENTER
+    norms = np.linalg.norm(offsets, axis=1)
+    np.testing.assert_allclose(plain.value(points), norms - WORLD_RADIUS, atol=1e-6)
+    distance, gradient = plain.gradient(points)
+    np.testing.assert_allclose(distance, norms - WORLD_RADIUS, atol=1e-6)
+    np.testing.assert_allclose(gradient, offsets / norms[:, None], atol=1e-6)
+
+
+def test_closest_point_exact(plain):
+    points = random_points(np.random.default_rng(5), 500)
+    offsets = points - CENTER
+    norms = np.linalg.norm(offsets, axis=1)
+    closest, distance, converged = plain.closest_point(points)
+    assert converged.all()
+    np.testing.assert_allclose(closest, CENTER + WORLD_RADIUS * offsets / norms[:, None], atol=1e-5)
+    np.testing.assert_allclose(distance, norms - WORLD_RADIUS, atol=1e-6)
+
+
+def analytic_ray_sphere(origins, units):
+    """First t >= 0 where the ray meets the world sphere (NaN if none)."""
+    offset = origins - CENTER
+    b = np.einsum("ij,ij->i", offset, units)
+    c = np.einsum("ij,ij->i", offset, offset) - WORLD_RADIUS**2
+    disc = b * b - c
+    root = np.sqrt(np.where(disc >= 0, disc, np.nan))
+    near, far = -b - root, -b + root
+    return np.where(near >= 0, near, np.where(far >= 0, far, np.nan))
+
+
+def test_raycast_exact(plain):
+    rng = np.random.default_rng(6)
+    origins = random_points(rng, 600, spread=3.0)
+    targets = CENTER + rng.uniform(-1.2, 1.2, size=(600, 3))
+    directions = (targets - origins) * rng.uniform(0.1, 10, size=(600, 1))  # not unit length
+    hit, t, points, normals = plain.raycast(origins, directions)
+    units = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    expected = analytic_ray_sphere(origins, units)
+    grazing = np.abs(np.linalg.norm(np.cross(origins - CENTER, units), axis=1) - WORLD_RADIUS) < 1e-3
+    assert hit.sum() > 200 and (~hit).sum() > 50
+    np.testing.assert_array_equal(hit[~grazing], np.isfinite(expected)[~grazing])
+    # |F| <= tolerance at the hit: along the ray that is tolerance / cos(angle) before the crossing.
+    cosine = np.abs(np.einsum("ij,ij->i", units[hit], normals[hit]))
+    assert (t[hit] <= expected[hit] + 1e-6).all()
+    assert (expected[hit] - t[hit] <= 1e-5 * SCALE / cosine + 1e-6).all()
+    np.testing.assert_allclose(points[hit], origins[hit] + t[hit, None] * units[hit], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(points[hit] - CENTER, axis=1), WORLD_RADIUS, atol=1e-4)
+    np.testing.assert_allclose(normals[hit], (points[hit] - CENTER) / WORLD_RADIUS, atol=1e-3)
+    assert np.isnan(t[~hit]).all() and np.isnan(points[~hit]).all() and np.isnan(normals[~hit]).all()
+
+
+def test_raycast_from_inside_and_max_distance(plain):
+    origins = np.repeat(CENTER[None], 3, axis=0)
+    directions = np.eye(3)
+    hit, t, _, _ = plain.raycast(origins, directions)
+    assert hit.all()
+    np.testing.assert_allclose(t, WORLD_RADIUS, atol=1e-5)
+    outside = CENTER + np.array([[5.0, 0, 0]])
+    towards = np.array([[-1.0, 0, 0]])
+    assert plain.raycast(outside, towards, max_distance=3.9)[0].tolist() == [False]
+    hit, t, _, _ = plain.raycast(outside, towards, max_distance=4.1)
+    assert hit.tolist() == [True] and abs(t[0] - 4.0) < 1e-5
+
+
+def test_clearance_exact(plain):
+    rng = np.random.default_rng(7)
+    centres = random_points(rng, 300, spread=3.0)
+    radii = rng.uniform(0, 1.5, size=300)
+    clearance, free = plain.clearance(np.column_stack([centres, radii]))
+    exact = np.linalg.norm(centres - CENTER, axis=1) - WORLD_RADIUS - radii
+    np.testing.assert_allclose(clearance, exact, atol=1e-6)
+    np.testing.assert_array_equal(free[np.abs(exact) > 1e-5], exact[np.abs(exact) > 1e-5] > 0)
+
+
+def test_chunking_does_not_change_results(tmp_path, executor):
+    bundle = read_bundle(make_sphere_bundle(tmp_path / "s", center=CENTER, scale=SCALE, centers=bumpy_detail()[0],
+                                            weights=bumpy_detail()[1], sigma=bumpy_detail()[2]).path)
+    small = SdfModel(bundle, executor, EngineConfig(chunk_points=7))
+    large = SdfModel(bundle, executor, EngineConfig(chunk_points=100_000))
+    rng = np.random.default_rng(8)
+    points = random_points(rng, 100)
+    directions = rng.normal(size=(100, 3))
+    np.testing.assert_array_equal(small.value(points), large.value(points))
+    for a, b in zip(small.closest_point(points), large.closest_point(points)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(small.raycast(points, directions), large.raycast(points, directions)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_empty_batches(plain):
+    empty = np.zeros((0, 3))
+    assert plain.value(empty).shape == (0,)
+    distance, gradient = plain.gradient([])
+    assert distance.shape == (0,) and gradient.shape == (0, 3)
+    closest, distance, converged = plain.closest_point(empty)
+    assert closest.shape == (0, 3) and converged.dtype == bool
+    hit, t, points, normals = plain.raycast(empty, empty)
+    assert hit.shape == (0,) and points.shape == (0, 3)
+    clearance, free = plain.clearance(np.zeros((0, 4)))
+    assert clearance.shape == (0,) and free.shape == (0,)
+
+
+@pytest.mark.parametrize("call", [
+    lambda m: m.value([[0.0, 0.0]]),
+    lambda m: m.value([[0.0, np.nan, 0.0]]),
+    lambda m: m.value([[0.0, np.inf, 0.0]]),
+    lambda m: m.value([["a", 0, 0]]),
+    lambda m: m.gradient(np.zeros((2, 3, 1))),
+    lambda m: m.raycast([[0, 0, 0]], [[0, 0, 0]]),
+    lambda m: m.raycast([[0, 0, 0]], [[1, 0, 0], [1, 0, 0]]),
+    lambda m: m.raycast([[0, 0, 0]], [[1, 0, 0]], max_distance=-1.0),
+    lambda m: m.raycast([[0, 0, 0]], [[1, 0, 0]], max_distance=float("nan")),
+    lambda m: m.clearance([[0, 0, 0, -0.1]]),
+    lambda m: m.clearance([[0, 0, 0]]),
+    lambda m: m.closest_point([[0, 0, 0]], max_iterations=0),
+    lambda m: m.closest_point([[0, 0, 0]], max_iterations=2.5),
+    lambda m: m.closest_point([[0, 0, 0]], tolerance=0.0),
+    lambda m: m.closest_point([[0, 0, 0]], tolerance="small"),
+])
+def test_invalid_input(plain, call):
+    with pytest.raises(InvalidInput):
+        call(plain)
+
+
+# ------------------------------------------------------------------ with a detail field
+
+def test_detail_values_and_gradients(bumpy):
+    model, oracle = bumpy
+    points = random_points(np.random.default_rng(9), 400, spread=0.8)
+    np.testing.assert_allclose(model.value(points), oracle(points), atol=2e-6)
+    distance, gradient = model.gradient(points)
+    h = 1e-5
+    for axis in range(3):
+        step = np.zeros(3)
+        step[axis] = h
+        numeric = (oracle(points + step) - oracle(points - step)) / (2 * h)
+        np.testing.assert_allclose(gradient[:, axis], numeric, atol=1e-4)
+
+
+def test_detail_closest_points_lie_on_the_surface(bumpy):
+    model, oracle = bumpy
+    points = random_points(np.random.default_rng(10), 300, spread=1.4)
+    closest, distance, converged = model.closest_point(points, tolerance=1e-6)
+    assert converged.mean() > 0.99
+    assert np.abs(oracle(closest[converged])).max() <= 1.5e-6
+    np.testing.assert_allclose(distance, oracle(points), atol=2e-6)
+    # No zero of F lies closer than |F| / K, so neither can the projection.
+    travelled = np.linalg.norm(closest - points, axis=1)
+    assert (travelled >= np.abs(distance) / model.lipschitz_bound - 1e-6).all()
+
+
+def test_certified_free_never_contains_the_model(bumpy):
+    """Dense sampling of every certified sphere finds no point with F <= 0."""
+    model, oracle = bumpy
+    rng = np.random.default_rng(11)
+    centres = random_points(rng, 400, spread=1.3)
+    value = oracle(centres)
+    radii = np.abs(value) * rng.uniform(0.2, 1.2, size=400)
+    clearance, free = model.clearance(np.column_stack([centres, radii]))
+    np.testing.assert_allclose(clearance, value - radii, atol=2e-6)
+    assert 40 < free.sum() < 400
+    directions = rng.normal(size=(1500, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    shells = np.concatenate([np.ones(500), rng.uniform(0, 1, size=1000) ** (1 / 3)])
+    for centre, radius in zip(centres[free], radii[free]):
+        samples = centre + directions * (radius * shells)[:, None]
+        assert oracle(samples).min() > 0.0
+    # Spheres reaching through the surface are never certified.
+    assert not free[value - radii <= 0].any()
+
+
+def test_raycast_never_passes_the_first_crossing(bumpy):
+    model, oracle = bumpy
+    rng = np.random.default_rng(12)
+    n = 150
+    origins = random_points(rng, n, spread=2.0)
+    directions = CENTER + rng.uniform(-0.9, 0.9, size=(n, 3)) - origins
+    hit, t, points, _ = model.raycast(origins, directions, tolerance=1e-6)
+    units = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    samples = np.linspace(0.0, 6.0, 6001)
+    agree = 0
+    for i in range(n):
+        values = oracle(origins[i] + samples[:, None] * units[i])
+        changes = np.flatnonzero(np.sign(values[1:]) != np.sign(values[0]))
+        first = samples[changes[0] + 1] if changes.size else np.inf
+        if hit[i]:
+            assert t[i] <= first + 1e-9
+            assert abs(oracle(points[i:i + 1])[0]) <= 1.5e-6
+        agree += hit[i] == np.isfinite(first)
+    assert agree >= n - 2
+    assert hit.sum() > n // 2
