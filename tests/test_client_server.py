@@ -180,6 +180,28 @@ def test_async_equals_sync(server, inputs, reference):
     assert_same(reference, asyncio.run(main()))
 
 
+def test_one_client_shared_by_threads(server, inputs, reference):
+    points = inputs[0]
+    results, failures = [None] * 6, []
+    with client.Client(server, chunk_size=50, concurrency=2) as lipsdf:
+        model = lipsdf.model("bumpy")
+
+        def work(index):
+            try:
+                results[index] = model.value(points[index::2])
+            except Exception as exc:  # surfaced by the assertion below
+                failures.append(exc)
+
+        threads = [threading.Thread(target=work, args=(i,)) for i in range(len(results))]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    assert not failures
+    for index, value in enumerate(results):
+        np.testing.assert_array_equal(value, reference["value"][index::2])
+
+
 def test_float32_input(server, inputs):
     points = inputs[0].astype(np.float32)
     with client.Client(server) as binary, client.Client(server, transport="json") as plain:
