@@ -7,6 +7,10 @@ closed-form or densely checkable answer. The detail field is optional.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +105,43 @@ def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str 
         r = cdist(x, np.asarray(centers, np.float64)) / sigma
         value = value + phi(r, kernel) @ np.asarray(weights, np.float64)
     return value
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def running_server(app):
+    """Serve ``app`` with uvicorn in a thread on a free localhost port; yield the base URL."""
+    import uvicorn
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def npy_bytes(array) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.asarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def read_npz(data: bytes) -> dict:
+    with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+        return {name: archive[name] for name in archive.files}
