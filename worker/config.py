@@ -32,6 +32,7 @@ class FitConfig:
     centers: int = 100_000  # RBF centres sampled on the surface
     kernel: str = "quadratic"  # radial kernel: quadratic (paper) or wendland-c2
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
+    min_support_spacing: float = 2.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
@@ -63,6 +64,8 @@ class FitConfig:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if not 0.0 <= self.uniform_fraction <= 1.0:
             raise ValueError("uniform_fraction must be in [0, 1]")
+        if not (isinstance(self.min_support_spacing, (int, float)) and 0.0 <= self.min_support_spacing < 100.0):
+            raise ValueError("min_support_spacing must be in [0, 100)")
         if not (isinstance(self.prune, (int, float)) and 0.0 <= self.prune < float("inf")):
             raise ValueError(f"prune must be a non-negative number, got {self.prune!r}")
         if not self.lambdas or any(not value > 0 for value in self.lambdas):

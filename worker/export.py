@@ -157,8 +157,14 @@ def onnx_session(model: bytes, threads: int = 1):
 
 
 def verify_export(model, onnx_model: bytes, rng: np.random.Generator, *, count: int = 100_000,
-                  tolerance: float = 1e-5, norm_slack: float = 1e-4) -> dict:
+                  tolerance: float = 1e-5, norm_slack: float = 1e-4, kink_margin: float = 1e-4) -> dict:
     """Compare the ONNX graph with the torch model and check |gradient| <= 1.
+
+    Values are compared everywhere. Gradients are compared at points farther
+    than ``kink_margin`` (in pre-activation) from every kink of the piecewise
+    linear network: at a kink the gradient is undefined and rounding decides
+    which side each implementation takes. The number of points set aside is
+    reported (typically well under 1%).
 
     Parameters
     ----------
@@ -183,10 +189,13 @@ def verify_export(model, onnx_model: bytes, rng: np.random.Generator, *, count: 
     session = onnx_session(onnx_model, threads=max(1, torch.get_num_threads()))
     value, gradient = session.run([ONNX_VALUE, ONNX_GRADIENT], {ONNX_INPUT: points})
     with torch.no_grad():
-        reference_value, reference_gradient = model.value_and_gradient(torch.from_numpy(points))
+        reference_value, reference_gradient, margin = model.value_and_gradient(
+            torch.from_numpy(points), return_kink_margin=True)
+    smooth = margin.numpy() > kink_margin
     report = {
         "max_value_error": float(np.abs(value[:, 0] - reference_value.numpy()).max()),
-        "max_gradient_error": float(np.abs(gradient - reference_gradient.numpy()).max()),
+        "max_gradient_error": float(np.abs(gradient[smooth] - reference_gradient.numpy()[smooth]).max(initial=0.0)),
+        "points_near_kinks": int((~smooth).sum()),
         "max_gradient_norm": float(np.linalg.norm(gradient.astype(np.float64), axis=1).max()),
         "points": count,
     }

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
 from service.core.detail import DetailField
@@ -131,6 +132,21 @@ def _step_bound(detail: DetailField):
     return bound
 
 
+def _support_radius(centers: np.ndarray, distances: np.ndarray, config: FitConfig) -> tuple[float, str]:
+    """sigma = support_scale x max projection distance, floored by the centre spacing.
+
+    Where the network is already close to the surface, 1.1 x the distance can
+    fall below the spacing of the centres; the supports would then not
+    overlap and the corrected zero set would break into bumps between them.
+    """
+    from_distance = config.support_scale * float(distances.max())
+    spacing, _ = cKDTree(centers).query(centers, k=2)
+    from_spacing = config.min_support_spacing * float(np.median(spacing[:, 1]))
+    if from_spacing > from_distance:
+        return from_spacing, f"{config.min_support_spacing} x median centre spacing"
+    return from_distance, f"{config.support_scale} x max centre distance to f=0"
+
+
 def _threads(config: FitConfig) -> int:
     return config.threads or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
@@ -216,7 +232,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
         network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
         on_step=lambda fraction, message: reporter.update("detail", 0.3 * fraction, f"projection: {message}"))
     distances = projection.distances
-    sigma = float(config.support_scale * max(distances.max(), 1e-5))
+    sigma, sigma_rule = _support_radius(centers, distances, config)
     network_at_centers, _ = network_field(centers.astype(np.float32))
     reporter.update("detail", 0.35, f"sparse matrix, sigma {sigma:.4g}")
     matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
@@ -285,6 +301,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "sigma_normalised": sigma,
             "sigma_world": sigma * mesh.scale,
             "support_scale": config.support_scale,
+            "sigma_rule": sigma_rule,
             "region_box_world": None if config.region_box is None else list(config.region_box),
             "mean_neighbours": neighbours,
         },

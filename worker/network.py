@@ -91,19 +91,26 @@ class LipschitzSDF(nn.Module):
         return z @ self.unit_head() + self.head_bias
 
     @torch.no_grad()
-    def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def value_and_gradient(self, points: torch.Tensor, *, return_kink_margin: bool = False):
         """Explicit forward value and backward sweep, the graph written to ONNX.
 
         Parameters
         ----------
         points : (n, 3) float
+        return_kink_margin : bool
+          Also return, per point, the smallest |pre-activation| over all units:
+          f is piecewise linear and its gradient jumps where one of them is 0,
+          so two correct implementations may disagree on the gradient of points
+          within rounding of such a kink.
 
         Returns
         -------
         values : (n,) float
         gradients : (n, 3) float
+        margins : (n,) float, only with ``return_kink_margin``
         """
         z = self._pad(points)
+        margin = torch.full((z.shape[0],), torch.inf, dtype=z.dtype, device=z.device)
         saved = []
         for index, layer in enumerate(self.layers):
             sort_mask = None
@@ -114,6 +121,9 @@ class LipschitzSDF(nn.Module):
             t = layer.normaliser()
             pre = F.linear(z, layer.weight, layer.bias)
             saved.append((layer, t, pre > 0, sort_mask))
+            margin = torch.minimum(margin, pre.abs().amin(dim=1))
+            if sort_mask is not None:
+                margin = torch.minimum(margin, (pairs[..., 0] - pairs[..., 1]).abs().amin(dim=1))
             z = z - 2.0 * (F.relu(pre) * t) @ layer.weight
         head = self.unit_head()
         values = z @ head + self.head_bias
@@ -126,6 +136,8 @@ class LipschitzSDF(nn.Module):
                 first = torch.where(sort_mask, low, high)
                 second = torch.where(sort_mask, high, low)
                 grad = torch.stack([first, second], dim=-1).flatten(-2)
+        if return_kink_margin:
+            return values, grad[:, :3], margin
         return values, grad[:, :3]
 
     def export_arrays(self) -> dict:

@@ -79,10 +79,14 @@ def quality_report(
     surface_values, _ = full_field(surface.astype(np.float32))
     network_values, _ = network_field(surface.astype(np.float32))
 
-    near = sample_surface(mesh, samples // 2, rng) + rng.normal(0.0, 0.02, size=(samples // 2, 3))
-    box = rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(samples - samples // 2, 3))
+    # Projection is the costly part (each step evaluates F and a local bound):
+    # a smaller set of starts, half near the surface, half anywhere in the box
+    # (those find spurious components away from it).
+    starts = min(samples, 20_000)
+    near = sample_surface(mesh, starts // 2, rng) + rng.normal(0.0, 0.02, size=(starts // 2, 3))
+    box = rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(starts - starts // 2, 3))
     projection = project_to_zero_set(full_field, np.concatenate([near, box]), tolerance=tolerance,
-                                     max_steps=300, step_bound=step_bound)
+                                     max_steps=120, step_bound=step_bound)
     landed = projection.points[projection.converged]
     zero_set_distance = mesh_distance(mesh, landed) if len(landed) else np.zeros(0)
 

@@ -1,0 +1,174 @@
+"""``lipsdf fit MESH --out BUNDLE_DIR [options]``.
+
+Exit codes: 0 success; 1 the mesh or the fit failed (unreadable or degenerate
+mesh, solver failure); 2 bad command-line options. Every failure prints one
+line ``lipsdf fit: error: <reason>`` on stderr and leaves BUNDLE_DIR untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from service.core.bundle import MANIFEST_FILE
+from service.core.kernels import KERNELS
+
+from .config import DEVICES, PRESETS, preset
+
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, like argparse but without the usage dump
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="lipsdf fit", description="Fit a triangle mesh into a lipsdf model bundle.")
+    parser.add_argument("mesh", help="input mesh (.obj .stl .ply .off .glb .gltf)")
+    parser.add_argument("--out", required=True, help="bundle directory to write (replaced atomically if it is a bundle)")
+    parser.add_argument("--name", help="model name in the manifest (default: the --out directory's name)")
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="default",
+                        help="base settings: fast (previews, <= 90 s), default (<= 5 min), paper (the paper's)")
+    parser.add_argument("--samples", type=int, help="training points")
+    parser.add_argument("--centers", type=int, help="RBF centres on the surface")
+    parser.add_argument("--epochs", type=int, help="training epochs")
+    parser.add_argument("--layers", type=int, help="SLL layers")
+    parser.add_argument("--width", type=int, help="hidden width")
+    parser.add_argument("--groupsort", action=argparse.BooleanOptionalAction, default=None,
+                        help="GroupSort2 between layers")
+    parser.add_argument("--kernel", choices=KERNELS, help="radial kernel of the detail field")
+    parser.add_argument("--support-scale", type=float, help="sigma = S x max distance of a centre to f's zero set (1.1)")
+    parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
+    parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                        help="partial detail field: centres only in this box (mesh units)")
+    parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast in training")
+    parser.add_argument("--seed", type=int, help="random seed")
+    parser.add_argument("--device", choices=DEVICES, help="training device")
+    parser.add_argument("--threads", type=int, help="CPU threads (0 = all)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars, summary only")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace):
+    """The preset with every given option applied; raise ValueError if invalid."""
+    overrides = {
+        "samples": args.samples, "centers": args.centers, "epochs": args.epochs, "layers": args.layers,
+        "width": args.width, "groupsort": args.groupsort, "kernel": args.kernel,
+        "support_scale": args.support_scale, "prune": args.prune,
+        "region_box": tuple(args.region_box) if args.region_box else None,
+        "bf16": args.bf16, "seed": args.seed, "device": args.device, "threads": args.threads,
+    }
+    return preset(args.preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
+
+
+class _Bars:
+    """One tqdm bar per stage."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.bar = None
+        self.stage = None
+
+    def __call__(self, stage: str, fraction: float, overall: float, message: str) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        if stage != self.stage:
+            self.close()
+            self.stage = stage
+            self.bar = tqdm(total=1000, desc=f"{stage:<10}", bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed} {postfix}",
+                            file=sys.stderr, leave=True)
+        self.bar.n = int(1000 * min(max(fraction, 0.0), 1.0))
+        self.bar.set_postfix_str(message[:60], refresh=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.n = self.bar.total
+            self.bar.refresh()
+            self.bar.close()
+            self.bar = None
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def summary_lines(manifest: dict) -> list[str]:
+    """The human summary table printed at the end of a fit."""
+    fit, detail, quality, source = manifest["fit"], manifest["detail"], manifest["quality"], manifest["source"]
+    rows = [("model", manifest["name"]),
+            ("mesh", f"{source['file_name']}: {source['faces']} faces, "
+                     f"{'watertight' if source['watertight'] else 'NOT watertight (open or non-manifold; labels from winding numbers)'}")]
+    rows += [(f"time {stage}", f"{seconds:.2f} s") for stage, seconds in fit["timings_s"].items()]
+    rows += [
+        ("time total", f"{sum(fit['timings_s'].values()):.2f} s"),
+        ("device", f"{fit['device']} ({fit['threads']} threads)"),
+        ("|grad f| on surface", f"mean {_fmt(fit['training']['surface_grad_norm']['mean'])}, "
+                                f"min {_fmt(fit['training']['surface_grad_norm']['min'])}"),
+        ("projection", f"{fit['projection']['steps']} steps, {100 * fit['projection']['converged_fraction']:.2f}% converged, "
+                       f"max |f| {_fmt(fit['projection']['max_residual_normalised'])}"),
+        ("centre distance to f=0", ", ".join(f"{k} {_fmt(v)}" for k, v in fit["projection"]["distance_normalised"].items())),
+        ("sigma", f"{_fmt(detail['sigma_normalised'], 4)} normalised = {_fmt(detail['sigma_world'], 4)} world ({detail['sigma_rule']})"),
+        ("centres kept", f"{detail['count']} (placed {fit['centers_placed']}), {_fmt(detail['mean_neighbours'])} neighbours each"),
+        ("solver", f"{fit['solver']['iterations']} CG iterations, relative residual {_fmt(fit['solver']['relative_residual'])}"),
+    ]
+    if fit.get("pruning"):
+        prune = fit["pruning"]
+        rows.append(("pruning", f"|w| < {prune['threshold']}: dropped {prune['dropped']}, re-solved in {prune['iterations']} iterations"))
+    rows += [
+        ("Lipschitz bound K", _fmt(manifest["lipschitz_bound"], 4)),
+        ("sizes", f"network {manifest['network']['bytes']} B + detail {detail['bytes']} B vs mesh {quality['mesh_bytes']} B "
+                  f"(ratio {_fmt(quality['compression_ratio'])})"),
+        ("|F| on surface", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["surface_abs_F"].items())),
+        ("|f| on surface (net only)", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["network_surface_abs_f"].items())),
+        ("zero set to mesh", ", ".join(f"{k} {_fmt(quality['zero_set_to_mesh'][k])}" for k in ("mean", "p99", "max"))),
+        ("sign agreement", f"{100 * quality['sign_agreement']:.2f}%"),
+        ("far-field rel. error", ", ".join(f"{k} {_fmt(quality['far_field_relative_error'][k])}" for k in ("mean", "p99", "max"))),
+        ("max |grad F| off support", _fmt(quality["max_grad_outside_support"], 5)),
+        ("units", "lengths normalised (longest bbox side = 2) unless marked world"),
+    ]
+    width = max(len(key) for key, _ in rows)
+    return [f"{key:<{width}}  {value}" for key, value in rows]
+
+
+def _check_destination(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST_FILE).is_file())):
+        raise ValueError(f"--out {out} exists and is not a bundle directory; refusing to replace it")
+
+
+def fit_main(argv: list[str]) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    out = Path(args.out)
+    from .fit import FitError, Reporter, fit_file
+    from .mesh import MeshError
+
+    bars = _Bars(enabled=not args.quiet)
+    try:
+        _check_destination(out)
+        result = fit_file(args.mesh, out, config, name=args.name, reporter=Reporter(bars))
+    except (MeshError, FitError, ValueError, RuntimeError) as exc:
+        bars.close()
+        print(f"lipsdf fit: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        bars.close()
+        print("lipsdf fit: error: interrupted; nothing written", file=sys.stderr)
+        return 130
+    bars.close()
+    print("\n".join(summary_lines(result.bundle.manifest)))
+    print(f"bundle written to {out}")
+    return 0
