@@ -1,0 +1,88 @@
+"""The model store: discovery, LRU, reload after replacement, atomic install and delete."""
+
+from __future__ import annotations
+
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from service.core.bundle import bundle_to_zip
+from service.core.errors import InvalidBundle, InvalidModelId, ModelNotFound, ModelUnavailable
+from service.core.store import ModelStore, check_model_id
+from tests.service_fixtures import make_sphere_bundle
+
+
+@pytest.fixture()
+def store(tmp_path):
+    with ThreadPoolExecutor(1) as pool:
+        make_sphere_bundle(tmp_path / "a", name="a")
+        make_sphere_bundle(tmp_path / "b", name="b", scale=2.0)
+        yield ModelStore(tmp_path, pool, max_loaded=1)
+
+
+def test_model_ids_and_listing(store, tmp_path):
+    (tmp_path / ".a.tmp-1234").mkdir()
+    (tmp_path / "not a model id").mkdir()
+    (tmp_path / "file.txt").write_text("x")
+    assert store.model_ids() == ["a", "b"]
+    listing = store.list_models()
+    assert [m["id"] for m in listing] == ["a", "b"] and listing[1]["sigma_world"] == pytest.approx(0.2)
+    make_sphere_bundle(tmp_path / "c", name="c")
+    assert store.model_ids() == ["a", "b", "c"]
+
+
+@pytest.mark.parametrize("bad", ["", ".", "..", ".hidden", "a/b", "a b", "x" * 200, "é"])
+def test_model_ids_must_be_url_safe(bad):
+    with pytest.raises(InvalidModelId):
+        check_model_id(bad)
+
+
+def test_lru_and_reload_after_replacement(store, tmp_path):
+    a = store.get_model("a")
+    assert store.get_model("a") is a
+    store.get_model("b")
+    assert store.loaded_ids() == ["b"]
+    assert store.get_model("a") is not a  # evicted, loaded again
+    # Replacing the directory (as `lipsdf fit --out` or an upload does) is noticed.
+    before = store.get_model("b").value([[0.0, 0.0, 0.0]])
+    make_sphere_bundle(tmp_path / "b", name="b", scale=4.0)
+    np.testing.assert_allclose(before, [-1.0], atol=1e-6)
+    np.testing.assert_allclose(store.get_model("b").value([[0.0, 0.0, 0.0]]), [-2.0], atol=1e-6)
+
+
+def test_missing_and_corrupted_models(store, tmp_path):
+    with pytest.raises(ModelNotFound):
+        store.get_model("zzz")
+    (tmp_path / "a" / "network.onnx").write_bytes(b"broken")
+    with pytest.raises(ModelUnavailable):
+        store.get_model("a")
+    ready, problems = store.check_ready()
+    assert not ready and set(problems) == {"a"}
+
+
+def test_install_replace_and_delete(store, tmp_path):
+    data = bundle_to_zip(tmp_path / "b")
+    summary, created = store.install_zip(data, "copy")
+    assert created and summary["id"] == "copy"
+    _, created = store.install_zip(data, "copy")
+    assert not created
+    with pytest.raises(InvalidBundle):
+        store.install_zip(data[:-10], "copy")
+    with pytest.raises(InvalidModelId):
+        store.install_zip(data, "../x")
+    store.delete("copy")
+    assert store.model_ids() == ["a", "b"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]
+    with pytest.raises(ModelNotFound):
+        store.delete("copy")
+
+
+def test_deleted_model_is_dropped_from_the_cache(store, tmp_path):
+    store.get_model("a")
+    store.delete("a")
+    with pytest.raises(ModelNotFound):
+        store.get_model("a")
+    shutil.rmtree(tmp_path / "b")
+    assert store.list_models() == []
