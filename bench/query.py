@@ -1,0 +1,364 @@
+"""Query throughput and accuracy of a bundle against Open3D on the original mesh.
+
+    python bench/query.py BUNDLE_DIR MESH [--points 1000000] [--output bench/results/query.md]
+
+Measures, on the same points in the same run:
+
+- in-process throughput of value, gradient, closest point, raycast and
+  clearance (service.core.engine, all query threads), and of the detail field
+  alone with the numba grid and the cKDTree baseline (results compared);
+- the same queries over HTTP with the binary transport (.npy in, .npz out)
+  against a uvicorn server started here on a free localhost port;
+- Open3D RaycastingScene on the mesh: compute_signed_distance,
+  compute_closest_points, cast_rays;
+- accuracy: closest points' distance to the mesh, raycast hit agreement and
+  overshoot against Open3D;
+- FLOPs per point of the network against the measured fp32 GEMM rate.
+
+Point sets: (a) uniform in the mesh's bounding box padded by 10% of its
+size, (b) near the surface: area-uniform surface samples plus N(0, 0.01^2)
+noise in normalised units. Needs open3d (pip install open3d-cpu; on Debian
+also apt-get install libusb-1.0-0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.core.bundle import read_bundle  # noqa: E402
+from service.core.detail import DetailField  # noqa: E402
+from service.core.engine import EngineConfig, SdfModel, build_value_only_network  # noqa: E402
+
+
+def timed(function, *args, repeat: int = 1, **kwargs):
+    """(result, best seconds over ``repeat`` runs)."""
+    best, result = np.inf, None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        result = function(*args, **kwargs)
+        best = min(best, time.perf_counter() - start)
+    return result, best
+
+
+def load_scene(mesh_path: Path):
+    import open3d as o3d
+
+    legacy = o3d.io.read_triangle_mesh(str(mesh_path))
+    if legacy.is_empty():
+        raise SystemExit(f"cannot read mesh {mesh_path}")
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(legacy)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    vertices = np.asarray(legacy.vertices)
+    triangles = np.asarray(legacy.triangles)
+    return o3d, scene, vertices, triangles
+
+
+def surface_samples(vertices, triangles, count, rng):
+    corners = vertices[triangles]
+    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    faces = rng.choice(len(triangles), size=count, p=areas / areas.sum())
+    u, v = rng.random((2, count))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = corners[faces, 0], corners[faces, 1], corners[faces, 2]
+    return a + u[:, None] * (b - a) + v[:, None] * (c - a)
+
+
+def network_flops(network: bytes) -> int:
+    """Multiply-add FLOPs per point of the MatMul/Gemm nodes (2 K N per row)."""
+    import onnx
+
+    model = onnx.shape_inference.infer_shapes(onnx.load_model_from_string(network))
+    shapes = {}
+    for info in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output):
+        dims = [d.dim_value if d.HasField("dim_value") else None for d in info.type.tensor_type.shape.dim]
+        shapes[info.name] = dims
+    for tensor in model.graph.initializer:
+        shapes[tensor.name] = list(tensor.dims)
+    flops = 0
+    for node in model.graph.node:
+        if node.op_type in ("MatMul", "Gemm"):
+            weight = shapes.get(node.input[1])
+            if weight and len(weight) == 2 and None not in weight:
+                k, n = weight
+                if node.op_type == "Gemm" and any(a.name == "transB" and a.i for a in node.attribute):
+                    k, n = n, k
+                flops += 2 * k * n
+    return flops
+
+
+def gemm_rate(width: int = 128, rows: int = 8192) -> float:
+    """fp32 GFLOP/s of one onnxruntime thread on a (rows, width) x (width, width) MatMul chain."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.random.default_rng(0).normal(size=(width, width)).astype(np.float32), "w")
+    nodes = [helper.make_node("MatMul", ["x" if i == 0 else f"h{i}", "w"], [f"h{i + 1}" if i < 9 else "y"])
+             for i in range(10)]
+    graph = helper.make_graph(nodes, "gemm", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", width])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["n", width])], [weight])
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+                                   .SerializeToString(), options, providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(1).normal(size=(rows, width)).astype(np.float32) * 0.01
+    _, seconds = timed(session.run, None, {"x": x}, repeat=5)
+    return 10 * 2 * rows * width * width / seconds / 1e9
+
+
+class HttpBench:
+    """A uvicorn server in a thread over a temporary store holding the bundle."""
+
+    def __init__(self, bundle_dir: Path, threads: int, chunk_points: int):
+        import uvicorn
+
+        from service.api import create_app
+        from service.config import Settings
+
+        self.store = Path(tempfile.mkdtemp(prefix="lipsdf-bench-"))
+        shutil.copytree(bundle_dir, self.store / "model")
+        settings = Settings(store=self.store, query_threads=threads, chunk_points=chunk_points,
+                            max_request_bytes=1 << 31, log_level="warning")
+        import socket
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port,
+                                                    log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        while not self.server.started:
+            time.sleep(0.05)
+        import httpx
+
+        self.client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=600)
+
+    def query(self, name: str, rows: np.ndarray, request_rows: int = 250_000, **params) -> dict:
+        parts = []
+        for start in range(0, len(rows), request_rows):
+            buffer = io.BytesIO()
+            np.save(buffer, rows[start:start + request_rows])
+            response = self.client.post(f"/v1/models/model/{name}", content=buffer.getvalue(), params=params,
+                                        headers={"content-type": "application/x-npy", "accept": "application/x-npz"})
+            response.raise_for_status()
+            with np.load(io.BytesIO(response.content), allow_pickle=False) as archive:
+                parts.append({key: archive[key] for key in archive.files})
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+    def close(self):
+        self.client.close()
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+        shutil.rmtree(self.store, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("bundle", type=Path)
+    parser.add_argument("mesh", type=Path)
+    parser.add_argument("--points", type=int, default=1_000_000, help="points per set for value/gradient")
+    parser.add_argument("--closest-points", type=int, default=100_000, help="near-surface points for closest point")
+    parser.add_argument("--rays", type=int, default=100_000)
+    parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    parser.add_argument("--chunk-points", type=int, default=8192)
+    parser.add_argument("--no-http", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, help="write the markdown report here")
+    args = parser.parse_args(argv)
+
+    rng = np.random.default_rng(args.seed)
+    bundle = read_bundle(args.bundle)
+    executor = ThreadPoolExecutor(args.threads)
+    model = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points))
+    o3d, scene, vertices, triangles = load_scene(args.mesh)
+    Tensor = o3d.core.Tensor
+    o3d_threads = args.threads  # Open3D uses all cores it is given; the machine has args.threads
+
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    pad = 0.1 * (hi - lo)
+    uniform = rng.uniform(lo - pad, hi + pad, size=(args.points, 3))
+    near = surface_samples(vertices, triangles, args.points, rng) + rng.normal(scale=0.01 * bundle.scale,
+                                                                                size=(args.points, 3))
+    uniform32, near32 = uniform.astype(np.float32), near.astype(np.float32)
+    rows, notes = [], []
+
+    def rate(n, seconds):
+        return n / seconds / 1e6
+
+    # warm-up (numba, onnxruntime)
+    model.gradient(near[:20000])
+    model.closest_point(near[:2000])
+
+    report = {}
+    for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
+        ours, t_value = timed(model.value, points)
+        theirs, t_o3d = timed(scene.compute_signed_distance, Tensor(points32))
+        theirs = theirs.numpy()
+        (_, _), t_grad = timed(model.gradient, points)
+        report[label] = dict(value=rate(len(points), t_value), gradient=rate(len(points), t_grad),
+                             o3d_sdf=rate(len(points), t_o3d))
+        agree = np.mean(np.sign(ours) == np.sign(theirs))
+        error = np.abs(ours - theirs) / bundle.scale
+        notes.append(f"{label}: sign agreement with Open3D {agree:.4f}; |F - SDF_mesh| median "
+                     f"{np.median(error):.2e}, p99 {np.percentile(error, 99):.2e} (normalised units)")
+
+    # closest points
+    queries = near[:args.closest_points]
+    (closest, _, converged), t_cp = timed(model.closest_point, queries)
+    o3d_closest, t_o3d_cp = timed(scene.compute_closest_points, Tensor(queries.astype(np.float32)))
+    mesh_gap = np.abs(scene.compute_distance(Tensor(closest.astype(np.float32))).numpy()) / bundle.scale
+    report["closest"] = dict(ours=rate(len(queries), t_cp), o3d=rate(len(queries), t_o3d_cp),
+                             within=np.mean(mesh_gap <= 1e-3), converged=np.mean(converged),
+                             gap_p99=np.percentile(mesh_gap, 99))
+
+    # rays: from a sphere around the box towards uniform points inside it
+    center, radius = (lo + hi) / 2, 0.75 * np.linalg.norm(hi - lo)
+    directions = rng.normal(size=(args.rays, 3))
+    origins = center + radius * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    targets = rng.uniform(lo, hi, size=(args.rays, 3))
+    units = (targets - origins) / np.linalg.norm(targets - origins, axis=1, keepdims=True)
+    (hit, t, _, _), t_ray = timed(model.raycast, origins, units)
+    answer, t_o3d_ray = timed(scene.cast_rays, Tensor(np.hstack([origins, units]).astype(np.float32)))
+    t_o3d = answer["t_hit"].numpy().astype(np.float64)
+    o3d_hit = np.isfinite(t_o3d)
+    both = hit & o3d_hit
+    tolerance = 1e-3 * bundle.scale
+    overshoot = np.mean(t[both] > t_o3d[both] + tolerance) if both.any() else 0.0
+    report["raycast"] = dict(ours=len(origins) / t_ray, o3d=len(origins) / t_o3d_ray,
+                             agreement=np.mean(hit == o3d_hit), overshoot=overshoot,
+                             t_err_median=np.median(np.abs(t[both] - t_o3d[both])) / bundle.scale if both.any() else 0)
+
+    # clearance
+    spheres = np.column_stack([uniform, rng.uniform(0, 0.05 * bundle.scale, size=len(uniform))])
+    (_, free), t_clear = timed(model.clearance, spheres)
+    report["clearance"] = dict(ours=rate(len(spheres), t_clear), free=np.mean(free))
+
+    # detail field: grid vs kd-tree baseline, single thread, on the normalised near points
+    x_near = (near - bundle.center) / bundle.scale
+    grid = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel, index="grid")
+    tree = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel, index="kdtree")
+    sub = x_near[: min(len(x_near), 200_000)]
+    (v_grid, g_grid), t_grid = timed(grid.evaluate, sub, gradient=True, repeat=2)
+    (v_tree, g_tree), t_tree = timed(tree.evaluate, sub, gradient=True)
+    _, t_grid_value = timed(grid.evaluate, sub, repeat=2)
+    support = grid.support_mask(sub)
+    report["detail"] = dict(grid=rate(len(sub), t_grid), tree=rate(len(sub), t_tree),
+                            grid_value=rate(len(sub), t_grid_value),
+                            max_diff=max(np.abs(v_grid - v_tree).max(), np.abs(g_grid - g_tree).max()),
+                            support=np.mean(support))
+
+    flops_value = network_flops(build_value_only_network(bundle.network))
+    flops_full = network_flops(bundle.network)
+    gflops = gemm_rate()
+
+    http = {}
+    if not args.no_http:
+        server = HttpBench(args.bundle, args.threads, args.chunk_points)
+        try:
+            server.query("value", near32[:20000])
+            for name, data in (("value", uniform32), ("value_near", near32), ("gradient", near32)):
+                _, seconds = timed(server.query, name.replace("_near", ""), data)
+                http[name] = rate(len(data), seconds)
+            _, seconds = timed(server.query, "closest-point", queries.astype(np.float32))
+            http["closest"] = rate(len(queries), seconds)
+            _, seconds = timed(server.query, "raycast", np.hstack([origins, units]))
+            http["raycast"] = len(origins) / seconds
+        finally:
+            server.close()
+
+    lines = render(args, bundle, report, http, notes, flops_value, flops_full, gflops, o3d_threads, o3d.__version__)
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text)
+    executor.shutdown()
+    return 0
+
+
+def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, threads, o3d_version):
+    u, n = report["uniform"], report["near"]
+    cp, ray, det = report["closest"], report["raycast"], report["detail"]
+
+    def ratio(a, b):
+        return f"{a / b:.2f}x" if b else "-"
+
+    def http_cell(key, base):
+        return f"{http[key]:.3f} ({http[key] / base:.0%})" if key in http else "-"
+
+    lines = [
+        "# Query benchmark",
+        "",
+        f"Bundle `{args.bundle}` ({bundle.centers.shape[0]} centres, kernel {bundle.kernel}, "
+        f"sigma {bundle.sigma:.4g} normalised, K {bundle.lipschitz_bound:.3g}); mesh `{args.mesh}`. "
+        f"{args.points:,} points per set, {args.closest_points:,} closest-point queries, {args.rays:,} rays, "
+        f"{threads} threads (engine query threads; Open3D {o3d_version} uses the same cores), chunks of "
+        f"{args.chunk_points}. Command: `python bench/query.py {args.bundle} {args.mesh} --points {args.points}`.",
+        "",
+        "Throughput in M points/s (rays: k rays/s). HTTP: binary transport (.npy in, .npz out, 250k rows per "
+        "request) to a uvicorn server in the same process; percentage of in-process.",
+        "",
+        "| query | points | lipsdf in-process | lipsdf HTTP binary | Open3D | ratio to Open3D |",
+        "| --- | --- | --- | --- | --- | --- |",
+        f"| value | uniform | {u['value']:.3f} | {http_cell('value', u['value'])} | {u['o3d_sdf']:.3f} "
+        f"(signed distance) | {ratio(u['value'], u['o3d_sdf'])} |",
+        f"| value | near surface | {n['value']:.3f} | {http_cell('value_near', n['value'])} | {n['o3d_sdf']:.3f} | "
+        f"{ratio(n['value'], n['o3d_sdf'])} |",
+        f"| gradient | uniform | {u['gradient']:.3f} | - | {u['o3d_sdf']:.3f} (signed distance) | "
+        f"{ratio(u['gradient'], u['o3d_sdf'])} |",
+        f"| gradient | near surface | {n['gradient']:.3f} | {http_cell('gradient', n['gradient'])} | "
+        f"{n['o3d_sdf']:.3f} | {ratio(n['gradient'], n['o3d_sdf'])} |",
+        f"| closest point | near surface | {cp['ours']:.3f} | {http_cell('closest', cp['ours'])} | {cp['o3d']:.3f} | "
+        f"{ratio(cp['ours'], cp['o3d'])} |",
+        f"| raycast | from a sphere around the box | {ray['ours'] / 1e3:.1f} k/s | "
+        + (f"{http['raycast'] / 1e3:.1f} k/s ({http['raycast'] / ray['ours']:.0%})" if "raycast" in http else "-")
+        + f" | {ray['o3d'] / 1e3:.1f} k/s | {ratio(ray['ours'], ray['o3d'])} |",
+        f"| clearance | uniform, r <= 0.05 scale | {report['clearance']['ours']:.3f} | - | - | - |",
+        "",
+        "## Accuracy",
+        "",
+        f"- Closest point: {cp['within']:.2%} of near-surface queries land within 1e-3 (normalised) of the mesh "
+        f"(p99 distance {cp['gap_p99']:.2e}); {cp['converged']:.2%} converged.",
+        f"- Raycast: first-hit agreement with Open3D {ray['agreement']:.2%}; overshoot (t beyond Open3D's by more "
+        f"than 1e-3 normalised) {ray['overshoot']:.3%}; median |t - t_Open3D| {ray['t_err_median']:.2e} normalised.",
+        f"- Clearance: {report['clearance']['free']:.1%} of the uniform spheres certified free.",
+        *[f"- {note}" for note in notes],
+        "",
+        "## Detail field lookup (one thread, near-surface points, value and gradient)",
+        "",
+        "| index | M points/s |",
+        "| --- | --- |",
+        f"| numba uniform grid | {det['grid']:.3f} (value only {det['grid_value']:.3f}) |",
+        f"| cKDTree.query_ball_point + numpy (baseline) | {det['tree']:.3f} |",
+        "",
+        f"Speed-up {det['grid'] / det['tree']:.1f}x; largest difference between the two {det['max_diff']:.1e} "
+        f"(summation order); {det['support']:.1%} of these points lie in the support.",
+        "",
+        "## Network cost",
+        "",
+        f"MatMul FLOPs per point: {flops_value:,} for the value-only graph, {flops_full:,} for value and "
+        f"gradient. Measured fp32 GEMM rate of one onnxruntime thread (8192 x 128 x 128 MatMul chain): "
+        f"{gflops:.1f} GFLOP/s, so one thread could at best do {gflops * 1e9 / max(flops_value, 1) / 1e6:.3f} M "
+        f"values/s and {gflops * 1e9 / max(flops_full, 1) / 1e6:.3f} M gradients/s.",
+    ]
+    return lines
+
+
+if __name__ == "__main__":
+    sys.exit(main())
