@@ -475,9 +475,7 @@ class SdfModel:
         t, t_exit = self._ray_domain(o, u, t_max)
         hit = np.zeros(n, dtype=bool)
         active = t <= t_exit
-        start_sign = np.zeros(n)
-        first = np.flatnonzero(active)
-        start_sign[first] = np.sign(self.field(o[first] + t[first, None] * u[first]))
+        start_sign = np.full(n, np.nan)  # sign of F where the march starts, set on the first step
         t_previous = t.copy()
         for _ in range(MAX_RAY_STEPS):
             idx = np.flatnonzero(active)
@@ -485,6 +483,8 @@ class SdfModel:
                 break
             x = o[idx] + t[idx, None] * u[idx]
             value = self.field(x)
+            first = np.isnan(start_sign[idx])
+            start_sign[idx[first]] = np.sign(value[first])
             crossed = np.sign(value) != start_sign[idx]
             close = np.abs(value) <= tol
             if crossed.any():
