@@ -1,0 +1,134 @@
+"""The bundle format: round trips, and refusal of bad or tampered bundles."""
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from service.core.bundle import (
+    BundleError,
+    bundle_from_zip,
+    bundle_to_zip,
+    read_bundle,
+    write_bundle,
+    write_bundle_files,
+)
+from tests.service_fixtures import sphere_network
+
+
+def _manifest():
+    return {
+        "name": "ball",
+        "normalisation": {"center": [1.0, 2.0, 3.0], "scale": 2.5},
+        "network": {"input": "points", "outputs": ["value", "gradient"]},
+        "detail": {"kernel": "quadratic", "sigma_normalised": 0.1, "sigma_world": 0.25},
+        "lipschitz_bound": 2.0,
+    }
+
+
+@pytest.fixture
+def bundle_dir(tmp_path):
+    rng = np.random.default_rng(0)
+    centers = rng.normal(size=(50, 3))
+    weights = rng.normal(size=50) * 0.01
+    write_bundle(tmp_path / "ball", _manifest(), sphere_network(), centers, weights)
+    return tmp_path / "ball"
+
+
+def test_round_trip(bundle_dir):
+    bundle = read_bundle(bundle_dir)
+    assert bundle.name == "ball"
+    assert bundle.scale == 2.5 and np.allclose(bundle.center, [1, 2, 3])
+    assert bundle.centers.shape == (50, 3) and bundle.centers.dtype == np.float32
+    assert bundle.weights.shape == (50,) and bundle.weights.dtype == np.float32
+    assert bundle.manifest["format_version"] == 1
+    assert bundle.manifest["detail"]["count"] == 50
+    files = bundle_from_zip(bundle_to_zip(bundle_dir))
+    again = write_bundle_files(bundle_dir.parent / "copy", files)
+    assert np.array_equal(again.weights, bundle.weights)
+    assert not [p.name for p in bundle_dir.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_rewrite_replaces_whole_bundle(bundle_dir):
+    manifest = _manifest() | {"name": "ball2"}
+    write_bundle(bundle_dir, manifest, sphere_network(0.7), np.zeros((3, 3)), np.zeros(3))
+    assert read_bundle(bundle_dir).name == "ball2"
+    assert read_bundle(bundle_dir).centers.shape == (3, 3)
+
+
+def _edit_manifest(path, change):
+    manifest = json.loads((path / "manifest.json").read_text())
+    change(manifest)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _rewrite_detail(path, **arrays):
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    (path / "detail.npz").write_bytes(buffer.getvalue())
+    import hashlib
+
+    _edit_manifest(path, lambda m: m["detail"].update(sha256=hashlib.sha256(buffer.getvalue()).hexdigest()))
+
+
+@pytest.mark.parametrize(
+    "tamper, message",
+    [
+        (lambda p: _edit_manifest(p, lambda m: m.update(format_version=99)), "format_version"),
+        (lambda p: _edit_manifest(p, lambda m: m["normalisation"].update(scale=-1)), "scale"),
+        (lambda p: _edit_manifest(p, lambda m: m["detail"].update(kernel="gauss")), "kernel"),
+        (lambda p: _edit_manifest(p, lambda m: m.update(lipschitz_bound=float("nan"))), "JSON|finite|number"),
+        (lambda p: (p / "manifest.json").write_text("{not json"), "JSON"),
+        (lambda p: (p / "network.onnx").write_bytes((p / "network.onnx").read_bytes()[:-10]), "checksum"),
+        (lambda p: (p / "detail.npz").write_bytes((p / "detail.npz").read_bytes()[:100]), "checksum"),
+        (lambda p: (p / "network.onnx").unlink(), "missing"),
+        (lambda p: _rewrite_detail(p, centers=np.zeros((50, 2), np.float32), weights=np.zeros(50, np.float32)), "shape"),
+        (lambda p: _rewrite_detail(p, centers=np.zeros((50, 3), np.float32),
+                                   weights=np.full(50, np.nan, np.float32)), "finite"),
+        (lambda p: _rewrite_detail(p, centers=np.zeros((50, 3)), weights=np.zeros(50)), "float32"),
+        (lambda p: _rewrite_detail(p, centers=np.zeros((49, 3), np.float32), weights=np.zeros(49, np.float32)), "49"),
+        (lambda p: _rewrite_detail(p, centers=np.array([object()] * 3), weights=np.zeros(3, np.float32)), "unreadable|pickle"),
+    ],
+)
+def test_tampered_bundle_is_refused(bundle_dir, tamper, message):
+    tamper(bundle_dir)
+    with pytest.raises(BundleError, match=message):
+        read_bundle(bundle_dir)
+
+
+def test_onnx_with_wrong_outputs_is_refused(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["points"], ["distance"])], "g",
+        [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["n", 3])],
+        [helper.make_tensor_value_info("distance", TensorProto.FLOAT, ["n", 3])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    with pytest.raises(BundleError, match="outputs"):
+        write_bundle(tmp_path / "bad", _manifest(), model.SerializeToString(), np.zeros((1, 3)), np.zeros(1))
+    assert not (tmp_path / "bad").exists()
+
+
+def _zip(entries):
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        for name, data in entries.items():
+            archive.writestr(name, data)
+    return buffer.getvalue()
+
+
+def test_zip_refuses_traversal_unknown_members_and_bombs(bundle_dir):
+    files = {name: (bundle_dir / name).read_bytes() for name in ("manifest.json", "network.onnx", "detail.npz")}
+    assert set(bundle_from_zip(_zip({f"ball/{k}": v for k, v in files.items()}))) == set(files)
+    with pytest.raises(BundleError, match="unsafe|folder"):
+        bundle_from_zip(_zip({**files, "../evil/manifest.json": b"{}"}))
+    with pytest.raises(BundleError, match="unexpected"):
+        bundle_from_zip(_zip({**files, "run.sh": b"rm -rf /"}))
+    with pytest.raises(BundleError, match="exceeds"):
+        bundle_from_zip(_zip(files), max_bytes=1000)
+    with pytest.raises(BundleError, match="not a zip"):
+        bundle_from_zip(b"PK\x03\x04garbage")

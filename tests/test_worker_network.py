@@ -1,0 +1,75 @@
+"""The SLL network, its explicit gradient and the ONNX export."""
+
+import numpy as np
+import pytest
+import torch
+
+from worker.export import ExportError, build_onnx, onnx_session, verify_export
+from worker.network import LipschitzSDF
+
+
+def _random_network(groupsort: bool, seed: int = 0) -> LipschitzSDF:
+    torch.manual_seed(seed)
+    model = LipschitzSDF(layers=5, width=24, groupsort=groupsort)
+    with torch.no_grad():  # move away from the near-identity initialisation
+        for layer in model.layers:
+            layer.weight.mul_(3.0)
+            layer.log_q.normal_()
+            layer.bias.normal_()
+    return model
+
+
+@pytest.mark.parametrize("groupsort", [False, True])
+def test_explicit_gradient_matches_autograd(groupsort):
+    model = _random_network(groupsort)
+    points = torch.randn(2000, 3, requires_grad=True)
+    values = model(points)
+    (autograd,) = torch.autograd.grad(values.sum(), points)
+    explicit_values, explicit = model.value_and_gradient(points.detach())
+    assert torch.allclose(explicit_values, values.detach(), atol=1e-6)
+    assert torch.allclose(explicit, autograd, atol=1e-6)
+
+
+@pytest.mark.parametrize("groupsort", [False, True])
+def test_network_is_one_lipschitz(groupsort):
+    model = _random_network(groupsort, seed=1)
+    x = torch.randn(20000, 3) * 2
+    y = x + torch.randn(20000, 3) * torch.rand(20000, 1)
+    with torch.no_grad():
+        ratio = (model(x) - model(y)).abs() / (x - y).norm(dim=1)
+        _, gradient = model.value_and_gradient(x)
+    assert ratio.max() <= 1.0 + 1e-5
+    assert gradient.norm(dim=1).max() <= 1.0 + 1e-5
+    # and it is not trivially contractive: some pair is stretched a fair amount
+    assert ratio.max() > 0.05
+
+
+@pytest.mark.parametrize("groupsort", [False, True])
+def test_onnx_matches_torch(groupsort):
+    model = _random_network(groupsort, seed=2)
+    network = build_onnx(model.export_arrays())
+    report = verify_export(model, network, np.random.default_rng(0), count=20000)
+    assert report["max_value_error"] <= 1e-5
+    assert report["max_gradient_error"] <= 1e-5
+    assert report["points_near_kinks"] < 0.05 * 20000
+    points = np.random.default_rng(1).normal(size=(500, 3)).astype(np.float32)
+    value, gradient = onnx_session(network).run(["value", "gradient"], {"points": points})
+    assert value.shape == (500, 1) and gradient.shape == (500, 3)
+    assert value.dtype == np.float32 and gradient.dtype == np.float32
+
+
+def test_verify_export_refuses_a_different_graph():
+    model = _random_network(False, seed=3)
+    other = build_onnx(_random_network(False, seed=4).export_arrays())
+    with pytest.raises(ExportError):
+        verify_export(model, other, np.random.default_rng(0), count=2000)
+
+
+def test_normalisers_are_baked_into_constants():
+    import onnx
+
+    model = _random_network(False, seed=5)
+    graph = onnx.load_model_from_string(build_onnx(model.export_arrays())).graph
+    assert [i.name for i in graph.input] == ["points"]
+    # no op computes t at run time: the only matmul-like ops are per-layer products
+    assert not any(node.op_type in {"Exp", "Abs", "ReduceSum", "Reciprocal"} for node in graph.node)
