@@ -32,7 +32,7 @@ class FitConfig:
     centers: int = 100_000  # RBF centres sampled on the surface
     kernel: str = "quadratic"  # radial kernel: quadratic (paper) or wendland-c2
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
-    min_support_spacing: float = 2.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
+    min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients

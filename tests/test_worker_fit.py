@@ -1,0 +1,213 @@
+"""End-to-end tiny fits of procedural meshes: the detail field, K, pruning, partial fields."""
+
+import numpy as np
+import pytest
+
+from service.core.bundle import read_bundle
+from service.core.detail import DetailField
+from worker.detail import lipschitz_bound, project_to_zero_set, prune_mask, rbf_matrix, solve_weights
+from worker.export import onnx_session
+from worker.fit import FitCancelled, Reporter, fit_mesh
+from worker.quality import mesh_distance
+
+from tests.worker_fixtures import TINY, procedural_mesh, random_surface_points
+
+
+def _fields(bundle):
+    session = onnx_session(bundle.network, threads=2)
+    detail = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel)
+
+    def network(points):
+        value, gradient = session.run(["value", "gradient"], {"points": np.asarray(points, dtype=np.float32)})
+        return value[:, 0].astype(np.float64), gradient.astype(np.float64)
+
+    def full(points):
+        value, gradient = network(points)
+        d_value, d_gradient = detail.evaluate(points, gradient=True)
+        return value + d_value, gradient + d_gradient
+
+    return network, full, detail
+
+
+@pytest.fixture(scope="module")
+def torus_fit(tmp_path_factory):
+    mesh = procedural_mesh("torus")
+    stages = []
+    reporter = Reporter(lambda stage, fraction, overall, message: stages.append((stage, overall)))
+    result = fit_mesh(mesh, tmp_path_factory.mktemp("fits") / "torus", TINY, reporter=reporter)
+    return mesh, result.bundle, stages
+
+
+def test_progress_covers_every_stage_and_never_decreases(torus_fit):
+    _, _, stages = torus_fit
+    names = [stage for stage, _ in stages]
+    for stage in ("sampling", "labelling", "training", "exporting", "detail", "quality", "writing"):
+        assert stage in names
+    overall = [value for _, value in stages]
+    assert overall == sorted(overall) and overall[-1] == pytest.approx(1.0)
+
+
+def test_bundle_reads_back_and_records_the_fit(torus_fit, tmp_path):
+    _, bundle, _ = torus_fit
+    again = read_bundle(bundle.path)
+    manifest = again.manifest
+    assert manifest["detail"]["count"] == len(again.centers) > 1000
+    assert manifest["detail"]["sigma_world"] == pytest.approx(manifest["detail"]["sigma_normalised"] * again.scale)
+    assert manifest["fit"]["solver"]["relative_residual"] <= TINY.solver_tolerance
+    assert manifest["fit"]["projection"]["converged_fraction"] > 0.99
+    assert manifest["source"]["watertight"] is True
+    assert set(manifest["fit"]["timings_s"]) >= {"training", "detail", "quality"}
+
+
+def test_F_vanishes_at_the_centres(torus_fit):
+    _, bundle, _ = torus_fit
+    _, full, _ = _fields(bundle)
+    values, _ = full(bundle.centers)
+    # float32 weights and network: a few 1e-6 of the solver's 1e-6 relative residual
+    assert np.abs(values).max() < 2e-5
+
+
+def test_detail_field_corrects_the_network_on_fresh_surface_points(torus_fit):
+    mesh, bundle, _ = torus_fit
+    network, full, _ = _fields(bundle)
+    surface = random_surface_points(mesh, 5000, seed=11)
+    f_values, _ = network(surface)
+    F_values, _ = full(surface)
+    assert np.abs(F_values).mean() < 0.25 * np.abs(f_values).mean()
+    quality = bundle.manifest["quality"]
+    assert quality["surface_abs_F"]["mean"] < quality["network_surface_abs_f"]["mean"]
+    assert quality["sign_agreement"] > 0.97
+    assert quality["max_grad_outside_support"] <= 1.0 + 1e-4
+
+
+def test_lipschitz_bound_holds_on_dense_samples(torus_fit):
+    mesh, bundle, _ = torus_fit
+    _, full, detail = _fields(bundle)
+    rng = np.random.default_rng(3)
+    near = random_surface_points(mesh, 40000, seed=4) + rng.normal(0, bundle.sigma, size=(40000, 3))
+    _, gradient = full(near)
+    norms = np.linalg.norm(gradient, axis=1)
+    assert norms.max() <= bundle.lipschitz_bound
+    # difference quotients too (the gradient is exact only where F is smooth)
+    step = rng.normal(size=(40000, 3))
+    step *= (bundle.sigma * rng.uniform(0.01, 1.0, size=(40000, 1))) / np.linalg.norm(step, axis=1, keepdims=True)
+    a, _ = full(near)
+    b, _ = full(near + step)
+    assert (np.abs(a - b) / np.linalg.norm(step, axis=1)).max() <= bundle.lipschitz_bound
+
+
+def test_zero_set_stays_close_to_the_mesh(torus_fit):
+    mesh, bundle, _ = torus_fit
+    quality = bundle.manifest["quality"]["zero_set_to_mesh"]
+    assert quality["points"] > 1000
+    assert quality["p99"] < 0.05
+
+
+def test_same_seed_same_bundle(tmp_path):
+    mesh = procedural_mesh("sphere")
+    config = TINY.replace(samples=8000, epochs=2, centers=1500, quality_samples=1000)
+    first = fit_mesh(mesh, tmp_path / "a", config).bundle
+    second = fit_mesh(mesh, tmp_path / "b", config).bundle
+    assert first.manifest["network"]["sha256"] == second.manifest["network"]["sha256"]
+    assert first.manifest["detail"]["sha256"] == second.manifest["detail"]["sha256"]
+    third = fit_mesh(mesh, tmp_path / "c", config.replace(seed=1)).bundle
+    assert third.manifest["network"]["sha256"] != first.manifest["network"]["sha256"]
+
+
+def test_partial_field_leaves_F_equal_to_f_outside_the_region(tmp_path):
+    mesh = procedural_mesh("torus")
+    # world coordinates: the box covers the +x part of the torus only
+    lower = mesh.center + mesh.scale * np.array([0.3, -1.0, -1.0])
+    upper = mesh.center + mesh.scale * np.array([1.0, 1.0, 1.0])
+    config = TINY.replace(epochs=3, region_box=tuple(lower) + tuple(upper))
+    bundle = fit_mesh(mesh, tmp_path / "partial", config).bundle
+    assert bundle.centers[:, 0].min() >= 0.3 - 1e-6
+    assert bundle.manifest["detail"]["region_box_world"] == pytest.approx(list(config.region_box))
+    network, full, detail = _fields(bundle)
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1.1, 1.1, size=(20000, 3))
+    far = points[points[:, 0] < 0.3 - bundle.sigma]
+    assert np.array_equal(full(far)[0], network(far)[0])
+    inside = random_surface_points(mesh, 4000, seed=1)
+    inside = inside[inside[:, 0] > 0.3 + bundle.sigma]
+    assert np.abs(full(inside)[0]).mean() < 0.3 * np.abs(network(inside)[0]).mean()
+
+
+def test_cancel_stops_the_fit_and_writes_nothing(tmp_path):
+    mesh = procedural_mesh("sphere")
+    reporter = Reporter(should_stop=lambda: reporter.stage == "training")
+    with pytest.raises(FitCancelled):
+        fit_mesh(mesh, tmp_path / "never", TINY, reporter=reporter)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _sphere_field(points):
+    points = np.asarray(points, dtype=np.float64)
+    norm = np.linalg.norm(points, axis=1)
+    return norm - 0.5, points / norm[:, None]
+
+
+def test_safe_projection_lands_on_the_nearest_part_of_the_zero_set():
+    rng = np.random.default_rng(0)
+    start = rng.normal(size=(2000, 3))
+    start *= rng.uniform(0.05, 1.5, size=(2000, 1)) / np.linalg.norm(start, axis=1, keepdims=True)
+    # the field is evaluated in float32, like the ONNX network
+    result = project_to_zero_set(_sphere_field, start, tolerance=1e-6)
+    assert result.converged.all()
+    assert np.allclose(np.linalg.norm(result.points, axis=1), 0.5, atol=1e-6)
+    assert np.allclose(result.distances, np.abs(np.linalg.norm(start, axis=1) - 0.5), atol=2e-6)
+    # the projection keeps direction: the nearest point, not some far part of the sphere
+    cosine = np.einsum("ij,ij->i", result.points, start) / (0.5 * np.linalg.norm(start, axis=1))
+    assert cosine.min() > 1 - 1e-6
+
+
+def test_rbf_matrix_matches_dense_definition_and_solve_interpolates():
+    from scipy.spatial.distance import cdist
+
+    from service.core.kernels import phi
+
+    rng = np.random.default_rng(1)
+    centers = rng.uniform(-1, 1, size=(400, 3))
+    for kernel in ("quadratic", "wendland-c2"):
+        matrix = rbf_matrix(centers, 0.4, kernel)
+        dense = phi(cdist(centers, centers) / 0.4, kernel)
+        assert np.allclose(matrix.toarray(), dense, atol=1e-12)
+        rhs = rng.normal(size=400)
+        solve = solve_weights(matrix, rhs, tolerance=1e-8)
+        assert np.linalg.norm(dense @ solve.weights - rhs) <= 1e-8 * np.linalg.norm(rhs) * 1.01
+        detail = DetailField(centers, solve.weights, 0.4, kernel, index="kdtree")
+        assert np.allclose(detail.evaluate(centers), rhs, atol=1e-6)
+
+
+def test_lipschitz_bound_bounds_the_detail_gradient():
+    rng = np.random.default_rng(2)
+    centers = rng.uniform(-1, 1, size=(300, 3))
+    weights = rng.normal(size=300)
+    bound = lipschitz_bound(centers, weights, 0.3, "wendland-c2")
+    detail = DetailField(centers, weights, 0.3, "wendland-c2")
+    _, gradient = detail.evaluate(rng.uniform(-1.3, 1.3, size=(50000, 3)), gradient=True)
+    # K bounds |grad f + grad d| <= 1 + |grad d|
+    assert np.linalg.norm(gradient, axis=1).max() <= bound - 1.0
+
+
+def test_pruning_drops_small_and_isolated_centres():
+    centers = np.array([[0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [5, 5, 5], [0.5, 0.5, 0.5]], dtype=float)
+    weights = np.array([1.0, 1e-6, 1.0, 1.0, 1.0])
+    keep = prune_mask(centers, weights, sigma=0.2, threshold=1e-3)
+    assert keep.tolist() == [True, False, True, False, False]
+
+
+def test_pruning_keeps_accuracy(tmp_path, torus_fit):
+    mesh, full_bundle, _ = torus_fit
+    weights = np.abs(full_bundle.weights)
+    threshold = float(np.quantile(weights, 0.3))
+    pruned = fit_mesh(mesh, tmp_path / "pruned", TINY.replace(prune=threshold)).bundle
+    assert len(pruned.centers) < 0.8 * len(full_bundle.centers)
+    assert pruned.manifest["fit"]["pruning"]["relative_residual"] <= TINY.solver_tolerance
+    surface = random_surface_points(mesh, 5000, seed=8)
+    error_full = np.abs(_fields(full_bundle)[1](surface)[0]).mean()
+    error_pruned = np.abs(_fields(pruned)[1](surface)[0]).mean()
+    error_network = np.abs(_fields(pruned)[0](surface)[0]).mean()
+    assert error_pruned < 3 * error_full
+    assert error_pruned < 0.5 * error_network
+    assert np.abs(mesh_distance(mesh.trimesh, pruned.centers)).max() < 1e-5
