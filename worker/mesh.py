@@ -53,11 +53,18 @@ class NormalisedMesh:
 def _load_any(data: bytes, file_type: str) -> trimesh.Trimesh:
     import io
 
-    loaded = trimesh.load(io.BytesIO(data), file_type=file_type, force="mesh", process=True)
+    # process=False first: processing silently drops NaN vertices and the
+    # faces using them, and a mesh with NaNs must be refused, not repaired.
+    loaded = trimesh.load(io.BytesIO(data), file_type=file_type, force="mesh", process=False)
     if isinstance(loaded, trimesh.Scene):
         loaded = loaded.to_mesh()
     if not isinstance(loaded, trimesh.Trimesh):
         raise MeshError(f"file holds no triangle mesh (got {type(loaded).__name__})")
+    if not np.isfinite(np.asarray(loaded.vertices, dtype=np.float64)).all():
+        raise MeshError("mesh has NaN or infinite vertex coordinates")
+    # merge duplicated vertices (texture seams) so watertightness is judged on geometry
+    loaded.merge_vertices(merge_tex=True, merge_norm=True)
+    loaded.remove_unreferenced_vertices()
     return loaded
 
 
@@ -98,8 +105,8 @@ def load_mesh_bytes(data: bytes, file_name: str) -> NormalisedMesh:
     lower, upper = used.min(axis=0), used.max(axis=0)
     extent = upper - lower
     longest = float(extent.max())
-    if longest <= 0.0 or np.sort(extent)[1] <= 1e-9 * longest:
-        raise MeshError("mesh bounding box is degenerate (a point, line or plane)")
+    if longest <= 0.0 or extent.min() <= 1e-6 * longest:
+        raise MeshError("mesh bounding box is degenerate (flat: a point, line or plane has no inside)")
     areas = trimesh.triangles.area(vertices[faces])
     if float(areas.sum()) <= 0.0:
         raise MeshError("mesh faces have zero total area")

@@ -1,0 +1,99 @@
+"""`lipsdf fit` on the command line: bad input exits non-zero and writes nothing."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from worker.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_ARGS = ["--samples", "8000", "--epochs", "2", "--layers", "3", "--width", "16", "--centers", "800", "--quiet"]
+
+
+def _write(path: Path, content) -> Path:
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    return path
+
+
+@pytest.fixture
+def sphere_file(tmp_path):
+    return _write(tmp_path / "ball.stl", trimesh.creation.icosphere(2).export(file_type="stl"))
+
+
+def _bad_meshes(tmp_path):
+    flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2]])
+    return {
+        "missing": (tmp_path / "nope.obj", "cannot read"),
+        "empty": (_write(tmp_path / "empty.obj", b""), "empty"),
+        "no faces": (_write(tmp_path / "points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"), "no faces"),
+        "nan": (_write(tmp_path / "nan.obj", "v 0 0 0\nv nan 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n"), "NaN|infinite|no faces"),
+        "flat": (_write(tmp_path / "flat.ply", flat.export(file_type="ply")), "degenerate"),
+        "garbage": (_write(tmp_path / "junk.glb", b"\x00\x01garbage" * 10), "cannot read|no triangle|no faces"),
+        "format": (_write(tmp_path / "mesh.xyz", "1 2 3\n"), "unsupported"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "no faces", "nan", "flat", "garbage", "format"])
+def test_bad_mesh_exits_1_with_one_line_and_writes_nothing(tmp_path, capsys, case):
+    path, reason = _bad_meshes(tmp_path)[case]
+    out = tmp_path / "store" / "model"
+    assert main(["fit", str(path), "--out", str(out), *TINY_ARGS]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("lipsdf fit: error:")
+    import re
+
+    assert re.search(reason, err[0]), err[0]
+    assert not (tmp_path / "store").exists()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        ["--kernel", "gauss"],
+        ["--preset", "slow"],
+        ["--epochs", "0"],
+        ["--centers", "-5"],
+        ["--support-scale", "0"],
+        ["--device", "tpu"],
+        ["--region-box", "1", "1", "1", "0", "0", "0"],
+        ["--epochs", "many"],
+    ],
+)
+def test_bad_options_exit_2(tmp_path, capsys, sphere_file, options):
+    out = tmp_path / "model"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", str(sphere_file), "--out", str(out), *TINY_ARGS, *options])
+    assert exit_info.value.code == 2
+    assert "error" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_refuses_to_replace_a_directory_that_is_not_a_bundle(tmp_path, capsys, sphere_file):
+    out = tmp_path / "documents"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    assert main(["fit", str(sphere_file), "--out", str(out), *TINY_ARGS]) == 1
+    assert (out / "thesis.tex").read_text() == "precious"
+
+
+def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
+    out = tmp_path / "store" / "ball"
+    result = subprocess.run(
+        [sys.executable, "-m", "worker.cli", "fit", str(sphere_file), "--out", str(out), *TINY_ARGS,
+         "--kernel", "wendland-c2", "--seed", "3"],
+        cwd=REPO, capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    assert result.returncode == 0, result.stderr
+    for key in ("sigma", "centres kept", "solver", "Lipschitz bound K", "|F| on surface", "zero set to mesh", "watertight"):
+        assert key in result.stdout
+    from service.core.bundle import read_bundle
+
+    bundle = read_bundle(out)
+    assert bundle.kernel == "wendland-c2"
+    assert bundle.manifest["fit"]["config"]["seed"] == 3
+    assert np.isfinite(bundle.lipschitz_bound)
