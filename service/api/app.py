@@ -13,6 +13,7 @@ from service.core.store import ModelStore
 
 from .errors import install_error_handlers
 from .routes import router
+from .visual import router as visual_router
 
 DESCRIPTION = """Signed distance queries on fitted lipsdf models (1-Lipschitz network + RBF detail field).
 
@@ -48,4 +49,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.store = store
     install_error_handlers(app)
     app.include_router(router)
+    app.include_router(visual_router)
     return app
