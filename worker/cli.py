@@ -13,6 +13,8 @@ USAGE = """usage: lipsdf <command> [options]
 commands:
   fit     fit a mesh into a model bundle
   serve   serve a store of bundles over HTTP
+  mesh    extract a bundle's zero level set as a mesh (ply, obj, stl, glb)
+  plot    draw a bundle's field on a cutting plane into a PNG
 
 Run 'lipsdf <command> --help' for a command's options."""
 
@@ -31,6 +33,14 @@ def main(argv: list[str] | None = None) -> int:
         from service.cli import serve_main
 
         return serve_main(rest)
+    if command == "mesh":
+        from service.visual_cli import mesh_main
+
+        return mesh_main(rest)
+    if command == "plot":
+        from service.visual_cli import plot_main
+
+        return plot_main(rest)
     print(f"lipsdf: unknown command {command!r}\n{USAGE}", file=sys.stderr)
     return 2
 

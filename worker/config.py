@@ -22,14 +22,16 @@ class FitConfig:
     groupsort: bool = False  # GroupSort2 between layers (the paper's code); plain SLL otherwise
     # --- training ---
     epochs: int = 300  # passes over the samples
-    batch_size: int = 2048  # points per optimiser step
+    batch_size: int = 1000  # points per optimiser step
     muon_lr: float = 1e-4  # Muon learning rate for the square weight matrices
-    adam_lr: float = 1e-3  # AdamW learning rate for biases, q and the output layer
+    adam_lr: float = 1e-4  # AdamW learning rate for biases, q and the output layer
+    lr_decay: float = 0.0  # share of the steps at the end over which both learning rates decay linearly
     margin: float = 0.01  # hKR hinge margin m (normalised units)
     lambdas: tuple[float, ...] = (10.0, 100.0, 1000.0)  # hKR hinge weight, one per equal share of the epochs
     bf16: bool = False  # bf16 autocast of matmuls on CPU (AMX) / CUDA
     # --- detail field (paper 3.2-3.4) ---
     centers: int = 100_000  # RBF centres sampled on the surface
+    blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper) or wendland-c2
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
     min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
@@ -62,6 +64,8 @@ class FitConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not value > 0 or value != value or value == float("inf"):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.lr_decay, (int, float)) and 0.0 <= self.lr_decay <= 1.0):
+            raise ValueError("lr_decay must be in [0, 1]")
         if not 0.0 <= self.uniform_fraction <= 1.0:
             raise ValueError("uniform_fraction must be in [0, 1]")
         if not (isinstance(self.min_support_spacing, (int, float)) and 0.0 <= self.min_support_spacing < 100.0):
@@ -90,11 +94,21 @@ class FitConfig:
         return data
 
 
+PAPER = FitConfig()
+
+# Measured on 2 CPU cores (bench/results/fit.md): the number of optimiser steps
+# is what buys accuracy, so the presets keep small batches, train on fewer
+# samples for more epochs, and use a Muon learning rate ~100x the paper's
+# (which left |grad f| near 0.15 after 30 epochs and inflated sigma).
+DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3)
+FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
+
 PRESETS: dict[str, FitConfig] = {
-    # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, 100k centres.
-    "paper": FitConfig(),
-    "default": FitConfig(),
-    "fast": FitConfig(),
+    # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, batch 1000, Muon lr 1e-4,
+    # 100k centres.
+    "paper": PAPER,
+    "default": DEFAULT,
+    "fast": FAST,
 }
 
 

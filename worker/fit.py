@@ -225,7 +225,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
         box = np.asarray(config.region_box, dtype=np.float64)
         region = ((box[:3] - mesh.center) / mesh.scale, (box[3:] - mesh.center) / mesh.scale)
     reporter.update("detail", 0.0, f"placing {config.centers} centres")
-    centers = blue_noise_centers(tm, config.centers, rng, region=region)
+    centers = blue_noise_centers(tm, config.centers, rng, region=region, oversampling=4 if config.blue_noise else 1)
     if len(centers) < 2:
         raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
     projection = detail_fit.project_to_zero_set(

@@ -50,13 +50,16 @@ def make_optimizers(model: LipschitzSDF, config: FitConfig) -> list[torch.optim.
     return [muon, adam]
 
 
-def lr_factor(progress: float) -> float:
-    """Learning-rate multiplier: constant, then linear decay over the last 30%.
+def lr_factor(progress: float, decay: float) -> float:
+    """Learning-rate multiplier at ``progress`` (0..1 of the steps): constant, then
+    linear decay over the last ``decay`` share.
 
     The decay lets the final epochs settle the zero level set instead of
     jittering around it at full step size.
     """
-    return 1.0 if progress < 0.7 else max(0.02, (1.0 - progress) / 0.3)
+    if decay <= 0.0 or progress < 1.0 - decay:
+        return 1.0
+    return max(0.02, (1.0 - progress) / decay)
 
 
 @dataclass
@@ -110,7 +113,7 @@ def train_network(
         order = torch.randperm(count, generator=shuffler).to(device)
         epoch_loss = torch.zeros((), device=device)
         for step in range(steps_per_epoch):
-            factor = lr_factor(history.steps / total_steps)
+            factor = lr_factor(history.steps / total_steps, config.lr_decay)
             for opt, lrs in zip(optimizers, base_lrs):
                 for group, lr in zip(opt.param_groups, lrs):
                     group["lr"] = lr * factor

@@ -1,0 +1,125 @@
+"""Fit the shared meshes with the presets and write bench/results/fit.md.
+
+    python bench/fit.py                                   # fast + default on the four shared meshes
+    python bench/fit.py --presets default --meshes spot   # a subset
+    python bench/fit.py --variant bf16=1 --variant blue_noise=0 --meshes stanford-bunny --presets default
+
+Each ``--variant key=value`` adds a run of every preset with that config change (bf16 autocast, plain
+random centres, ...), so ablations are measured in the same process as their baseline. Bundles go to
+bench/out/<mesh>-<preset>[-variant] (git-ignored). Numbers are normalised units (longest bbox side = 2)
+unless marked world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from worker.config import preset  # noqa: E402
+from worker.fit import fit_file  # noqa: E402
+
+MESHES = ("stanford-bunny", "spot", "fandisk", "suzanne")
+GOALS = {"surface_mean": 3e-5, "surface_p99": 3e-4, "zero_set_p99": 1e-3}
+
+
+def _parse_variant(text: str) -> tuple[str, dict]:
+    changes = {}
+    for item in text.split(","):
+        key, value = item.split("=")
+        changes[key] = json.loads(value.lower()) if value.lower() in {"true", "false"} else json.loads(value)
+    if "bf16" in changes or "blue_noise" in changes or "groupsort" in changes:
+        changes = {k: bool(v) if k in {"bf16", "blue_noise", "groupsort"} else v for k, v in changes.items()}
+    return text.replace("=", "").replace(",", "-"), changes
+
+
+def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Path) -> dict:
+    config = preset(preset_name).replace(**changes)
+    destination = out_dir / f"{mesh_name}-{preset_name}{'-' + label if label else ''}"
+    started = time.perf_counter()
+    result = fit_file(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj", destination, config)
+    wall = time.perf_counter() - started
+    manifest = result.bundle.manifest
+    fit, quality, detail = manifest["fit"], manifest["quality"], manifest["detail"]
+    return {
+        "mesh": mesh_name, "preset": preset_name, "variant": label or "-",
+        "faces": manifest["source"]["faces"], "watertight": manifest["source"]["watertight"],
+        "wall_s": wall, "timings_s": fit["timings_s"],
+        "grad_f_surface_mean": fit["training"]["surface_grad_norm"]["mean"],
+        "distance_max": fit["projection"]["distance_normalised"]["max"],
+        "distance_p99": fit["projection"]["distance_normalised"]["p99"],
+        "sigma": detail["sigma_normalised"], "sigma_rule": detail["sigma_rule"],
+        "neighbours": detail["mean_neighbours"], "centres": detail["count"],
+        "cg_iterations": fit["solver"]["iterations"],
+        "surface": quality["surface_abs_F"], "surface_f": quality["network_surface_abs_f"],
+        "zero_set": quality["zero_set_to_mesh"], "sign": quality["sign_agreement"],
+        "far": quality["far_field_relative_error"], "K": manifest["lipschitz_bound"],
+        "bundle_bytes": quality["bundle_bytes"], "ratio": quality["compression_ratio"],
+    }
+
+
+def _g(value) -> str:
+    return "-" if value is None else f"{value:.2g}"
+
+
+def write_report(rows: list[dict], path: Path) -> None:
+    lines = [
+        "# Fit benchmark",
+        "",
+        f"`python bench/fit.py` on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"torch threads = all cores. Lengths in normalised units (longest bbox side = 2).",
+        "Goals for `default` (all meshes but suzanne): mean |F| on the surface <= 3e-5, p99 <= 3e-4, "
+        "zero-set-to-mesh p99 <= 1e-3, wall <= 300 s; `fast` <= 90 s.",
+        "",
+        "| mesh | preset | variant | wall s | train s | detail s | quality s | mean |grad f| | max dist | sigma | "
+        "neigh. | CG it. | |F| mean / p99 / max | |f| mean | zero set mean / p99 / max | sign | far rel. err mean | K | "
+        "bundle KB | ratio |",
+        "|" + "---|" * 20,
+    ]
+    for r in rows:
+        t = r["timings_s"]
+        lines.append(
+            f"| {r['mesh']} | {r['preset']} | {r['variant']} | {r['wall_s']:.0f} | {t.get('training', 0):.0f} | "
+            f"{t.get('detail', 0):.1f} | {t.get('quality', 0):.1f} | {r['grad_f_surface_mean']:.2f} | "
+            f"{r['distance_max']:.3g} | {r['sigma']:.3g} | {r['neighbours']:.0f} | {r['cg_iterations']} | "
+            f"{_g(r['surface']['mean'])} / {_g(r['surface']['p99'])} / {_g(r['surface']['max'])} | "
+            f"{_g(r['surface_f']['mean'])} | "
+            f"{_g(r['zero_set']['mean'])} / {_g(r['zero_set']['p99'])} / {_g(r['zero_set']['max'])} | "
+            f"{100 * r['sign']:.2f}% | {_g(r['far']['mean'])} | {r['K']:.3g} | {r['bundle_bytes'] / 1024:.0f} | "
+            f"{r['ratio']:.2f} |"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", nargs="+", default=["fast", "default"])
+    parser.add_argument("--meshes", nargs="+", default=list(MESHES))
+    parser.add_argument("--variant", action="append", default=[], help="key=value[,key=value] config change")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    parser.add_argument("--report", type=Path, default=ROOT / "bench" / "results" / "fit.md")
+    parser.add_argument("--json", type=Path, help="also dump the rows as JSON here")
+    args = parser.parse_args()
+    variants = [("", {})] + [_parse_variant(v) for v in args.variant]
+    rows = []
+    for mesh_name in args.meshes:
+        for preset_name in args.presets:
+            for label, changes in variants:
+                rows.append(run(mesh_name, preset_name, label, changes, args.out))
+                print(json.dumps(rows[-1]), flush=True)
+                write_report(rows, args.report)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
