@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 from concurrent.futures import ThreadPoolExecutor
 
@@ -146,3 +147,40 @@ def test_atomic_write_leaves_no_temporary(tmp_path):
     target = write_atomically(tmp_path / "sub" / "mesh.ply", b"abc")
     assert target.read_bytes() == b"abc"
     assert [p.name for p in target.parent.iterdir()] == ["mesh.ply"]
+
+
+def test_mesh_cli_writes_the_mesh(tmp_path, capsys):
+    from worker.cli import main
+
+    make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
+    out = tmp_path / "out" / "surface.obj"
+    assert main(["mesh", str(tmp_path / "sphere"), "--out", str(out), "--resolution", "20"]) == 0
+    assert "faces" in capsys.readouterr().out
+    mesh = trimesh.load(out, force="mesh")
+    assert np.abs(np.linalg.norm(mesh.vertices - CENTER, axis=1) - SPHERE_RADIUS * SCALE).max() < 0.15
+    assert main(["mesh", str(tmp_path / "sphere"), "--out", str(tmp_path / "s.stl"), "--resolution", "12",
+                 "--level", "0.1", "--no-detail", "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+
+
+@pytest.mark.parametrize(("arguments", "status", "message"), [
+    (["NOWHERE", "--out", "{tmp}/a.ply"], 1, "is not a directory"),
+    (["{bundle}", "--out", "{tmp}/a.fbx"], 2, "unknown mesh format"),
+    (["{bundle}", "--out", "{tmp}/a"], 2, "cannot tell the mesh format"),
+    (["{bundle}", "--out", "{tmp}/a.ply", "--format", "obj"], 2, "does not match"),
+    (["{bundle}", "--out", "{tmp}/a.ply", "--resolution", "1"], 2, "at least 2"),
+    (["{bundle}", "--out", "{tmp}/a.ply", "--level", "nan"], 2, "finite"),
+    (["{bundle}"], 2, "--out"),
+])
+def test_mesh_cli_refuses_bad_input(tmp_path, capsys, arguments, status, message):
+    from worker.cli import main
+
+    make_sphere_bundle(tmp_path / "sphere")
+    filled = [a.format(tmp=tmp_path, bundle=tmp_path / "sphere") for a in arguments]
+    with pytest.raises(SystemExit) if status == 2 else contextlib.nullcontext() as exited:
+        assert main(["mesh", *filled]) == status
+    if status == 2:
+        assert exited.value.code == 2
+    error = capsys.readouterr().err
+    assert error.startswith("lipsdf mesh: error:") and message in error
+    assert not list(tmp_path.glob("a*"))

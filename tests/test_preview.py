@@ -116,3 +116,21 @@ def test_quality_summary():
     assert "0.00013" in line and "99.77%" in line and "0.099" in line
     assert quality_summary({}) == "quality: not recorded"
     assert quality_summary({"quality": {"note": "analytic"}}) == "quality: analytic"
+
+
+def test_plot_cli(tmp_path, capsys):
+    from worker.cli import main
+
+    make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
+    out = tmp_path / "slices.png"
+    assert main(["plot", str(tmp_path / "sphere"), "--out", str(out), "--axis", "x", "--width", "640",
+                 "--height", "320", "--render-resolution", "16"]) == 0
+    assert decode(out.read_bytes()).shape == (320, 640, 3)
+    assert "written to" in capsys.readouterr().out
+    assert main(["plot", str(tmp_path / "missing"), "--out", str(tmp_path / "m.png")]) == 1
+    assert capsys.readouterr().err.startswith("lipsdf plot: error:")
+    for bad in (["--axis", "w"], ["--width", "10"], ["--offset", "inf"]):
+        with pytest.raises(SystemExit) as exited:
+            main(["plot", str(tmp_path / "sphere"), "--out", str(tmp_path / "b.png"), *bad])
+        assert exited.value.code == 2
+    assert not (tmp_path / "m.png").exists() and not (tmp_path / "b.png").exists()

@@ -61,6 +61,10 @@ LEAF_BLOCK_CELLS = 4
 # The bound holds for the exact network; its float32 evaluation is off by a
 # few 1e-7 normalised units. A block is culled only with this much to spare.
 ROUNDING_MARGIN_NORMALISED = 1e-5
+# When a level below the root culls less than this fraction of its blocks
+# (a poorly fitted network whose |F| is far below the distance), refining
+# costs more evaluations than it saves: the kept blocks are evaluated whole.
+MIN_CULLED_FRACTION = 0.1
 # Nodes per field evaluation batch: bounds the temporary coordinate arrays.
 EVALUATION_BATCH = 1 << 18
 # Value given to nodes of culled blocks (normalised units, times their sign):
@@ -278,7 +282,6 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
     lo, hi = _root_blocks(grid.cells, ROOT_BLOCK_CELLS)
     size = ROOT_BLOCK_CELLS
     culled_inside: list[tuple[np.ndarray, np.ndarray]] = []
-    kept_leaves: list[tuple[np.ndarray, np.ndarray]] = []
     tested = 0
     while lo.shape[0]:
         centres = grid.node_points(0.5 * (lo + hi))
@@ -291,8 +294,10 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
         culled_inside.append((lo[inside], hi[inside]))
         kept = ~culled
         lo, hi = lo[kept], hi[kept]
-        if size <= LEAF_BLOCK_CELLS:
-            kept_leaves.append((lo, hi))
+        # Root blocks are few and large, so nearly all are kept even for a
+        # good field: the culled fraction says something only below them.
+        hopeless = size < ROOT_BLOCK_CELLS and kept.mean() > 1.0 - MIN_CULLED_FRACTION
+        if size <= LEAF_BLOCK_CELLS or hopeless:
             break
         lo, hi = _split_blocks(lo, hi, size)
         size //= 2
@@ -302,19 +307,17 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
         for (x0, y0, z0), (x1, y1, z1) in zip(block_lo.tolist(), block_hi.tolist()):
             volume[x0:x1 + 1, y0:y1 + 1, z0:z1 + 1] = -CULLED_FILL
 
-    leaf_lo = np.concatenate([block[0] for block in kept_leaves]) if kept_leaves else np.zeros((0, 3), np.int64)
-    leaf_hi = np.concatenate([block[1] for block in kept_leaves]) if kept_leaves else np.zeros((0, 3), np.int64)
-    nodes = _block_nodes(grid, leaf_lo, leaf_hi)
+    nodes = _block_nodes(grid, lo, hi, size)
     _evaluate_nodes(sampler, grid, nodes, level_normalised, volume)
     stats = {"evaluated_nodes": int(nodes.size) + tested, "block_centres_tested": tested,
-             "kept_leaf_blocks": int(leaf_lo.shape[0])}
+             "kept_blocks": int(lo.shape[0]), "kept_block_cells": size}
     return volume, stats
 
 
-def _block_nodes(grid: Grid, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Sorted linear indices of every node of the blocks ``[lo, hi]`` (nodes shared by blocks once)."""
+def _block_nodes(grid: Grid, lo: np.ndarray, hi: np.ndarray, size: int) -> np.ndarray:
+    """Sorted linear indices of every node of the blocks ``[lo, hi]`` of nominal ``size`` voxels (shared nodes once)."""
     marked = np.zeros(grid.node_shape, dtype=bool)
-    span = LEAF_BLOCK_CELLS + 1
+    span = size + 1
     local = np.stack(np.meshgrid(*(np.arange(span),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     # Blocks at the grid's far faces are clipped: their nodes are clamped to hi.
     blocks_per_batch = max(1, EVALUATION_BATCH // local.shape[0])
