@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from worker.config import preset  # noqa: E402
+from service.core.fit_config import preset  # noqa: E402
 from worker.fit import fit_file  # noqa: E402
 
 MESHES = ("stanford-bunny", "spot", "fandisk", "suzanne")

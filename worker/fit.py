@@ -24,9 +24,9 @@ from service.core.detail import DetailField
 from service.core.kernels import MAX_ABS_DPHI
 
 from . import detail as detail_fit
-from .config import FitConfig
+from service.core.fit_config import FitConfig
 from .export import build_onnx, onnx_session, verify_export
-from .mesh import NormalisedMesh, load_mesh
+from service.core.mesh_input import NormalisedMesh, load_mesh
 from .quality import quality_report
 from .sampling import balance_classes, blue_noise_centers, draw_training_points, sample_surface, winding_inside
 from .train import evaluate_network, resolve_device, train_network

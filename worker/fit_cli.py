@@ -14,7 +14,7 @@ from pathlib import Path
 from service.core.bundle import MANIFEST_FILE
 from service.core.kernels import KERNELS
 
-from .config import DEVICES, PRESETS, preset
+from service.core.fit_config import DEVICES, PRESETS, USER_OPTIONS, config_from_options
 
 EXIT_FAILED = 1
 EXIT_USAGE = 2
@@ -55,14 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     """The preset with every given option applied; raise ValueError if invalid."""
-    overrides = {
-        "samples": args.samples, "centers": args.centers, "epochs": args.epochs, "layers": args.layers,
-        "width": args.width, "groupsort": args.groupsort, "kernel": args.kernel,
-        "support_scale": args.support_scale, "prune": args.prune,
-        "region_box": tuple(args.region_box) if args.region_box else None,
-        "bf16": args.bf16, "seed": args.seed, "device": args.device, "threads": args.threads,
-    }
-    return preset(args.preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
+    return config_from_options({"preset": args.preset, **{name: getattr(args, name) for name in USER_OPTIONS}})
 
 
 class _Bars:
@@ -154,7 +147,7 @@ def fit_main(argv: list[str]) -> int:
         parser.error(str(exc))
     out = Path(args.out)
     from .fit import FitError, Reporter, fit_file
-    from .mesh import MeshError
+    from service.core.mesh_input import MeshError
 
     bars = _Bars(enabled=not args.quiet)
     try:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .config import FitConfig
+from service.core.fit_config import FitConfig
 from .network import LipschitzSDF
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from service.core.kernels import KERNELS
+from .kernels import KERNELS
 
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -117,3 +117,40 @@ def preset(name: str) -> FitConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
     return PRESETS[name]
+
+
+# Options a user may set, by the CLI or in a fit job's JSON, with their types.
+USER_OPTIONS = {
+    "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
+    "kernel": str, "support_scale": float, "prune": float, "region_box": list, "bf16": bool,
+    "seed": int, "device": str, "threads": int,
+}
+
+
+def config_from_options(options: dict | None) -> FitConfig:
+    """A validated FitConfig from ``{"preset": ..., option: value}`` (CLI flags or job JSON).
+
+    Same rules for both: unknown names, wrong types and out-of-range values
+    raise ValueError naming the option.
+    """
+    options = dict(options or {})
+    base = preset(options.pop("preset", "default"))
+    unknown = sorted(set(options) - set(USER_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown option(s) {', '.join(unknown)}; expected preset or {', '.join(USER_OPTIONS)}")
+    changes = {}
+    for name, value in options.items():
+        if value is None:
+            continue
+        kind = USER_OPTIONS[name]
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if kind is list:
+            if not isinstance(value, (list, tuple)) or len(value) != 6 or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                raise ValueError("region_box must be 6 numbers XMIN YMIN ZMIN XMAX YMAX ZMAX")
+            value = tuple(float(v) for v in value)
+        elif not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ValueError(f"{name} must be of type {kind.__name__}, got {value!r}")
+        changes[name] = value
+    return base.replace(**changes).validate()
