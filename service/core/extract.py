@@ -57,7 +57,7 @@ MIN_RESOLUTION = 2
 # Block sizes of the culling hierarchy, in voxels a side (powers of two; the
 # root tiles the grid, each kept block splits in eight until the leaf size).
 ROOT_BLOCK_CELLS = 32
-LEAF_BLOCK_CELLS = 4
+LEAF_BLOCK_CELLS = 2
 # The bound holds for the exact network; its float32 evaluation is off by a
 # few 1e-7 normalised units. A block is culled only with this much to spare.
 ROUNDING_MARGIN_NORMALISED = 1e-5
@@ -256,7 +256,9 @@ def _evaluate_nodes(sampler: FieldSampler, grid: Grid, linear: np.ndarray, level
 
 def _dense_volume(sampler: FieldSampler, grid: Grid, level_normalised: float) -> tuple[np.ndarray, dict]:
     volume = np.empty(grid.node_shape, dtype=np.float32)
-    _evaluate_nodes(sampler, grid, np.arange(grid.node_count, dtype=np.int64), level_normalised, volume)
+    for start in range(0, grid.node_count, EVALUATION_BATCH):
+        batch = np.arange(start, min(start + EVALUATION_BATCH, grid.node_count), dtype=np.int64)
+        _evaluate_nodes(sampler, grid, batch, level_normalised, volume)
     return volume, {"evaluated_nodes": grid.node_count}
 
 
