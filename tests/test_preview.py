@@ -134,3 +134,17 @@ def test_plot_cli(tmp_path, capsys):
             main(["plot", str(tmp_path / "sphere"), "--out", str(tmp_path / "b.png"), *bad])
         assert exited.value.code == 2
     assert not (tmp_path / "m.png").exists() and not (tmp_path / "b.png").exists()
+
+
+def test_preview_of_an_unwritten_bundle_goes_into_write_bundle(tmp_path):
+    """The fit-time path: render from the parts in memory, install it with the bundle in one step."""
+    from service.core.bundle import Bundle, write_bundle
+
+    written = make_sphere_bundle(tmp_path / "first", center=CENTER, scale=SCALE)
+    in_memory = Bundle(path=None, manifest=written.manifest, network=written.network, centers=written.centers,
+                       weights=written.weights)
+    png = render_preview_png(in_memory, width=600, height=300, **FAST)
+    write_bundle(tmp_path / "second", written.manifest, written.network, written.centers, written.weights,
+                 extra_files={PREVIEW_FILE: png})
+    assert (tmp_path / "second" / PREVIEW_FILE).read_bytes() == png
+    assert read_bundle(tmp_path / "second").name == "sphere"
