@@ -40,6 +40,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from .engine import DOMAIN_PADDING, SdfModel
@@ -244,6 +245,16 @@ def extraction_grid(model: SdfModel, resolution: int, level_world: float = 0.0) 
     return Grid(origin_world=origin, voxel_world=voxel, cells=cells)
 
 
+@numba.njit(cache=True, nogil=True)
+def _fill_blocks(volume, lo, hi, value):
+    """Set every node of the blocks [lo, hi] (inclusive node ranges) of a 3-D array to ``value``."""
+    for block in range(lo.shape[0]):
+        for x in range(lo[block, 0], hi[block, 0] + 1):
+            for y in range(lo[block, 1], hi[block, 1] + 1):
+                for z in range(lo[block, 2], hi[block, 2] + 1):
+                    volume[x, y, z] = value
+
+
 def _evaluate_nodes(sampler: FieldSampler, grid: Grid, linear: np.ndarray, level_normalised: float,
                     volume: np.ndarray) -> None:
     """Write ``field - level`` (float32, normalised units) at the nodes ``linear`` into ``volume``."""
@@ -306,30 +317,20 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
 
     volume = np.full(grid.node_shape, CULLED_FILL, dtype=np.float32)
     for block_lo, block_hi in culled_inside:
-        for (x0, y0, z0), (x1, y1, z1) in zip(block_lo.tolist(), block_hi.tolist()):
-            volume[x0:x1 + 1, y0:y1 + 1, z0:z1 + 1] = -CULLED_FILL
+        _fill_blocks(volume, block_lo, block_hi, np.float32(-CULLED_FILL))
 
-    nodes = _block_nodes(grid, lo, hi, size)
+    nodes = _block_nodes(grid, lo, hi)
     _evaluate_nodes(sampler, grid, nodes, level_normalised, volume)
     stats = {"evaluated_nodes": int(nodes.size) + tested, "block_centres_tested": tested,
              "kept_blocks": int(lo.shape[0]), "kept_block_cells": size}
     return volume, stats
 
 
-def _block_nodes(grid: Grid, lo: np.ndarray, hi: np.ndarray, size: int) -> np.ndarray:
-    """Sorted linear indices of every node of the blocks ``[lo, hi]`` of nominal ``size`` voxels (shared nodes once)."""
-    marked = np.zeros(grid.node_shape, dtype=bool)
-    span = size + 1
-    local = np.stack(np.meshgrid(*(np.arange(span),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    # Blocks at the grid's far faces are clipped: their nodes are clamped to hi.
-    blocks_per_batch = max(1, EVALUATION_BATCH // local.shape[0])
-    flat = marked.reshape(-1)
-    for start in range(0, lo.shape[0], blocks_per_batch):
-        block_lo = lo[start:start + blocks_per_batch, None, :]
-        block_hi = hi[start:start + blocks_per_batch, None, :]
-        indices = np.minimum(block_lo + local[None, :, :], block_hi).reshape(-1, 3)
-        flat[np.ravel_multi_index(indices.T, grid.node_shape)] = True
-    return np.flatnonzero(flat)
+def _block_nodes(grid: Grid, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sorted linear indices of every node of the blocks ``[lo, hi]`` (nodes shared by blocks once)."""
+    marked = np.zeros(grid.node_shape, dtype=np.bool_)
+    _fill_blocks(marked, lo, hi, True)
+    return np.flatnonzero(marked)
 
 
 def extract_mesh(model: SdfModel, resolution: int, *, level: float = 0.0, include_detail: bool = True,
