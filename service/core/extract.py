@@ -17,7 +17,9 @@ support (F = f is 1-Lipschitz there) and at least ``|F(c) - level| / K``
 inside it (with a local bound on ``|grad d|`` usually much tighter than the
 bundle's K), i.e. a block is kept whenever ``|F(c) - level| <= K h``, and
 whenever ``<= h`` where it misses the support. Only the nodes of the kept
-leaf blocks are evaluated; every other node of the volume is set to a
+leaf blocks are evaluated (or, for a poorly fitted network whose small |F|
+defeats the culling, of the kept blocks of the level where refining stopped
+paying, see ``MIN_CULLED_FRACTION``); every other node of the volume is set to a
 constant with the sign of its (sign-constant) culled block. Marching cubes
 then runs once on the whole volume: a voxel of a culled block has corners
 of one sign and yields nothing, a voxel of a kept block has its true corner
