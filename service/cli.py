@@ -20,6 +20,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--onnx-threads", type=int, metavar="N", help="onnxruntime threads per chunk (default: 1)")
     parser.add_argument("--max-points", type=int, metavar="N", help="most points per request (default: 2000000)")
     parser.add_argument("--max-loaded-models", type=int, metavar="N", help="models kept loaded (default: 4)")
+    parser.add_argument("--workers", type=int, metavar="N",
+                        help="embedded worker processes running fit jobs (default: 1)")
+    parser.add_argument("--no-worker", dest="workers", action="store_const", const=0,
+                        help="start no worker: fit jobs wait for a separate `lipsdf worker --store DIR`")
     parser.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"],
                         help="log level (default: info)")
     return parser

@@ -45,3 +45,12 @@ class Settings(BaseSettings):
                                   description="Largest uncompressed bundle accepted from an upload.")
     max_loaded_models: int = Field(4, ge=1, description="Models kept loaded in memory (least recently used evicted).")
     log_level: str = Field("info", description="uvicorn log level.")
+    # --- fit jobs (docs/jobs.md) ---
+    workers: int = Field(1, ge=0, description="Embedded worker processes started with the service (0: none; "
+                                              "run `lipsdf worker --store DIR` elsewhere).")
+    worker_concurrency: int = Field(1, ge=1, description="Fits each worker process runs at once.")
+    job_max_upload_bytes: int = Field(256 * 1024 * 1024, ge=1024, description="Largest mesh upload (job submission body).")
+    job_max_queued: int = Field(100, ge=1, description="Most jobs waiting in the queue; more are refused with 429.")
+    job_max_attempts: int = Field(3, ge=1, description="Claims of a job whose worker keeps dying before it is failed.")
+    job_lease_s: float = Field(30.0, gt=0, description="Seconds a worker's claim lasts without a heartbeat.")
+    job_poll_s: float = Field(1.0, gt=0, description="Seconds an idle worker waits between looks at the queue.")

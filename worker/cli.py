@@ -1,4 +1,4 @@
-"""The ``lipsdf`` command: ``fit``, ``serve`` and (later) ``worker`` subcommands.
+"""The ``lipsdf`` command: ``fit``, ``serve``, ``worker``, ``mesh`` and ``plot`` subcommands.
 
 Heavy modules are imported only by the subcommand that needs them, so
 ``lipsdf serve`` runs in an image without torch.
@@ -12,7 +12,8 @@ USAGE = """usage: lipsdf <command> [options]
 
 commands:
   fit     fit a mesh into a model bundle
-  serve   serve a store of bundles over HTTP
+  serve   serve a store of bundles over HTTP (with an embedded worker for fit jobs)
+  worker  run the fit jobs queued in a store
   mesh    extract a bundle's zero level set as a mesh (ply, obj, stl, glb)
   plot    draw a bundle's field on a cutting plane into a PNG
 
@@ -33,6 +34,10 @@ def main(argv: list[str] | None = None) -> int:
         from service.cli import serve_main
 
         return serve_main(rest)
+    if command == "worker":
+        from worker.jobs import worker_main
+
+        return worker_main(rest)
     if command == "mesh":
         from service.visual_cli import mesh_main
 

@@ -6,12 +6,17 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
 from service.core.engine import EngineConfig
 from service.core.store import ModelStore
+from service.jobs import JobFiles, open_queue
+from service.jobs.service import JobLimits, JobService
+from service.jobs.supervisor import WorkerSupervisor
 
 from .errors import install_error_handlers
+from .jobs import router as jobs_router
 from .routes import router
 from .visual import router as visual_router
 
@@ -26,7 +31,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app serving the store named in ``settings``.
 
     One thread pool of ``settings.query_threads`` workers runs the chunks of
-    every query; it is shut down with the app.
+    every query; it is shut down with the app. ``settings.workers`` embedded
+    ``lipsdf worker`` processes run the fit jobs, started and stopped with
+    the app (never inside this process: the service does not import torch).
     """
     settings = settings or Settings()
     executor = ThreadPoolExecutor(settings.query_threads, thread_name_prefix="lipsdf-query")
@@ -39,15 +46,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_bundle_bytes=settings.max_bundle_bytes,
     )
 
+    jobs = JobService(open_queue(settings.store), JobFiles(settings.store),
+                      JobLimits(max_queued=settings.job_max_queued, max_attempts=settings.job_max_attempts))
+    supervisor = WorkerSupervisor(settings.store, settings.workers, concurrency=settings.worker_concurrency,
+                                  lease_s=settings.job_lease_s, poll_s=settings.job_poll_s)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        supervisor.start()
         yield
+        await run_in_threadpool(supervisor.stop)
         executor.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="lipsdf", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.store = store
+    app.state.jobs = jobs
+    app.state.workers = supervisor
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(visual_router)
+    app.include_router(jobs_router)
     return app

@@ -9,19 +9,24 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.core.errors import (InvalidBundle, InvalidInput, InvalidModelId, LipsdfError, ModelNotFound,
-                                 ModelUnavailable, PayloadTooLarge, UnsupportedMediaType)
+from service.core.errors import (FeatureUnavailable, InvalidBundle, InvalidInput, InvalidModelId, JobConflict,
+                                 JobNotFound, LipsdfError, ModelNotFound, ModelUnavailable, PayloadTooLarge,
+                                 QueueFull, UnsupportedMediaType)
 
 logger = logging.getLogger("lipsdf.service")
 
 STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
     ModelNotFound: 404,
+    JobNotFound: 404,
+    JobConflict: 409,
     PayloadTooLarge: 413,
     UnsupportedMediaType: 415,
     InvalidInput: 422,
     InvalidModelId: 422,
     InvalidBundle: 422,
+    QueueFull: 429,
     ModelUnavailable: 500,
+    FeatureUnavailable: 503,
 }
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
@@ -35,6 +40,8 @@ async def _domain_error(request: Request, exc: LipsdfError) -> JSONResponse:
     status = STATUS_BY_ERROR.get(type(exc), 500)
     # The rest of a refused body is not read: the connection cannot be reused.
     headers = {"Connection": "close"} if status == 413 else None
+    if isinstance(exc, QueueFull):
+        headers = {"Retry-After": str(exc.retry_after_s)}
     return error_response(status, exc.code, exc.message, headers)
 
 

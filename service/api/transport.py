@@ -148,22 +148,29 @@ async def read_npy(request: Request, limit: int, max_rows: int, columns: int) ->
 
 async def read_upload(request: Request, limit: int) -> tuple[bytes, dict[str, str]]:
     """The ``bundle`` file and the text fields of a multipart upload of at most ``limit`` bytes."""
+    _, data, fields = await read_file_upload(request, limit, "bundle", "the zipped bundle file")
+    return data, fields
+
+
+async def read_file_upload(request: Request, limit: int, file_field: str,
+                           what: str) -> tuple[str, bytes, dict[str, str]]:
+    """(file name, bytes, text fields) of a multipart upload of one file of at most ``limit`` bytes."""
     if media_type(request) != MULTIPART_TYPE:
-        raise UnsupportedMediaType(f"uploads must be {MULTIPART_TYPE} with a 'bundle' file")
+        raise UnsupportedMediaType(f"uploads must be {MULTIPART_TYPE} with a {file_field!r} file")
     parser = MultiPartParser(request.headers, limited_stream(request, limit), max_files=1, max_fields=8)
     try:
         form = await parser.parse()
     except MultiPartException as exc:
         raise InvalidInput(f"bad multipart body: {exc.message}") from None
     try:
-        upload = form.get("bundle")
+        upload = form.get(file_field)
         if not isinstance(upload, UploadFile):
-            raise InvalidInput("multipart field 'bundle' (the zipped bundle file) is required")
+            raise InvalidInput(f"multipart field {file_field!r} ({what}) is required")
         data = await upload.read()
         fields = {key: value for key, value in form.multi_items() if isinstance(value, str)}
     finally:
         await form.close()
-    return data, fields
+    return upload.filename or "", data, fields
 
 
 def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:

@@ -50,3 +50,29 @@ class PayloadTooLarge(LipsdfError):
 
 class UnsupportedMediaType(LipsdfError):
     code = "unsupported_media_type"
+
+
+class JobNotFound(LipsdfError):
+    code = "job_not_found"
+
+
+class JobConflict(LipsdfError):
+    """The job's state forbids the request (cancel a finished job, Idempotency-Key reused)."""
+
+    code = "job_conflict"
+
+
+class QueueFull(LipsdfError):
+    """Too many jobs are waiting; ``retry_after_s`` says when to try again."""
+
+    code = "queue_full"
+
+    def __init__(self, message: str, retry_after_s: int):
+        super().__init__(message)
+        self.retry_after_s = int(retry_after_s)
+
+
+class FeatureUnavailable(LipsdfError):
+    """This installation lacks what the request needs (e.g. trimesh for fit jobs)."""
+
+    code = "unavailable"
