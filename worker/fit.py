@@ -81,6 +81,7 @@ class Reporter:
 class FitResult:
     bundle: Bundle
     summary: dict
+    network: "torch.nn.Module"  # the trained LipschitzSDF (CPU), the reference the ONNX graph was checked against
 
 
 class _Timer:
@@ -340,7 +341,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     bundle = write_bundle(destination, manifest, network, centers32, weights32)
     timer.stop()
     reporter.update("writing", 1.0, "done")
-    return FitResult(bundle=bundle, summary={"timings_s": {k: round(v, 3) for k, v in timer.seconds.items()}})
+    return FitResult(bundle=bundle, summary={"timings_s": {k: round(v, 3) for k, v in timer.seconds.items()}},
+                     network=model)
 
 
 def fit_file(path: str | Path, destination: str | Path, config: FitConfig, *,

@@ -1,0 +1,75 @@
+"""The query engine on a really fitted bundle agrees with the worker's torch model."""
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+import torch
+
+from service.core.bundle import read_bundle
+from service.core.detail import DetailField
+from service.core.engine import SdfModel
+from worker.fit import fit_mesh
+from worker.quality import mesh_distance
+
+from tests.worker_fixtures import TINY, procedural_mesh, random_surface_points
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    mesh = procedural_mesh("box")
+    result = fit_mesh(mesh, tmp_path_factory.mktemp("engine") / "box", TINY.replace(epochs=4))
+    executor = ThreadPoolExecutor(2)
+    model = SdfModel(read_bundle(result.bundle.path), executor)
+    yield mesh, result, model
+    executor.shutdown()
+
+
+def test_engine_matches_torch_network_plus_detail(fitted):
+    mesh, result, model = fitted
+    bundle = result.bundle
+    rng = np.random.default_rng(0)
+    normalised = np.concatenate([rng.uniform(-1.2, 1.2, size=(3000, 3)),
+                                 random_surface_points(mesh, 3000, seed=1) + rng.normal(0, 0.02, size=(3000, 3))])
+    world = mesh.center + mesh.scale * normalised
+    with torch.no_grad():
+        f, grad_f, margin = result.network.value_and_gradient(
+            torch.from_numpy(normalised.astype(np.float32)), return_kink_margin=True)
+    detail = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel, index="kdtree")
+    d, grad_d = detail.evaluate(normalised.astype(np.float32), gradient=True)
+    expected = mesh.scale * (f.numpy() + d)
+    distance, gradient = model.gradient(world)
+    assert np.allclose(model.value(world), expected, atol=2e-5 * mesh.scale)
+    assert np.allclose(distance, expected, atol=2e-5 * mesh.scale)
+    smooth = margin.numpy() > 1e-4
+    assert smooth.mean() > 0.9
+    assert np.allclose(gradient[smooth], (grad_f.numpy() + grad_d)[smooth], atol=1e-4)
+
+
+def test_closest_points_of_the_fitted_box_lie_on_the_mesh(fitted):
+    mesh, result, model = fitted
+    rng = np.random.default_rng(2)
+    start = random_surface_points(mesh, 2000, seed=3) + rng.normal(0, 0.03, size=(2000, 3))
+    points, _, converged = model.closest_point(mesh.center + mesh.scale * start)
+    assert converged.mean() > 0.99
+    landed = (points[converged] - mesh.center) / mesh.scale
+    # the box's zero set is within the tiny fit's surface error of the mesh
+    assert np.quantile(mesh_distance(mesh.trimesh, landed), 0.99) < 0.03
+
+
+def test_rays_towards_the_box_hit_it_from_outside(fitted):
+    mesh, _, model = fitted
+    targets = mesh.center + mesh.scale * random_surface_points(mesh, 500, seed=4)
+    origins = np.tile(mesh.center + mesh.scale * np.array([3.0, 2.5, 2.0]), (500, 1))
+    hits = model.raycast(origins, targets - origins)
+    hit, t, points = hits[0], hits[1], hits[2]
+    # rays aimed at silhouette edges may graze past the (rounded) tiny fit; those must be true misses
+    assert hit.mean() > 0.9
+    for index in np.flatnonzero(~hit):
+        direction = targets[index] - origins[index]
+        samples = origins[index] + np.linspace(0.0, 1.5, 5000)[:, None] * direction
+        assert model.value(samples).min() > 0.0
+    # a conservative march never goes past the first crossing, so never beyond the surface point aimed at
+    # (by more than the fit's surface error), and it stops on the zero set
+    assert (t[hit] <= np.linalg.norm(targets - origins, axis=1)[hit] + 0.03 * mesh.scale).all()
+    assert np.abs(model.value(points[hit])).max() < 1e-3 * mesh.scale
