@@ -3,6 +3,7 @@
     python bench/mesh.py BUNDLE [BUNDLE ...]                    # 64, 128, 256, 400; dense up to 128
     python bench/mesh.py bench/out/bunny-default --resolutions 128 256 400 --dense-max 256
     python bench/mesh.py --sphere                               # the analytic bumpy-sphere bundle
+    python bench/mesh.py --proxy 20x128                         # the same field at a fitted network's cost
 
 Every measurement runs in a fresh subprocess (one model load, a small warm-up
 extraction so numba and onnxruntime are initialised, then the timed one), so
@@ -68,6 +69,56 @@ def sphere_bundle(directory: Path) -> str:
     return str(directory / "bumpy-sphere")
 
 
+def proxy_network(layers: int, width: int) -> bytes:
+    """The exact sphere SDF of the test fixtures plus 0 x an MLP of ``layers`` x ``width``.
+
+    It costs about what a fitted network of that size costs per point (the
+    MLP is evaluated, then multiplied by zero), while its zero set and its
+    |F| are those of an exact SDF: a stand-in for a well-trained network.
+    """
+    import numpy as np
+    import onnx
+    from onnx import helper, numpy_helper
+
+    from tests.service_fixtures import sphere_network
+
+    sphere = onnx.load_model_from_string(sphere_network())
+    graph = sphere.graph
+    rng = np.random.default_rng(0)
+    previous, size = "points", 3
+    for layer in range(layers):
+        weight = (rng.normal(size=(size, width)) / np.sqrt(size)).astype(np.float32)
+        graph.initializer.append(numpy_helper.from_array(weight, f"w{layer}"))
+        graph.node.append(helper.make_node("MatMul", [previous, f"w{layer}"], [f"h{layer}"]))
+        graph.node.append(helper.make_node("Relu", [f"h{layer}"], [f"a{layer}"]))
+        previous, size = f"a{layer}", width
+    graph.initializer.append(numpy_helper.from_array(np.zeros((size, 1), np.float32), "w_out"))
+    graph.node.append(helper.make_node("MatMul", [previous, "w_out"], ["mlp_zero"]))
+    for node in graph.node:
+        if node.op_type == "Sub" and list(node.output) == ["value"]:
+            node.output[0] = "sphere_value"
+    graph.node.append(helper.make_node("Add", ["sphere_value", "mlp_zero"], ["value"]))
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def proxy_bundle(directory: Path, layers: int, width: int) -> str:
+    """The bumpy sphere (2000 centres) with the costly proxy network."""
+    import json as _json
+
+    from service.core.bundle import read_bundle, write_bundle
+
+    cheap = read_bundle(sphere_bundle(directory))
+    manifest = _json.loads(_json.dumps(cheap.manifest))
+    manifest["name"] = "proxy-sphere"
+    manifest["network"] = {"input": "points", "outputs": ["value", "gradient"],
+                           "architecture": "exact sphere + 0 x MLP", "layers": layers, "width": width}
+    write_bundle(directory / "proxy-sphere", manifest, proxy_network(layers, width), cheap.centers, cheap.weights)
+    return str(directory / "proxy-sphere")
+
+
 def _mib(kib: float) -> str:
     return f"{kib / 1024:.0f}"
 
@@ -115,6 +166,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("bundles", nargs="*", help="bundle directories")
     parser.add_argument("--sphere", action="store_true", help="also the analytic bumpy-sphere bundle")
+    parser.add_argument("--proxy", metavar="LAYERSxWIDTH",
+                        help="also the bumpy sphere with an MLP of that size evaluated (and multiplied by 0), "
+                             "e.g. 20x128: the cost of a fitted network with the field of an exact SDF")
     parser.add_argument("--resolutions", type=int, nargs="+", default=[64, 128, 256, 400])
     parser.add_argument("--dense-max", type=int, default=128, help="largest resolution run densely")
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
@@ -124,6 +178,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as scratch:
         if args.sphere:
             bundles.append(sphere_bundle(Path(scratch)))
+        if args.proxy:
+            layers, width = (int(part) for part in args.proxy.lower().split("x"))
+            bundles.append(proxy_bundle(Path(scratch), layers, width))
         if not bundles:
             parser.error("give at least one bundle, or --sphere")
         load = os.getloadavg()
