@@ -66,7 +66,8 @@ def build_mesh_parser() -> argparse.ArgumentParser:
                         help="voxels along the longest side of the padded bounding box (default: 256)")
     parser.add_argument("--level", type=_finite_float, default=0.0, metavar="L",
                         help="iso-value of F in world units (default: 0, the surface)")
-    parser.add_argument("--no-detail", action="store_true", help="extract the network f alone, without the detail field")
+    parser.add_argument("--no-detail", action="store_true",
+                        help="extract the network f alone, without the detail field")
     parser.add_argument("--dense", action="store_true",
                         help="evaluate every grid node instead of culling with the Lipschitz bound (slow; a check)")
     parser.add_argument("--threads", type=_positive_int, default=None, metavar="N",
