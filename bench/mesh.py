@@ -45,12 +45,15 @@ def child(bundle: str, resolution: int, dense: bool, threads: int) -> None:
     with ThreadPoolExecutor(threads) as executor:
         model = SdfModel(read_bundle(bundle), executor)
         extract_mesh(model, 8, dense=dense)
-        baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        before = resource.getrusage(resource.RUSAGE_SELF)
         started = time.perf_counter()
         mesh = extract_mesh(model, resolution, dense=dense)
         seconds = time.perf_counter() - started
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"seconds": seconds, "baseline_kib": baseline, "peak_kib": peak, "faces": len(mesh.faces),
+        after = resource.getrusage(resource.RUSAGE_SELF)
+    baseline, peak = before.ru_maxrss, after.ru_maxrss
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "baseline_kib": baseline, "peak_kib": peak,
+                      "faces": len(mesh.faces),
                       "vertices": len(mesh.vertices), "stage_seconds": mesh.stats["seconds"],
                       **{k: mesh.stats[k] for k in ("evaluated_nodes", "grid_nodes", "grid_cells", "method")}}))
 
@@ -132,10 +135,10 @@ def bench_bundle(bundle: str, resolutions: list[int], dense_max: int, threads: i
              f"({network.get('architecture', 'analytic')}), {manifest['detail'].get('count')} RBF centres, "
              f"sigma {manifest['detail']['sigma_normalised']:.3g} normalised, K {manifest['lipschitz_bound']:.3g}"
              + (f", mean |grad f| on the surface {grad:.3g}" if grad is not None else ""), "",
-             "| resolution | grid nodes | method | evaluations | share | time (s) | of which MC (s) | peak RSS (MiB) "
-             "| over baseline (MiB) | faces |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    dense_rate = None
+             "| resolution | grid nodes | method | evaluations | share | wall (s) | CPU (s) | of which MC (s) "
+             "| peak RSS (MiB) | over baseline (MiB) | faces |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    dense_rate = dense_cpu_rate = None
     for resolution in resolutions:
         first_line = len(lines)
         rows = [("narrow-band", measure(bundle, resolution, False, threads))]
@@ -144,16 +147,19 @@ def bench_bundle(bundle: str, resolutions: list[int], dense_max: int, threads: i
         for method, result in rows:
             if method == "dense":
                 dense_rate = result["seconds"] / result["grid_nodes"]
+                dense_cpu_rate = result["cpu_seconds"] / result["grid_nodes"]
             lines.append(
                 f"| {resolution} | {result['grid_nodes']:,} | {method} | {result['evaluated_nodes']:,} | "
                 f"{100 * result['evaluated_nodes'] / result['grid_nodes']:.1f}% | {result['seconds']:.2f} | "
-                f"{result['stage_seconds']['marching_cubes']:.2f} | {_mib(result['peak_kib'])} | "
+                f"{result['cpu_seconds']:.1f} | {result['stage_seconds']['marching_cubes']:.2f} | "
+                f"{_mib(result['peak_kib'])} | "
                 f"{_mib(result['peak_kib'] - result['baseline_kib'])} | {result['faces']:,} |")
         if resolution > dense_max and dense_rate is not None:
             nodes = rows[0][1]["grid_nodes"]
             volume_mib = nodes * 4 / 2**20
             lines.append(f"| {resolution} | {nodes:,} | dense (extrapolated) | {nodes:,} | 100% | "
-                         f"~{dense_rate * nodes:.0f} | - | - | ~{volume_mib:.0f} (volume) | - |")
+                         f"~{dense_rate * nodes:.0f} | ~{dense_cpu_rate * nodes:.0f} | - | - | "
+                         f"~{volume_mib:.0f} (volume) | - |")
         print("\n".join(lines[first_line:]), flush=True)
     return lines
 

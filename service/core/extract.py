@@ -64,9 +64,10 @@ LEAF_BLOCK_CELLS = 2
 # The bound holds for the exact network; its float32 evaluation is off by a
 # few 1e-7 normalised units. A block is culled only with this much to spare.
 ROUNDING_MARGIN_NORMALISED = 1e-5
-# When a level below the root culls less than this fraction of its blocks
-# (a poorly fitted network whose |F| is far below the distance), refining
-# costs more evaluations than it saves: the kept blocks are evaluated whole.
+# When the level before the leaves culls less than this fraction of its
+# blocks (a poorly fitted network whose |F| is far below the distance), the
+# last refinement costs more evaluations than it saves: the kept blocks are
+# evaluated whole.
 MIN_CULLED_FRACTION = 0.1
 # Nodes per field evaluation batch: bounds the temporary coordinate arrays.
 EVALUATION_BATCH = 1 << 18
@@ -309,9 +310,11 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
         culled_inside.append((lo[inside], hi[inside]))
         kept = ~culled
         lo, hi = lo[kept], hi[kept]
-        # Root blocks are few and large, so nearly all are kept even for a
-        # good field: the culled fraction says something only below them.
-        hopeless = size < ROOT_BLOCK_CELLS and kept.mean() > 1.0 - MIN_CULLED_FRACTION
+        # Testing the children costs 8 evaluations per kept block, against
+        # (size + 1)^3 nodes: negligible for large blocks (which are nearly
+        # all kept even for a good field), a third of the nodes at the last
+        # split. Only that split is skipped when culling is not paying.
+        hopeless = size <= 2 * LEAF_BLOCK_CELLS and kept.mean() > 1.0 - MIN_CULLED_FRACTION
         if size <= LEAF_BLOCK_CELLS or hopeless:
             break
         lo, hi = _split_blocks(lo, hi, size)
