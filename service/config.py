@@ -6,19 +6,40 @@ Command-line options of ``lipsdf serve`` override the environment.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
+def _cgroup_cpu_limit() -> int | None:
+    """CPUs allowed by the cgroup quota (``docker run --cpus``), which the affinity mask does not show."""
+    try:  # cgroup v2
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        if quota != "max":
+            return max(1, math.ceil(int(quota) / int(period)))
+        return None
+    except (OSError, ValueError):
+        pass
+    try:  # cgroup v1
+        quota = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_quota_us").read_text())
+        period = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_period_us").read_text())
+        return max(1, math.ceil(quota / period)) if quota > 0 and period > 0 else None
+    except (OSError, ValueError):
+        return None
+
+
 def _cpu_count() -> int:
+    """CPUs this process may use: its affinity mask, capped by a container's CPU quota."""
     try:
-        return len(os.sched_getaffinity(0))
+        cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+        cpus = os.cpu_count() or 1
+    limit = _cgroup_cpu_limit()
+    return min(cpus, limit) if limit else cpus
 
 
 class Settings(BaseSettings):
@@ -45,6 +66,15 @@ class Settings(BaseSettings):
                                   description="Largest uncompressed bundle accepted from an upload.")
     max_loaded_models: int = Field(4, ge=1, description="Models kept loaded in memory (least recently used evicted).")
     log_level: str = Field("info", description="uvicorn log level.")
+    log_format: Literal["json", "text"] = Field("json", description="Logs as one JSON object per line, or plain text.")
+    # --- security and connections (docs/deploy.md) ---
+    api_keys: SecretStr = Field(SecretStr(""), description="Comma-separated API keys; when set, every endpoint "
+                                                           "but /healthz needs `Authorization: Bearer <key>`.")
+    metrics_public: bool = Field(False, description="Serve /metrics without an API key.")
+    timeout_keep_alive_s: float = Field(5.0, gt=0, description="Idle keep-alive connections are closed after this.")
+    graceful_shutdown_s: float = Field(30.0, gt=0, description="On SIGTERM, in-flight requests get this long to finish.")
+    limit_concurrency: int | None = Field(None, ge=1, description="Connections or tasks at once; more get 503 "
+                                                                  "(default: unlimited).")
     # --- fit jobs (docs/jobs.md) ---
     workers: int = Field(1, ge=0, description="Embedded worker processes started with the service (0: none; "
                                               "run `lipsdf worker --store DIR` elsewhere).")

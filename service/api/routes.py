@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
 
+from .metrics import record_points
 from .queries import QUERIES, QuerySpec
 from .transport import JSON_TYPE, NPY_TYPE, NPZ_TYPE, media_type, read_json, read_npy, read_upload, respond
 
@@ -94,6 +95,7 @@ def _query_route(spec: QuerySpec):
         arrays, options = await _read_query(request, spec)
         model = await run_in_threadpool(store.get_model, model_id)
         outputs, present = await run_in_threadpool(spec.run, model, arrays, options)
+        record_points(spec.path, len(next(iter(arrays.values()))))
         return await respond(request, outputs, present)
 
     query.__name__ = spec.path.replace("-", "_")
