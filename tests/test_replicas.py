@@ -1,0 +1,102 @@
+"""Stateless replicas: two `lipsdf serve` processes on different ports share one store and answer identically."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from service.core.bundle import bundle_to_zip
+from tests.service_fixtures import bumpy_detail, free_port, make_sphere_bundle, npy_bytes, read_npz
+
+REPO = Path(__file__).resolve().parents[1]
+API_KEY = "replica-test-key"
+AUTH = {"Authorization": f"Bearer {API_KEY}"}
+
+
+@contextlib.contextmanager
+def serve_process(store: Path, log: Path):
+    """`lipsdf serve` in a child process on a free port, configured only through the environment."""
+    port = free_port()
+    env = {**os.environ, "LIPSDF_STORE": str(store), "LIPSDF_PORT": str(port), "LIPSDF_WORKERS": "0",
+           "LIPSDF_QUERY_THREADS": "1", "LIPSDF_API_KEYS": API_KEY, "LIPSDF_LOG_LEVEL": "warning"}
+    with log.open("wb") as stderr:
+        process = subprocess.Popen([sys.executable, "-m", "worker.cli", "serve"], cwd=REPO, env=env,
+                                   stdout=subprocess.DEVNULL, stderr=stderr)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"lipsdf serve did not start:\n{log.read_text()}")
+            time.sleep(0.1)
+        yield url
+    finally:
+        process.terminate()
+        process.wait(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def replicas(tmp_path_factory):
+    store = tmp_path_factory.mktemp("shared-store")
+    centers, weights, sigma = bumpy_detail(count=120)
+    make_sphere_bundle(store / "bumpy", name="bumpy", center=(1.0, 0.0, 0.0), scale=2.0, centers=centers,
+                       weights=weights, sigma=sigma)
+    logs = tmp_path_factory.mktemp("logs")
+    with serve_process(store, logs / "a.log") as first, serve_process(store, logs / "b.log") as second:
+        assert first != second
+        yield store, (first, second)
+
+
+def test_same_answers_bit_for_bit(replicas):
+    _, urls = replicas
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-1.5, 3.5, size=(500, 3))
+    rays = np.hstack([np.tile([[-4.0, 0.0, 0.0]], (64, 1)), rng.normal(size=(64, 3)) * [0.1, 1, 1] + [1, 0, 0]])
+    answers = []
+    for url in urls:
+        with httpx.Client(base_url=url, headers=AUTH, timeout=30) as client:
+            listing = client.get("/v1/models").json()
+            value = client.post("/v1/models/bumpy/gradient", content=npy_bytes(points),
+                                headers={"Content-Type": "application/x-npy", "Accept": "application/x-npz"})
+            raycast = client.post("/v1/models/bumpy/raycast", content=npy_bytes(rays),
+                                  headers={"Content-Type": "application/x-npy", "Accept": "application/x-npz"})
+            closest = client.post("/v1/models/bumpy/closest-point", json={"points": points[:50].tolist()})
+            assert value.status_code == raycast.status_code == closest.status_code == 200
+            answers.append((listing, read_npz(value.content), read_npz(raycast.content), closest.json()))
+    (listing_a, value_a, ray_a, closest_a), (listing_b, value_b, ray_b, closest_b) = answers
+    assert listing_a == listing_b
+    for a, b in ((value_a, value_b), (ray_a, ray_b)):
+        assert a.keys() == b.keys()
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name])
+    assert closest_a == closest_b
+    assert ray_a["hit"].any()
+
+
+def test_a_model_written_through_one_replica_is_served_by_the_other(replicas, tmp_path):
+    store, (first, second) = replicas
+    make_sphere_bundle(tmp_path / "ball", name="ball", scale=3.0)
+    upload = httpx.post(f"{first}/v1/models", files={"bundle": ("ball.zip", bundle_to_zip(tmp_path / "ball"))},
+                        data={"model_id": "ball"}, headers=AUTH, timeout=30)
+    assert upload.status_code == 201, upload.text
+    query = {"points": [[0.0, 0.0, 0.0], [6.0, 0.0, 0.0]]}
+    for url in (first, second):
+        response = httpx.post(f"{url}/v1/models/ball/value", json=query, headers=AUTH, timeout=30)
+        assert response.json()["distance"] == pytest.approx([-1.5, 4.5])
+    assert httpx.delete(f"{second}/v1/models/ball", headers=AUTH, timeout=30).status_code == 204
+    for url in (first, second):
+        assert httpx.post(f"{url}/v1/models/ball/value", json=query, headers=AUTH, timeout=30).status_code == 404
+    assert not (store / "ball").exists()
