@@ -66,7 +66,7 @@ def job(client: httpx.Client, job_id: str) -> dict:
 
 
 @contextlib.contextmanager
-def worker_process(store: Path, log: Path, *, lease_s: float = 2.0, poll_s: float = 0.1, worker_id: str | None = None):
+def worker_process(store: Path, log: Path, *, lease_s: float = 10.0, poll_s: float = 0.1, worker_id: str | None = None):
     """Run ``lipsdf worker`` on ``store`` in a child process (stderr to ``log``); yield the Popen."""
     command = [sys.executable, "-m", "worker.cli", "worker", "--store", str(store), "--lease-seconds", str(lease_s),
                "--poll-seconds", str(poll_s)]

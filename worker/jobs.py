@@ -14,8 +14,8 @@ go back to the queue without using up an attempt. A worker killed outright
 leaves its job running until the lease expires; the next claim (or API read)
 requeues it, up to the job's attempt cap (see service.jobs.queue).
 
-Torch and the fitting stack are imported on the first claimed job, so an
-idle worker starts in a fraction of a second.
+Torch and the fitting stack are imported once the first job is waiting, so
+an idle worker starts in a fraction of a second.
 """
 
 from __future__ import annotations
@@ -126,6 +126,8 @@ class JobWorker:
         self.poll_s = float(poll_s)
         self.parent_pid = parent_pid
         self.stopping = threading.Event()
+        self._stack_loaded = threading.Event()
+        self._stack_lock = threading.Lock()
 
     def stop(self) -> None:
         self.stopping.set()
@@ -153,10 +155,26 @@ class JobWorker:
         except Exception:
             logger.warning("worker %s: sweeping job files failed", self.worker_id, exc_info=True)
 
+    def _load_fitting_stack_when_needed(self) -> None:
+        """Import torch and the fit pipeline once a job is waiting, before claiming it.
+
+        Importing holds the interpreter for seconds at a time; done under a
+        lease it could starve the heartbeat and let a short lease lapse.
+        """
+        if self._stack_loaded.is_set() or not self.queue.counts()["queued"]:
+            return
+        with self._stack_lock:
+            if not self._stack_loaded.is_set():
+                import worker.fit  # noqa: F401, PLC0415
+                import service.core.mesh_input  # noqa: F401, PLC0415
+
+                self._stack_loaded.set()
+
     def _slot(self, index: int) -> None:
         slot_id = f"{self.worker_id}/{index}"
         while not self.stopping.is_set():
             try:
+                self._load_fitting_stack_when_needed()
                 claimed = self.queue.claim(slot_id, self.lease_s)
             except Exception:
                 logger.warning("worker %s: claiming failed; retrying", slot_id, exc_info=True)
@@ -202,8 +220,9 @@ class JobWorker:
                               reporter=Reporter(attempt.on_update, attempt.should_stop),
                               timings={"loading": time.perf_counter() - started})
             fit = result.bundle.manifest["fit"]
-            details = {"device": fit["device"], "threads": fit["threads"], "timings_s": fit["timings_s"],
-                       "worker_id": lease.worker_id}
+            # The summary's timings include writing the bundle, which the manifest cannot.
+            details = {"device": fit["device"], "threads": fit["threads"],
+                       "timings_s": result.summary.get("timings_s", fit["timings_s"]), "worker_id": lease.worker_id}
             if not self.queue.begin_install(lease):
                 return "finished but is no longer ours (cancelled or requeued): bundle discarded"
             install_directory(staging / job.model_id, self.store / job.model_id)

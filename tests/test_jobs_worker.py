@@ -1,0 +1,131 @@
+"""Fit jobs run by real worker processes through a real server: stages, cancel, killed workers, two workers."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import time
+
+import httpx
+import pytest
+
+from service.api import create_app
+from service.config import Settings
+from service.jobs import open_queue
+from worker.fit import STAGES
+
+from tests.jobs_fixtures import SLOW_OPTIONS, TINY_OPTIONS, job, sphere_ply, submit, wait_for, worker_process
+from tests.service_fixtures import running_server
+
+TERMINAL = {"succeeded", "failed", "cancelled"}
+
+
+@pytest.fixture(scope="module")
+def mesh() -> bytes:
+    return sphere_ply()
+
+
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory):
+    """A server with one embedded worker on a fresh store."""
+    store = tmp_path_factory.mktemp("embedded") / "store"
+    settings = Settings(store=store, query_threads=1, workers=1, job_poll_s=0.1, job_lease_s=5)
+    with running_server(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+        yield client, store
+
+
+def _follow(client: httpx.Client, job_id: str, timeout: float) -> list[dict]:
+    seen = []
+
+    def finished():
+        seen.append(job(client, job_id))
+        return seen[-1]["state"] in TERMINAL
+
+    wait_for(finished, timeout, interval=0.05, what=f"job {job_id} to finish")
+    return seen
+
+
+def test_a_job_follows_the_stages_to_a_queryable_model(embedded, mesh):
+    client, store = embedded
+    job_id = submit(client, mesh, TINY_OPTIONS, model_id="ball").json()["id"]
+    seen = _follow(client, job_id, timeout=120)
+    final = seen[-1]
+    assert final["state"] == "succeeded", final
+    progress = [body["progress"] for body in seen]
+    assert progress == sorted(progress) and progress[-1] == 1.0, "progress never decreases"
+    observed = list(dict.fromkeys(body["stage"] for body in seen if body["stage"]))
+    assert observed == [stage for stage in STAGES if stage in observed], f"stages out of order: {observed}"
+    assert {"training", "quality"} <= set(observed)
+    assert final["device"] == "cpu" and set(final["timings_s"]) == set(STAGES)
+    assert final["started"] and final["finished"] and final["attempts"] == 1 and final["error"] is None
+
+    manifest = client.get("/v1/models/ball").json()
+    assert manifest["name"] == "ball" and manifest["fit"]["config"]["epochs"] == TINY_OPTIONS["epochs"]
+    # Two epochs train a rough far field; the detail field makes the surface itself close.
+    points = [[0, 0, 0], [3, 0, 0], [1, 0, 0]]
+    distance = client.post("/v1/models/ball/value", json={"points": points}).json()["distance"]
+    assert distance[0] < 0 < distance[1] and abs(distance[2]) < 0.05
+    assert not list((store / ".jobs" / "uploads").iterdir()), "a finished job's mesh is removed"
+    assert not list((store / ".jobs" / "staging").iterdir())
+
+
+def test_cancel_a_running_job_stops_it_and_writes_nothing(embedded, mesh):
+    client, store = embedded
+    slow = submit(client, mesh, SLOW_OPTIONS, model_id="slow").json()["id"]
+    wait_for(lambda: job(client, slow)["stage"] == "training", 60, what="the slow job to train")
+    cancelled = client.delete(f"/v1/jobs/{slow}")
+    cancelled_at = time.time()
+    assert cancelled.status_code == 200 and cancelled.json()["state"] == "cancelled"
+    # The worker fits one job at a time: the next job starts once the cancelled fit has stopped.
+    follower = submit(client, mesh, TINY_OPTIONS, model_id="follower").json()["id"]
+    wait_for(lambda: job(client, follower)["state"] == "running", 10, what="the worker to stop the cancelled fit")
+    assert time.time() - cancelled_at < 6
+    assert job(client, slow)["state"] == "cancelled"
+    assert not (store / "slow").exists()
+    assert not (store / ".jobs" / "staging" / f"{slow}-1").exists()
+    assert client.delete(f"/v1/jobs/{follower}").status_code == 200
+
+
+def test_a_killed_worker_s_job_is_requeued_and_rerun_without_a_partial_model(tmp_path, mesh):
+    store = tmp_path / "store"
+    settings = Settings(store=store, query_threads=1, workers=0, job_max_attempts=3)
+    options = {**TINY_OPTIONS, "epochs": 6}
+    with running_server(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+        job_id = submit(client, mesh, options, model_id="phoenix").json()["id"]
+        with worker_process(store, tmp_path / "first.log", lease_s=2.0, worker_id="first") as first:
+            wait_for(lambda: job(client, job_id)["stage"] == "training", 60, interval=0.05, what="training")
+            os.kill(first.pid, signal.SIGKILL)
+            first.wait(timeout=10)
+        requeued = wait_for(lambda: (body := job(client, job_id))["state"] == "queued" and body, 10,
+                            what="the lease to expire")
+        assert "worker first/0 stopped responding" in requeued["message"]
+        assert not (store / "phoenix").exists() and client.get("/v1/models").json()["models"] == []
+        with worker_process(store, tmp_path / "second.log", worker_id="second"):
+            final = _follow(client, job_id, timeout=120)[-1]
+        assert final["state"] == "succeeded" and final["attempts"] >= 2, final
+        claims = [claim["worker_id"] for claim in open_queue(store).claims(job_id)]
+        assert claims[0] == "first/0" and claims[-1] == "second/0"
+        assert client.post("/v1/models/phoenix/value", json={"points": [[0, 0, 0]]}).status_code == 200
+
+
+def test_two_workers_never_run_the_same_job(tmp_path, mesh):
+    """Who ran what is the point here, so the jobs stop early: their region box holds no
+    surface, which fails each fit after training (the quality report, the slow part of a
+    tiny fit, is never reached) and exercises the failure path too."""
+    store = tmp_path / "store"
+    settings = Settings(store=store, query_threads=1, workers=0)
+    options = {**TINY_OPTIONS, "epochs": 1, "region_box": [5, 5, 5, 6, 6, 6]}
+    with running_server(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+        ids = [submit(client, mesh, options, model_id=f"m{i}").json()["id"] for i in range(6)]
+        logs = [tmp_path / "a.log", tmp_path / "b.log"]
+        with worker_process(store, logs[0], worker_id="a"), worker_process(store, logs[1], worker_id="b"):
+            finals = [_follow(client, job_id, timeout=240)[-1] for job_id in ids]
+        claimed = [re.findall(r"job (\w+) claimed", log.read_text()) for log in logs]
+    for final in finals:
+        assert final["state"] == "failed" and final["error"]["code"] == "fit_failed", final
+        assert "region box" in final["error"]["message"] and final["attempts"] == 1
+    assert sorted(claimed[0] + claimed[1]) == sorted(ids), "each job claimed once, by one worker"
+    assert claimed[0] and claimed[1], "both workers took jobs"
+    assert sorted(claim["job_id"] for claim in open_queue(store).claims()) == sorted(ids)
+    assert {p.name for p in store.iterdir()} == {".jobs"}, "failed fits leave no model"
