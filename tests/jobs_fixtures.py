@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
-
-import httpx
-import trimesh
+from typing import TYPE_CHECKING
 
 from service.jobs.model import JobSpec
+
+if TYPE_CHECKING:
+    import httpx
 
 # Fits in a few seconds on one core; the fast preset keeps its quality report.
 TINY_OPTIONS = {"preset": "fast", "samples": 8000, "epochs": 2, "layers": 3, "width": 16, "centers": 800,
@@ -24,6 +26,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def sphere_ply() -> bytes:
+    import trimesh  # noqa: PLC0415 - keeps the claim race test's spawned processes light
+
     return trimesh.creation.icosphere(subdivisions=2, radius=1.0).export(file_type="ply")
 
 
@@ -34,8 +38,6 @@ def spec(model_id: str = "m", fingerprint: str = "f", max_attempts: int = 3) -> 
 
 def submit(client: httpx.Client, mesh: bytes, options: dict | None = None, *, file_name: str = "sphere.ply",
            model_id: str | None = None, headers: dict | None = None, raw_options: str | None = None) -> httpx.Response:
-    import json
-
     data = {}
     if raw_options is not None:
         data["options"] = raw_options
