@@ -130,9 +130,10 @@ def bench_bundle(bundle: str, resolutions: list[int], dense_max: int, threads: i
     manifest = json.loads((Path(bundle) / "manifest.json").read_text())
     network = manifest["network"]
     grad = manifest.get("fit", {}).get("training", {}).get("surface_grad_norm", {}).get("mean")
-    lines = [f"### {Path(bundle).name}", "",
-             f"network {network.get('layers', '?')} x {network.get('width', '?')} "
-             f"({network.get('architecture', 'analytic')}), {manifest['detail'].get('count')} RBF centres, "
+    lines = [f"#### {Path(bundle).name}", "",
+             (f"network {network['layers']} x {network['width']} ({network.get('architecture')}), "
+              if "layers" in network else "analytic sphere network, ")
+             + f"{manifest['detail'].get('count')} RBF centres, "
              f"sigma {manifest['detail']['sigma_normalised']:.3g} normalised, K {manifest['lipschitz_bound']:.3g}"
              + (f", mean |grad f| on the surface {grad:.3g}" if grad is not None else ""), "",
              "| resolution | grid nodes | method | evaluations | share | wall (s) | CPU (s) | of which MC (s) "
@@ -190,7 +191,7 @@ def main() -> int:
         if not bundles:
             parser.error("give at least one bundle, or --sphere")
         load = os.getloadavg()
-        header = [f"## {time.strftime('%Y-%m-%d %H:%M')} on {platform.node()}: {os.cpu_count()} CPUs, "
+        header = [f"### {time.strftime('%Y-%m-%d %H:%M')} on {platform.node()}: {os.cpu_count()} CPUs, "
                   f"{args.threads} threads, load average {load[0]:.1f} at start", ""]
         sections = []
         for bundle in bundles:
