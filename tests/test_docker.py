@@ -205,3 +205,15 @@ def test_worker_image_has_the_fitting_stack_and_stops_on_sigterm(store_volume):
         podman("rm", "-f", container, check=False)
     assert exit_code == "0", logs
     assert "stopped" in logs
+
+
+def test_compose_runs_service_worker_and_redis_on_one_store():
+    import yaml
+
+    services = yaml.safe_load((REPO / "compose.yaml").read_text())["services"]
+    assert services["service"]["build"]["target"] == "service"
+    assert services["worker"]["build"]["target"] == "worker"
+    assert services["redis"]["image"].startswith("redis:")
+    for name in ("service", "worker"):
+        assert "store:/data/store" in services[name]["volumes"]
+        assert all(key.startswith("LIPSDF_") for key in services[name]["environment"])
