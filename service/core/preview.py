@@ -360,13 +360,6 @@ def figure_png(figure) -> bytes:
     return buffer.getvalue()
 
 
-def _model_of(source, executor) -> SdfModel:
-    if isinstance(source, SdfModel):
-        return source
-    bundle = source if isinstance(source, Bundle) else read_bundle(source)
-    return SdfModel(bundle, executor)
-
-
 def render_preview_png(source, *, model_id: str | None = None, axis: str = "z", offset: float = 0.0,
                        width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT,
                        slice_samples: int = DEFAULT_SLICE_SAMPLES,
@@ -376,7 +369,8 @@ def render_preview_png(source, *, model_id: str | None = None, axis: str = "z", 
     Parameters
     ----------
     source : SdfModel, Bundle or path
-      A loaded model, a validated bundle, or a bundle directory.
+      A loaded model, a validated bundle (it may be one held in memory, not
+      yet written), or a bundle directory.
     model_id : str, optional
       Shown in the title (default: the manifest's name).
     axis : str
@@ -398,12 +392,13 @@ def render_preview_png(source, *, model_id: str | None = None, axis: str = "z", 
     BundleError
       ``source`` is a path to a bad bundle.
     """
+    options = {"model_id": model_id, "axis": axis, "offset": offset, "width": width, "height": height,
+               "slice_samples": slice_samples, "render_resolution": render_resolution}
+    if isinstance(source, SdfModel):
+        return figure_png(build_preview_figure(source, **options)[0])
+    bundle = source if isinstance(source, Bundle) else read_bundle(source)
     with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="lipsdf-preview") as executor:
-        model = _model_of(source, executor)
-        figure, _ = build_preview_figure(model, model_id=model_id, axis=axis, offset=offset, width=width,
-                                         height=height, slice_samples=slice_samples,
-                                         render_resolution=render_resolution)
-        return figure_png(figure)
+        return figure_png(build_preview_figure(SdfModel(bundle, executor), **options)[0])
 
 
 def write_preview(bundle_directory: str | os.PathLike, **options) -> Path:
