@@ -169,3 +169,26 @@ def test_submissions_answer_503_without_trimesh(server, mesh, monkeypatch):
     assert response.status_code == 503, response.text
     assert "trimesh" in response.json()["error"]["message"]
     assert client.get("/healthz").status_code == 200
+
+
+def test_the_service_process_never_imports_torch_or_the_worker(tmp_path):
+    """Submitting a job checks the mesh with trimesh only; fits run in other processes."""
+    script = f"""
+import sys
+import httpx
+from service.api import create_app
+from service.config import Settings
+from tests.jobs_fixtures import TINY_OPTIONS, sphere_ply, submit
+from tests.service_fixtures import running_server
+with running_server(create_app(Settings(store={str(tmp_path / 'store')!r}, workers=1))) as url:
+    with httpx.Client(base_url=url) as client:
+        assert submit(client, sphere_ply(), TINY_OPTIONS).status_code == 202
+loaded = [name for name in sys.modules if name == "torch" or name.split(".")[0] == "worker"]
+assert not loaded, loaded
+"""
+    import subprocess
+
+    from tests.jobs_fixtures import REPO
+
+    result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr

@@ -27,12 +27,19 @@ def mesh() -> bytes:
 
 
 @pytest.fixture(scope="module")
-def embedded(tmp_path_factory):
-    """A server with one embedded worker on a fresh store."""
+def embedded_app(tmp_path_factory):
+    """A server with one embedded worker on a fresh store: (client, store, app)."""
     store = tmp_path_factory.mktemp("embedded") / "store"
     settings = Settings(store=store, query_threads=1, workers=1, job_poll_s=0.1, job_lease_s=5)
-    with running_server(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
-        yield client, store
+    app = create_app(settings)
+    with running_server(app) as url, httpx.Client(base_url=url, timeout=30) as client:
+        yield client, store, app
+
+
+@pytest.fixture
+def embedded(embedded_app):
+    client, store, _ = embedded_app
+    return client, store
 
 
 def _follow(client: httpx.Client, job_id: str, timeout: float) -> list[dict]:
@@ -85,6 +92,28 @@ def test_cancel_a_running_job_stops_it_and_writes_nothing(embedded, mesh):
     assert not (store / "slow").exists()
     assert not (store / ".jobs" / "staging" / f"{slow}-1").exists()
     assert client.delete(f"/v1/jobs/{follower}").status_code == 200
+
+
+def test_a_dead_embedded_worker_is_restarted(embedded_app):
+    _, _, app = embedded_app
+    [pid] = app.state.workers.pids()
+    os.kill(pid, signal.SIGKILL)
+    restarted = wait_for(lambda: [p for p in app.state.workers.pids() if p != pid], 15, what="a new worker")
+    assert len(restarted) == 1
+
+
+def test_a_worker_stopped_with_sigterm_puts_its_job_back(tmp_path, mesh):
+    store = tmp_path / "store"
+    with running_server(create_app(Settings(store=store, query_threads=1, workers=0))) as url, \
+            httpx.Client(base_url=url, timeout=30) as client:
+        job_id = submit(client, mesh, SLOW_OPTIONS, model_id="later").json()["id"]
+        with worker_process(store, tmp_path / "worker.log", worker_id="polite") as worker:
+            wait_for(lambda: job(client, job_id)["stage"] == "training", 60, interval=0.05, what="training")
+            worker.send_signal(signal.SIGTERM)
+            assert worker.wait(timeout=15) == 0
+        body = job(client, job_id)
+        assert body["state"] == "queued" and body["attempts"] == 0 and "shut down" in body["message"]
+        assert not (store / "later").exists()
 
 
 def test_a_killed_worker_s_job_is_requeued_and_rerun_without_a_partial_model(tmp_path, mesh):

@@ -55,8 +55,8 @@ class JobFiles:
         return name
 
     def upload_path(self, name: str) -> Path:
-        path = self.uploads / Path(name).name  # names are ours, but never follow a path out of the folder
-        return path
+        # Stored names are ours, but a path never leads out of the folder.
+        return self.uploads / Path(name).name
 
     def remove_upload(self, name: str) -> None:
         self.upload_path(name).unlink(missing_ok=True)

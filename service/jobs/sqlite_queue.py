@@ -24,8 +24,7 @@ from pathlib import Path
 
 from service.core.errors import JobConflict, JobNotFound, QueueFull
 
-from .model import (CANCELLED, ERROR_WORKER_LOST, FAILED, QUEUED, RUNNING, STATES, SUCCEEDED, Job, JobSpec,
-                    Lease)
+from .model import CANCELLED, ERROR_WORKER_LOST, FAILED, QUEUED, STATES, SUCCEEDED, Job, JobSpec, Lease
 from .queue import JobQueue
 
 SCHEMA_VERSION = 1
