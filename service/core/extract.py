@@ -298,6 +298,10 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
     lo, hi = _root_blocks(grid.cells, ROOT_BLOCK_CELLS)
     size = ROOT_BLOCK_CELLS
     culled_inside: list[tuple[np.ndarray, np.ndarray]] = []
+    # Centres of kept blocks that fall on a grid node (every unclipped block
+    # of 2 voxels or more): their tested values are node values, reused.
+    known_index: list[np.ndarray] = []
+    known_offset: list[np.ndarray] = []
     tested = 0
     while lo.shape[0]:
         centres = grid.node_points(0.5 * (lo + hi))
@@ -309,6 +313,9 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
         inside = culled & (offset < 0.0)
         culled_inside.append((lo[inside], hi[inside]))
         kept = ~culled
+        on_node = kept & ((lo + hi) % 2 == 0).all(axis=1)
+        known_index.append(np.ravel_multi_index(((lo[on_node] + hi[on_node]) // 2).T, grid.node_shape))
+        known_offset.append(offset[on_node])
         lo, hi = lo[kept], hi[kept]
         # Testing the children costs 8 evaluations per kept block, against
         # (size + 1)^3 nodes: negligible for large blocks (which are nearly
@@ -324,7 +331,10 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
     for block_lo, block_hi in culled_inside:
         _fill_blocks(volume, block_lo, block_hi, np.float32(-CULLED_FILL))
 
+    reused = np.concatenate(known_index) if known_index else np.zeros(0, np.int64)
+    volume.reshape(-1)[reused] = np.concatenate(known_offset) if known_offset else np.zeros(0)
     nodes = _block_nodes(grid, lo, hi)
+    nodes = nodes[~np.isin(nodes, reused)]
     _evaluate_nodes(sampler, grid, nodes, level_normalised, volume)
     stats = {"evaluated_nodes": int(nodes.size) + tested, "block_centres_tested": tested,
              "kept_blocks": int(lo.shape[0]), "kept_block_cells": size}
