@@ -333,18 +333,18 @@ def _narrow_band_volume(sampler: FieldSampler, grid: Grid, level_normalised: flo
 
     reused = np.concatenate(known_index) if known_index else np.zeros(0, np.int64)
     volume.reshape(-1)[reused] = np.concatenate(known_offset) if known_offset else np.zeros(0)
-    nodes = _block_nodes(grid, lo, hi)
-    nodes = nodes[~np.isin(nodes, reused)]
+    nodes = _block_nodes(grid, lo, hi, skip=reused)
     _evaluate_nodes(sampler, grid, nodes, level_normalised, volume)
     stats = {"evaluated_nodes": int(nodes.size) + tested, "block_centres_tested": tested,
              "kept_blocks": int(lo.shape[0]), "kept_block_cells": size}
     return volume, stats
 
 
-def _block_nodes(grid: Grid, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Sorted linear indices of every node of the blocks ``[lo, hi]`` (nodes shared by blocks once)."""
+def _block_nodes(grid: Grid, lo: np.ndarray, hi: np.ndarray, skip: np.ndarray) -> np.ndarray:
+    """Sorted linear indices of the nodes of the blocks ``[lo, hi]`` (shared nodes once), less those in ``skip``."""
     marked = np.zeros(grid.node_shape, dtype=np.bool_)
     _fill_blocks(marked, lo, hi, True)
+    marked.reshape(-1)[skip] = False
     return np.flatnonzero(marked)
 
 
