@@ -91,8 +91,11 @@ class _Attempt:
             return
         self._last_write = now
         details = {**self.details, "timings_s": self.timings} if stage_changed else None
-        if not self.queue.update_progress(self.lease, self.lease_s, stage, overall, message, details):
-            self.lost.set()
+        try:
+            if not self.queue.update_progress(self.lease, self.lease_s, stage, overall, message, details):
+                self.lost.set()
+        except Exception:  # a report that cannot be written must not fail the fit; the heartbeat keeps the lease
+            logger.warning("progress report for job %s failed", self.lease.job_id, exc_info=True)
 
     def close(self) -> None:
         self._done.set()

@@ -19,7 +19,7 @@ import time
 import uuid
 from pathlib import Path
 
-from .model import RUNNING, TERMINAL_STATES
+from .model import QUEUED, RUNNING
 from .queue import JobQueue
 
 JOBS_FOLDER = ".jobs"
@@ -78,11 +78,12 @@ class JobFiles:
             except OSError:
                 return False
 
-        active = {job.mesh_file for job in queue.list(limit=10**9) if job.state not in TERMINAL_STATES}
+        running_jobs = queue.list(RUNNING, limit=10**9)
+        active = {job.mesh_file for job in queue.list(QUEUED, limit=10**9) + running_jobs}
         for path in self.uploads.glob("*") if self.uploads.is_dir() else ():
             if path.name not in active and stale(path):
                 path.unlink(missing_ok=True)
-        running = {f"{job.id}-{job.attempts}" for job in queue.list(RUNNING, limit=10**9)}
+        running = {f"{job.id}-{job.attempts}" for job in running_jobs}
         for path in self.staging.glob("*") if self.staging.is_dir() else ():
             if path.name not in running and stale(path):
                 shutil.rmtree(path, ignore_errors=True)
