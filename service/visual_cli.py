@@ -114,7 +114,7 @@ def mesh_main(argv: list[str]) -> int:
     """Entry point of ``lipsdf mesh``; returns the exit status."""
     parser = build_mesh_parser()
     args = parser.parse_args(argv)
-    from service.core.errors import InvalidInput  # noqa: PLC0415
+    from service.core.errors import FeatureUnavailable, InvalidInput  # noqa: PLC0415
     from service.core.extract import extract_mesh, format_from_path, mesh_bytes, write_atomically  # noqa: PLC0415
 
     try:
@@ -134,6 +134,9 @@ def mesh_main(argv: list[str]) -> int:
                                 dense=args.dense)
         except InvalidInput as exc:
             parser.error(exc.message)
+        except FeatureUnavailable as exc:
+            print(f"lipsdf mesh: error: {exc.message}", file=sys.stderr)
+            return EXIT_FAILED
     try:
         write_atomically(args.out, mesh_bytes(mesh, mesh_format))
     except OSError as exc:
@@ -157,7 +160,7 @@ def plot_main(argv: list[str]) -> int:
     """Entry point of ``lipsdf plot``; returns the exit status."""
     parser = build_plot_parser()
     args = parser.parse_args(argv)
-    from service.core.errors import InvalidInput  # noqa: PLC0415
+    from service.core.errors import FeatureUnavailable, InvalidInput  # noqa: PLC0415
     from service.core.extract import write_atomically  # noqa: PLC0415
     from service.core.preview import render_preview_png  # noqa: PLC0415
 
@@ -172,6 +175,9 @@ def plot_main(argv: list[str]) -> int:
                                      width=args.width, height=args.height, render_resolution=args.render_resolution)
         except InvalidInput as exc:
             parser.error(exc.message)
+        except FeatureUnavailable as exc:
+            print(f"lipsdf plot: error: {exc.message}", file=sys.stderr)
+            return EXIT_FAILED
     try:
         write_atomically(args.out, png)
     except OSError as exc:

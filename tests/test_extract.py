@@ -119,6 +119,8 @@ def test_level_set_missing_the_grid_gives_an_empty_mesh(sphere):
     mesh = extract_mesh(sphere, 16, level=-5.0)
     assert mesh.vertices.shape == (0, 3) and mesh.faces.shape == (0, 3)
     assert mesh_bytes(mesh, "ply").startswith(b"ply")
+    for mesh_format in MESH_FORMATS:
+        assert mesh_bytes(mesh, mesh_format)
 
 
 @pytest.mark.parametrize("mesh_format", MESH_FORMATS)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import sys
 
 import numpy as np
 import pytest
@@ -123,3 +124,10 @@ def test_preview_errors(api):
     assert_error(api.get("/v1/models/sphere/preview.png", params={"width": 10}), 422, "invalid_input")
     assert_error(api.get("/v1/models/sphere/preview.png", params={"offset": "inf"}), 422, "invalid_input")
     assert_error(api.get("/v1/models/nothing/preview.png"), 404, "model_not_found")
+
+
+def test_missing_libraries_give_503(api, monkeypatch):
+    monkeypatch.setitem(sys.modules, "skimage.measure", None)
+    assert_error(api.get("/v1/models/sphere/mesh", params={"resolution": 8}), 503, "unavailable")
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
+    assert_error(api.get("/v1/models/sphere/preview.png", params={"axis": "z"}), 503, "unavailable")

@@ -35,8 +35,11 @@ normals (counter-clockwise seen from outside).
 from __future__ import annotations
 
 import contextlib
+import io
+import json
 import math
 import os
+import struct
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -46,7 +49,7 @@ import numba
 import numpy as np
 
 from .engine import DOMAIN_PADDING, SdfModel
-from .errors import InvalidInput
+from .errors import FeatureUnavailable, InvalidInput
 
 MESH_FORMATS = ("ply", "obj", "stl", "glb")
 MEDIA_TYPES = {
@@ -376,8 +379,14 @@ def extract_mesh(model: SdfModel, resolution: int, *, level: float = 0.0, includ
     ------
     InvalidInput
       Bad resolution or level.
+    FeatureUnavailable
+      scikit-image is not installed.
     """
-    from skimage.measure import marching_cubes  # noqa: PLC0415 - only needed here
+    try:
+        from skimage.measure import marching_cubes  # noqa: PLC0415 - only needed here
+    except ImportError:
+        raise FeatureUnavailable("mesh extraction needs scikit-image, which this installation lacks "
+                                 "(pip install scikit-image)") from None
 
     level = _check_level(level)
     grid = extraction_grid(model, resolution, level)
@@ -421,13 +430,80 @@ def check_format(mesh_format: str) -> str:
 
 
 def mesh_bytes(mesh: ExtractedMesh, mesh_format: str) -> bytes:
-    """The mesh encoded as a file (binary PLY and STL, text OBJ, binary glTF)."""
-    import trimesh  # noqa: PLC0415 - only needed to export
+    """The mesh encoded as a file: binary PLY (float64), text OBJ, binary STL, binary glTF (GLB).
 
+    Written here rather than through a mesh library, so the service needs
+    none. STL and glTF store float32 coordinates (their specifications).
+    """
     mesh_format = check_format(mesh_format)
-    surface = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False)
-    data = surface.export(file_type=mesh_format)
-    return data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    return _ENCODERS[mesh_format](vertices, faces)
+
+
+def _ply(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    header = ("ply\nformat binary_little_endian 1.0\ncomment lipsdf level set, world units\n"
+              f"element vertex {len(vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    records = np.empty(len(faces), dtype=[("count", "u1"), ("indices", "<i4", (3,))])
+    records["count"] = 3
+    records["indices"] = faces
+    return header.encode("ascii") + vertices.astype("<f8").tobytes() + records.tobytes()
+
+
+def _obj(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    buffer.write(b"# lipsdf level set, world units\n")
+    np.savetxt(buffer, vertices, fmt="v %.10g %.10g %.10g")
+    np.savetxt(buffer, faces + 1, fmt="f %d %d %d")
+    return buffer.getvalue()
+
+
+def _stl(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    triangles = vertices[faces]
+    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    lengths = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = np.divide(normals, lengths, out=np.zeros_like(normals), where=lengths > 0.0)
+    records = np.zeros(len(faces), dtype=[("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attribute", "<u2")])
+    records["normal"] = normals
+    records["vertices"] = triangles
+    header = b"lipsdf level set, world units".ljust(80, b" ")
+    return header + struct.pack("<I", len(faces)) + records.tobytes()
+
+
+def _glb(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    positions = vertices.astype("<f4").tobytes()
+    indices = faces.astype("<u4").tobytes()
+    document: dict = {"asset": {"version": "2.0", "generator": "lipsdf"}, "scene": 0, "scenes": [{"nodes": []}]}
+    binary = b""
+    if len(faces):
+        binary = positions + indices
+        document.update({
+            "scenes": [{"nodes": [0]}],
+            "nodes": [{"mesh": 0}],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "mode": 4}]}],
+            "buffers": [{"byteLength": len(binary)}],
+            "bufferViews": [
+                {"buffer": 0, "byteOffset": 0, "byteLength": len(positions), "target": 34962},
+                {"buffer": 0, "byteOffset": len(positions), "byteLength": len(indices), "target": 34963},
+            ],
+            "accessors": [
+                {"bufferView": 0, "componentType": 5126, "count": len(vertices), "type": "VEC3",
+                 "min": vertices.astype(np.float32).min(axis=0).tolist(),
+                 "max": vertices.astype(np.float32).max(axis=0).tolist()},
+                {"bufferView": 1, "componentType": 5125, "count": faces.size, "type": "SCALAR"},
+            ],
+        })
+    text = json.dumps(document, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    if binary:
+        chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
+_ENCODERS = {"ply": _ply, "obj": _obj, "stl": _stl, "glb": _glb}
 
 
 def format_from_path(path: str | os.PathLike) -> str:

@@ -30,7 +30,7 @@ import numpy as np
 
 from .bundle import PREVIEW_FILE, Bundle, read_bundle
 from .engine import DOMAIN_PADDING, SdfModel
-from .errors import InvalidInput
+from .errors import FeatureUnavailable, InvalidInput
 from .extract import extract_mesh, model_box_world, write_atomically
 
 AXES = ("x", "y", "z")
@@ -328,8 +328,12 @@ def build_preview_figure(model: SdfModel, *, model_id: str | None = None, axis: 
       ``"field"``, ``"gradient"`` and ``"render"``; the first two have
       world-unit data coordinates (the plane's horizontal and vertical axes).
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
-    from matplotlib.figure import Figure  # noqa: PLC0415
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
+        from matplotlib.figure import Figure  # noqa: PLC0415
+    except ImportError:
+        raise FeatureUnavailable("pictures need matplotlib, which this installation lacks "
+                                 "(pip install matplotlib)") from None
 
     width = _check_pixels(width, "width", MIN_WIDTH)
     height = _check_pixels(height, "height", MIN_HEIGHT)
@@ -389,6 +393,8 @@ def render_preview_png(source, *, model_id: str | None = None, axis: str = "z", 
     ------
     InvalidInput
       Bad axis, offset or size.
+    FeatureUnavailable
+      matplotlib or scikit-image is not installed.
     BundleError
       ``source`` is a path to a bad bundle.
     """
