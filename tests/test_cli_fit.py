@@ -12,7 +12,8 @@ import trimesh
 from worker.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_ARGS = ["--samples", "8000", "--epochs", "2", "--layers", "3", "--width", "16", "--centers", "800", "--quiet"]
+TINY_ARGS = ["--samples", "8000", "--epochs", "2", "--layers", "3", "--width", "16", "--centers", "800", "--quiet",
+             "--no-preview"]
 
 
 def _write(path: Path, content) -> Path:
@@ -85,7 +86,7 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     out = tmp_path / "store" / "ball"
     result = subprocess.run(
         [sys.executable, "-m", "worker.cli", "fit", str(sphere_file), "--out", str(out), *TINY_ARGS,
-         "--kernel", "wendland-c2", "--seed", "3"],
+         "--kernel", "wendland-c2", "--seed", "3", "--preview"],
         cwd=REPO, capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)},
     )
     assert result.returncode == 0, result.stderr
@@ -97,3 +98,4 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     assert bundle.kernel == "wendland-c2"
     assert bundle.manifest["fit"]["config"]["seed"] == 3
     assert np.isfinite(bundle.lipschitz_bound)
+    assert (out / "preview.png").read_bytes().startswith(b"\x89PNG")

@@ -34,7 +34,7 @@ def torus_fit(tmp_path_factory):
     mesh = procedural_mesh("torus")
     stages = []
     reporter = Reporter(lambda stage, fraction, overall, message: stages.append((stage, overall)))
-    result = fit_mesh(mesh, tmp_path_factory.mktemp("fits") / "torus", TINY, reporter=reporter)
+    result = fit_mesh(mesh, tmp_path_factory.mktemp("fits") / "torus", TINY.replace(preview=True), reporter=reporter)
     return mesh, result.bundle, stages
 
 
@@ -57,6 +57,8 @@ def test_bundle_reads_back_and_records_the_fit(torus_fit, tmp_path):
     assert manifest["fit"]["projection"]["converged_fraction"] > 0.99
     assert manifest["source"]["watertight"] is True
     assert set(manifest["fit"]["timings_s"]) >= {"training", "detail", "quality"}
+    png = (bundle.path / "preview.png").read_bytes()
+    assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
 
 
 def test_F_vanishes_at_the_centres(torus_fit):

@@ -11,7 +11,7 @@ from service.core.mesh_input import NormalisedMesh, load_mesh_bytes
 # Small enough for seconds on 2 cores, large enough that the detail field
 # visibly corrects the network.
 TINY = FitConfig(samples=30_000, epochs=6, layers=4, width=32, batch_size=512, muon_lr=0.02, adam_lr=2e-3,
-                 centers=4000, quality_samples=4000, projection_steps=300)
+                 centers=4000, quality_samples=4000, projection_steps=300, preview=False)
 
 
 def procedural_mesh(kind: str = "torus") -> NormalisedMesh:

@@ -9,6 +9,7 @@ the very end, so a failed or cancelled fit leaves nothing behind.
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import time
 from collections.abc import Callable
@@ -338,7 +339,15 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
         "quality": quality,
     }
     timer.start("writing")
-    bundle = write_bundle(destination, manifest, network, centers32, weights32)
+    extra_files = {}
+    if config.preview:
+        reporter.update("writing", 0.2, "preview picture")
+        from service.core.bundle import PREVIEW_FILE
+        from service.core.preview import render_preview_png
+
+        in_memory = Bundle(None, json.loads(json.dumps(manifest)), network, centers32, weights32)
+        extra_files[PREVIEW_FILE] = render_preview_png(in_memory, model_id=manifest["name"])
+    bundle = write_bundle(destination, manifest, network, centers32, weights32, extra_files=extra_files)
     timer.stop()
     reporter.update("writing", 1.0, "done")
     return FitResult(bundle=bundle, summary={"timings_s": {k: round(v, 3) for k, v in timer.seconds.items()}},

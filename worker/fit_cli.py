@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help="random seed")
     parser.add_argument("--device", choices=DEVICES, help="training device")
     parser.add_argument("--threads", type=int, help="CPU threads (0 = all)")
+    parser.add_argument("--preview", action=argparse.BooleanOptionalAction, default=None,
+                        help="render preview.png into the bundle (default on)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars, summary only")
     return parser
 

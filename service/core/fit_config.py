@@ -41,6 +41,7 @@ class FitConfig:
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
+    preview: bool = True  # render preview.png (cutting plane, support, |grad F|, shaded surface) into the bundle
     # --- run ---
     seed: int = 0  # seeds sampling, initialisation and batching
     device: str = "auto"  # auto (cuda if available), cpu or cuda
@@ -123,7 +124,7 @@ def preset(name: str) -> FitConfig:
 USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
     "kernel": str, "support_scale": float, "prune": float, "region_box": list, "bf16": bool,
-    "seed": int, "device": str, "threads": int,
+    "seed": int, "device": str, "threads": int, "preview": bool,
 }
 
 

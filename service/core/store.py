@@ -76,6 +76,8 @@ def model_summary(model_id: str, manifest: dict) -> dict:
         "lipschitz_bound": manifest.get("lipschitz_bound"),
         "sizes": {"network_bytes": network.get("bytes"), "detail_bytes": detail.get("bytes")},
         "quality": manifest.get("quality"),
+        # the stored preview.png when the bundle has one, else rendered on request
+        "preview_url": f"/v1/models/{model_id}/preview.png",
     }
 
 
