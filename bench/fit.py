@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service.core.fit_config import preset  # noqa: E402
-from worker.fit import fit_file  # noqa: E402
+from worker.fit import Reporter, fit_file  # noqa: E402
 
 MESHES = ("stanford-bunny", "spot", "fandisk", "suzanne")
 GOALS = {"surface_mean": 3e-5, "surface_p99": 3e-4, "zero_set_p99": 1e-3}
@@ -44,7 +44,12 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
     config = preset(preset_name).replace(**changes)
     destination = out_dir / f"{mesh_name}-{preset_name}{'-' + label if label else ''}"
     started = time.perf_counter()
-    result = fit_file(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj", destination, config)
+    def log(stage, fraction, overall, message):
+        if stage != "detail" or fraction in (0.0, 0.35, 0.95):
+            print(f"  [{time.perf_counter() - started:7.1f}s] {stage} {message}", file=sys.stderr, flush=True)
+
+    result = fit_file(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj", destination, config,
+                      reporter=Reporter(log))
     wall = time.perf_counter() - started
     manifest = result.bundle.manifest
     fit, quality, detail = manifest["fit"], manifest["quality"], manifest["detail"]
