@@ -153,6 +153,90 @@ def _threads(config: FitConfig) -> int:
     return config.threads or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+@dataclass(frozen=True)
+class DetailFit:
+    """The fitted detail field and the record of how it was fitted."""
+
+    centers: np.ndarray  # (N, 3) float32, normalised
+    weights: np.ndarray  # (N,) float32
+    sigma: float  # normalised
+    sigma_rule: str
+    lipschitz_bound: float
+    mean_neighbours: float
+    projection: detail_fit.Projection
+    solve: detail_fit.Solve
+    pruning: dict | None
+
+
+def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
+                     rng: np.random.Generator, reporter: Reporter) -> DetailFit:
+    """Place centres, project them onto f's zero set, choose sigma, solve (and prune) the weights, bound K.
+
+    Parameters
+    ----------
+    network_field : callable
+      f and grad f of the exported network: (n, 3) float32 -> ((n,), (n, 3)).
+
+    Raises
+    ------
+    FitError
+      The region box holds no surface, or pruning removes every centre.
+    detail.SolverError
+      Conjugate gradients did not converge.
+    """
+    tm = mesh.trimesh
+    region = None
+    if config.region_box is not None:
+        box = np.asarray(config.region_box, dtype=np.float64)
+        region = ((box[:3] - mesh.center) / mesh.scale, (box[3:] - mesh.center) / mesh.scale)
+    reporter.update("detail", 0.0, f"placing {config.centers} centres")
+    centers = blue_noise_centers(tm, config.centers, rng, region=region, oversampling=4 if config.blue_noise else 1)
+    if len(centers) < 2:
+        raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
+    projection = detail_fit.project_to_zero_set(
+        network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
+        on_step=lambda fraction, message: reporter.update("detail", 0.3 * fraction, f"projection: {message}"))
+    distances = projection.distances
+    sigma, sigma_rule = _support_radius(centers, distances, config)
+    network_at_centers, _ = network_field(centers.astype(np.float32))
+    reporter.update("detail", 0.35, f"sparse matrix, sigma {sigma:.4g}")
+    matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
+    neighbours = detail_fit.mean_neighbours(matrix)
+
+    def on_iteration(fraction: float, message: str) -> None:
+        reporter.update("detail", 0.4 + 0.3 * fraction, message)
+
+    solve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
+                                     on_iteration=on_iteration)
+    del matrix
+    weights = solve.weights
+    pruning = None
+    if config.prune > 0.0:
+        keep = detail_fit.prune_mask(centers, weights, sigma, config.prune)
+        if keep.sum() < 2:
+            raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
+        centers, network_at_centers = centers[keep], network_at_centers[keep]
+        matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
+        reporter.update("detail", 0.75, f"re-solving with {len(centers)} centres")
+        resolve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
+                                           on_iteration=lambda f, m: reporter.update("detail", 0.75 + 0.15 * f, m))
+        pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
+                   "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
+                   "mean_neighbours": detail_fit.mean_neighbours(matrix)}
+        del matrix
+        weights = resolve.weights
+    reporter.update("detail", 0.95, "Lipschitz bound")
+    bound = detail_fit.lipschitz_bound(centers, weights, sigma, config.kernel)
+    # Stored weights are float32: the field the service evaluates is the rounded one.
+    centers32 = centers.astype(np.float32)
+    weights32 = weights.astype(np.float32)
+    bound = max(bound, detail_fit.lipschitz_bound(centers32.astype(np.float64), weights32, sigma, config.kernel))
+
+    return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule,
+                     lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
+                     pruning=pruning)
+
+
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
              name: str | None = None, reporter: Reporter | None = None,
              timings: dict[str, float] | None = None) -> FitResult:
@@ -222,52 +306,10 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     network_field = _onnx_field(onnx_session(network, threads=threads))
 
     timer.start("detail")
-    region = None
-    if config.region_box is not None:
-        box = np.asarray(config.region_box, dtype=np.float64)
-        region = ((box[:3] - mesh.center) / mesh.scale, (box[3:] - mesh.center) / mesh.scale)
-    reporter.update("detail", 0.0, f"placing {config.centers} centres")
-    centers = blue_noise_centers(tm, config.centers, rng, region=region, oversampling=4 if config.blue_noise else 1)
-    if len(centers) < 2:
-        raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
-    projection = detail_fit.project_to_zero_set(
-        network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
-        on_step=lambda fraction, message: reporter.update("detail", 0.3 * fraction, f"projection: {message}"))
+    detail_result = fit_detail_field(mesh, network_field, config, rng, reporter)
+    centers32, weights32, sigma = detail_result.centers, detail_result.weights, detail_result.sigma
+    projection, solve = detail_result.projection, detail_result.solve
     distances = projection.distances
-    sigma, sigma_rule = _support_radius(centers, distances, config)
-    network_at_centers, _ = network_field(centers.astype(np.float32))
-    reporter.update("detail", 0.35, f"sparse matrix, sigma {sigma:.4g}")
-    matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
-    neighbours = detail_fit.mean_neighbours(matrix)
-
-    def on_iteration(fraction: float, message: str) -> None:
-        reporter.update("detail", 0.4 + 0.3 * fraction, message)
-
-    solve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
-                                     on_iteration=on_iteration)
-    del matrix
-    weights = solve.weights
-    pruning = None
-    if config.prune > 0.0:
-        keep = detail_fit.prune_mask(centers, weights, sigma, config.prune)
-        if keep.sum() < 2:
-            raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
-        centers, network_at_centers = centers[keep], network_at_centers[keep]
-        matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
-        reporter.update("detail", 0.75, f"re-solving with {len(centers)} centres")
-        resolve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
-                                           on_iteration=lambda f, m: reporter.update("detail", 0.75 + 0.15 * f, m))
-        pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
-                   "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
-                   "mean_neighbours": detail_fit.mean_neighbours(matrix)}
-        del matrix
-        weights = resolve.weights
-    reporter.update("detail", 0.95, "Lipschitz bound")
-    bound = detail_fit.lipschitz_bound(centers, weights, sigma, config.kernel)
-    # Stored weights are float32: the field the service evaluates is the rounded one.
-    centers32 = centers.astype(np.float32)
-    weights32 = weights.astype(np.float32)
-    bound = max(bound, detail_fit.lipschitz_bound(centers32.astype(np.float64), weights32, sigma, config.kernel))
 
     timer.start("quality")
     reporter.update("quality", 0.0, "against the input mesh")
@@ -303,11 +345,11 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "sigma_normalised": sigma,
             "sigma_world": sigma * mesh.scale,
             "support_scale": config.support_scale,
-            "sigma_rule": sigma_rule,
+            "sigma_rule": detail_result.sigma_rule,
             "region_box_world": None if config.region_box is None else list(config.region_box),
-            "mean_neighbours": neighbours,
+            "mean_neighbours": detail_result.mean_neighbours,
         },
-        "lipschitz_bound": bound,
+        "lipschitz_bound": detail_result.lipschitz_bound,
         "fit": {
             "config": config.to_dict(),
             "device": device.type,
@@ -332,7 +374,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             },
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
-            "pruning": pruning,
+            "pruning": detail_result.pruning,
             "centers_placed": int(len(projection.points)),
             "max_abs_F_at_centers_normalised": float(residual_at_centers.max()),
         },
