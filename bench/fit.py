@@ -64,6 +64,7 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         "neighbours": detail["mean_neighbours"], "centres": detail["count"],
         "cg_iterations": fit["solver"]["iterations"],
         "surface": quality["surface_abs_F"], "surface_f": quality["network_surface_abs_f"],
+        "surface_distance": quality["surface_distance_estimate"],
         "zero_set": quality["zero_set_to_mesh"], "sign": quality["sign_agreement"],
         "far": quality["far_field_relative_error"], "K": manifest["lipschitz_bound"],
         "bundle_bytes": quality["bundle_bytes"], "ratio": quality["compression_ratio"],
@@ -84,9 +85,9 @@ def write_report(rows: list[dict], path: Path) -> None:
         "zero-set-to-mesh p99 <= 1e-3, wall <= 300 s; `fast` <= 90 s.",
         "",
         "| mesh | preset | variant | wall s | train s | detail s | quality s | mean |grad f| | max dist | sigma | "
-        "neigh. | CG it. | |F| mean / p99 / max | |f| mean | zero set mean / p99 / max | sign | far rel. err mean | K | "
+        "neigh. | CG it. | |F| mean / p99 / max | |F|/|grad F| mean / p99 | |f| mean | zero set mean / p99 / max | sign | far rel. err mean | K | "
         "bundle KB | ratio |",
-        "|" + "---|" * 20,
+        "|" + "---|" * 21,
     ]
     for r in rows:
         t = r["timings_s"]
@@ -95,6 +96,7 @@ def write_report(rows: list[dict], path: Path) -> None:
             f"{t.get('detail', 0):.1f} | {t.get('quality', 0):.1f} | {r['grad_f_surface_mean']:.2f} | "
             f"{r['distance_max']:.3g} | {r['sigma']:.3g} | {r['neighbours']:.0f} | {r['cg_iterations']} | "
             f"{_g(r['surface']['mean'])} / {_g(r['surface']['p99'])} / {_g(r['surface']['max'])} | "
+            f"{_g(r['surface_distance']['mean'])} / {_g(r['surface_distance']['p99'])} | "
             f"{_g(r['surface_f']['mean'])} | "
             f"{_g(r['zero_set']['mean'])} / {_g(r['zero_set']['p99'])} / {_g(r['zero_set']['max'])} | "
             f"{100 * r['sign']:.2f}% | {_g(r['far']['mean'])} | {r['K']:.3g} | {r['bundle_bytes'] / 1024:.0f} | "

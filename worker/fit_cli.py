@@ -124,6 +124,7 @@ def summary_lines(manifest: dict) -> list[str]:
         ("sizes", f"network {manifest['network']['bytes']} B + detail {detail['bytes']} B vs mesh {quality['mesh_bytes']} B "
                   f"(ratio {_fmt(quality['compression_ratio'])})"),
         ("|F| on surface", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["surface_abs_F"].items())),
+        ("|F|/|grad F| on surface", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["surface_distance_estimate"].items())),
         ("|f| on surface (net only)", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["network_surface_abs_f"].items())),
         ("zero set to mesh", ", ".join(f"{k} {_fmt(quality['zero_set_to_mesh'][k])}" for k in ("mean", "p99", "max"))),
         ("sign agreement", f"{100 * quality['sign_agreement']:.2f}%"),

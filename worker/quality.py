@@ -76,7 +76,7 @@ def quality_report(
       comparison, all in normalised units.
     """
     surface = sample_surface(mesh, samples, rng)
-    surface_values, _ = full_field(surface.astype(np.float32))
+    surface_values, surface_gradients = full_field(surface.astype(np.float32))
     network_values, _ = network_field(surface.astype(np.float32))
 
     # Projection is the costly part (each step evaluates F and a local bound):
@@ -103,6 +103,10 @@ def quality_report(
         "units": "normalised (longest bbox side = 2)",
         "samples": int(samples),
         "surface_abs_F": _stats(np.abs(surface_values)),
+        # |F| / |grad F|: first-order distance to F's zero set; unlike |F| it does
+        # not look better for a field that is merely flat near the surface
+        "surface_distance_estimate": _stats(np.abs(surface_values)
+                                            / np.maximum(np.linalg.norm(surface_gradients, axis=1), 1e-12)),
         "network_surface_abs_f": _stats(np.abs(network_values)),
         "zero_set_to_mesh": {
             **_stats(zero_set_distance),

@@ -101,7 +101,10 @@ PAPER = FitConfig()
 # is what buys accuracy, so the presets keep small batches, train on fewer
 # samples for more epochs, and use a Muon learning rate ~100x the paper's
 # (which left |grad f| near 0.15 after 30 epochs and inflated sigma).
-DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3)
+# 200k centres: surface accuracy is set by the centre spacing far more than by
+# sigma or the kernel (bench/results/fit.md), and the 5-minute budget affords it.
+DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
+                        centers=200_000)
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
 
 PRESETS: dict[str, FitConfig] = {
