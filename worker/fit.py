@@ -245,7 +245,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     Parameters
     ----------
     mesh : NormalisedMesh
-      From :func:`worker.mesh.load_mesh`.
+      From :func:`service.core.mesh_input.load_mesh`.
     destination : path
       Bundle directory; created or replaced as a whole at the end.
     config : FitConfig
@@ -321,10 +321,10 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
 
     reporter.update("writing", 0.0, str(destination))
     timer.stop()
-    network_bytes = len(network) + len(encode_detail(centers32, weights32))
-    quality["bundle_bytes"] = network_bytes
+    bundle_bytes = len(network) + len(encode_detail(centers32, weights32))
+    quality["bundle_bytes"] = bundle_bytes
     quality["mesh_bytes"] = mesh.source["bytes"]
-    quality["compression_ratio"] = mesh.source["bytes"] / network_bytes
+    quality["compression_ratio"] = mesh.source["bytes"] / bundle_bytes
     manifest = {
         "name": name or destination.name,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
