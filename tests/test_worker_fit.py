@@ -213,3 +213,13 @@ def test_pruning_keeps_accuracy(tmp_path, torus_fit):
     assert error_pruned < 3 * error_full
     assert error_pruned < 0.5 * error_network
     assert np.abs(mesh_distance(mesh.trimesh, pruned.centers)).max() < 1e-5
+
+
+def test_centres_are_thinned_to_respect_the_matrix_memory_cap(tmp_path):
+    mesh = procedural_mesh("sphere")
+    bundle = fit_mesh(mesh, tmp_path / "capped", TINY.replace(epochs=2, max_matrix_entries=20_000)).bundle
+    thinned = bundle.manifest["fit"]["thinned_for_memory"]
+    assert thinned["kept"] == len(bundle.centers) < thinned["placed"]
+    # the matrix of the kept centres respects the cap (up to the sampling error of the estimate)
+    assert rbf_matrix(bundle.centers, bundle.sigma, bundle.kernel).nnz < 1.5 * 20_000
+    assert bundle.manifest["fit"]["solver"]["relative_residual"] <= TINY.solver_tolerance

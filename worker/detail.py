@@ -22,6 +22,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
+from service.core.detail import DetailField
 from service.core.kernels import MAX_ABS_DPHI, phi
 
 # A field evaluator: points (n, 3) float32 -> (values (n,), gradients (n, 3)).
@@ -220,6 +221,7 @@ def lipschitz_bound(centers: np.ndarray, weights: np.ndarray, sigma: float, kern
     Any x where d is non-zero lies within sigma of some centre j, and every
     centre contributing at x lies within sigma of x, hence within 2 sigma of
     j. So ``|grad d(x)| <= max|phi'| / sigma * max_j sum_{|x_i - x_j| < 2 sigma} |w_i|``.
+    The sums come from the detail field's grid lookup, which holds no pair list.
 
     Returns
     -------
@@ -228,10 +230,17 @@ def lipschitz_bound(centers: np.ndarray, weights: np.ndarray, sigma: float, kern
     """
     if len(centers) == 0:
         return 1.0
-    magnitude = np.abs(np.asarray(weights, dtype=np.float64))
-    pairs = cKDTree(centers).query_pairs(2.0 * sigma, output_type="ndarray")
-    count = len(magnitude)
-    sums = (magnitude
-            + np.bincount(pairs[:, 0], weights=magnitude[pairs[:, 1]], minlength=count)
-            + np.bincount(pairs[:, 1], weights=magnitude[pairs[:, 0]], minlength=count))
+    field = DetailField(centers, weights, sigma, kernel)
+    sums = field.local_weight_sum(centers, 2.0 * sigma)
     return float(1.0 + MAX_ABS_DPHI[kernel] / sigma * sums.max())
+
+
+def estimate_matrix_entries(centers: np.ndarray, sigma: float, rng: np.random.Generator,
+                            sample: int = 2000) -> float:
+    """Expected non-zeros of the RBF matrix, from the neighbour counts of a random sample of centres."""
+    count = len(centers)
+    if count == 0:
+        return 0.0
+    chosen = rng.choice(count, size=min(count, sample), replace=False)
+    neighbours = cKDTree(centers).query_ball_point(centers[chosen], sigma, return_length=True)
+    return float(count * np.mean(neighbours))

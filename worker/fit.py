@@ -166,6 +166,7 @@ class DetailFit:
     projection: detail_fit.Projection
     solve: detail_fit.Solve
     pruning: dict | None
+    thinned: dict | None  # centres dropped to respect the matrix memory cap, if any
 
 
 def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
@@ -198,6 +199,17 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         on_step=lambda fraction, message: reporter.update("detail", 0.3 * fraction, f"projection: {message}"))
     distances = projection.distances
     sigma, sigma_rule = _support_radius(centers, distances, config)
+    thinned = None
+    entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
+    if entries > config.max_matrix_entries:
+        # A's non-zeros grow with the square of the centre count at fixed sigma:
+        # keep the share of centres that fits the memory cap instead of failing.
+        keep = max(2, int(len(centers) * np.sqrt(config.max_matrix_entries / entries)))
+        chosen = np.sort(rng.choice(len(centers), size=keep, replace=False))
+        thinned = {"placed": int(len(centers)), "kept": keep, "estimated_entries": entries,
+                   "reason": f"sigma {sigma:.3g} would give about {entries:.3g} matrix entries "
+                             f"(cap max_matrix_entries = {config.max_matrix_entries})"}
+        centers = centers[chosen]
     network_at_centers, _ = network_field(centers.astype(np.float32))
     reporter.update("detail", 0.35, f"sparse matrix, sigma {sigma:.4g}")
     matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
@@ -226,15 +238,14 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         del matrix
         weights = resolve.weights
     reporter.update("detail", 0.95, "Lipschitz bound")
-    bound = detail_fit.lipschitz_bound(centers, weights, sigma, config.kernel)
-    # Stored weights are float32: the field the service evaluates is the rounded one.
+    # Stored arrays are float32: bound the field the service evaluates, the rounded one.
     centers32 = centers.astype(np.float32)
     weights32 = weights.astype(np.float32)
-    bound = max(bound, detail_fit.lipschitz_bound(centers32.astype(np.float64), weights32, sigma, config.kernel))
+    bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, config.kernel)
 
     return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
-                     pruning=pruning)
+                     pruning=pruning, thinned=thinned)
 
 
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
@@ -375,6 +386,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
             "pruning": detail_result.pruning,
+            "thinned_for_memory": detail_result.thinned,
             "centers_placed": int(len(projection.points)),
             "max_abs_F_at_centers_normalised": float(residual_at_centers.max()),
         },

@@ -116,6 +116,9 @@ def summary_lines(manifest: dict) -> list[str]:
         ("centres kept", f"{detail['count']} (placed {fit['centers_placed']}), {_fmt(detail['mean_neighbours'])} neighbours each"),
         ("solver", f"{fit['solver']['iterations']} CG iterations, relative residual {_fmt(fit['solver']['relative_residual'])}"),
     ]
+    if fit.get("thinned_for_memory"):
+        thinned = fit["thinned_for_memory"]
+        rows.append(("centres thinned", f"{thinned['placed']} -> {thinned['kept']}: {thinned['reason']}"))
     if fit.get("pruning"):
         prune = fit["pruning"]
         rows.append(("pruning", f"|w| < {prune['threshold']}: dropped {prune['dropped']}, re-solved in {prune['iterations']} iterations"))

@@ -38,6 +38,7 @@ class FitConfig:
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
+    max_matrix_entries: int = 40_000_000  # memory cap on A's non-zeros (~0.5 GB); beyond it centres are thinned
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
@@ -49,7 +50,8 @@ class FitConfig:
 
     def validate(self) -> "FitConfig":
         """Return self, or raise ValueError naming the first bad option."""
-        positive_ints = ("samples", "layers", "width", "epochs", "batch_size", "centers", "projection_steps", "quality_samples")
+        positive_ints = ("samples", "layers", "width", "epochs", "batch_size", "centers", "projection_steps",
+                         "quality_samples", "max_matrix_entries")
         for name in positive_ints:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
