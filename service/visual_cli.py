@@ -15,14 +15,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-EXIT_FAILED = 1
-EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2, like argparse but without the usage dump
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
+from service.cli_support import EXIT_FAILED, OneLineParser
 
 
 def _default_threads() -> int:
@@ -55,7 +48,7 @@ def _finite_float(text: str) -> float:
 def build_mesh_parser() -> argparse.ArgumentParser:
     from service.core.extract import MESH_FORMATS  # noqa: PLC0415
 
-    parser = _Parser(prog="lipsdf mesh",
+    parser = OneLineParser(prog="lipsdf mesh",
                      description="Extract a level set of a model's field F as a triangle mesh (marching cubes, "
                                  "world units, faces oriented outward).")
     parser.add_argument("bundle", type=Path, help="model bundle directory")
@@ -79,7 +72,7 @@ def build_mesh_parser() -> argparse.ArgumentParser:
 def build_plot_parser() -> argparse.ArgumentParser:
     from service.core.preview import DEFAULT_HEIGHT, DEFAULT_RENDER_RESOLUTION, DEFAULT_WIDTH  # noqa: PLC0415
 
-    parser = _Parser(prog="lipsdf plot",
+    parser = OneLineParser(prog="lipsdf plot",
                      description="Draw F on a cutting plane (iso-contours, zero contour, detail support), |grad F| "
                                  "with the > 1 region marked, and the shaded zero set, into a PNG.")
     parser.add_argument("bundle", type=Path, help="model bundle directory")

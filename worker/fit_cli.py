@@ -16,18 +16,11 @@ from service.core.kernels import KERNELS
 
 from service.core.fit_config import DEVICES, PRESETS, USER_OPTIONS, config_from_options
 
-EXIT_FAILED = 1
-EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2, like argparse but without the usage dump
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
+from service.cli_support import EXIT_FAILED, OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="lipsdf fit", description="Fit a triangle mesh into a lipsdf model bundle.")
+    parser = OneLineParser(prog="lipsdf fit", description="Fit a triangle mesh into a lipsdf model bundle.")
     parser.add_argument("mesh", help="input mesh (.obj .stl .ply .off .glb .gltf)")
     parser.add_argument("--out", required=True, help="bundle directory to write (replaced atomically if it is a bundle)")
     parser.add_argument("--name", help="model name in the manifest (default: the --out directory's name)")
