@@ -76,6 +76,8 @@ class Settings(BaseSettings):
     limit_concurrency: int | None = Field(None, ge=1, description="Connections or tasks at once; more get 503 "
                                                                   "(default: unlimited).")
     # --- fit jobs (docs/jobs.md) ---
+    queue_url: str | None = Field(None, description="Redis URL of a job queue shared by several machines "
+                                                    "(redis://host:6379/0); default: the SQLite queue in the store.")
     workers: int = Field(1, ge=0, description="Embedded worker processes started with the service (0: none; "
                                               "run `lipsdf worker --store DIR` elsewhere).")
     worker_concurrency: int = Field(1, ge=1, description="Fits each worker process runs at once.")

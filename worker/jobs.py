@@ -292,7 +292,7 @@ def worker_main(argv: list[str]) -> int:
         return EXIT_CANNOT_RUN
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s lipsdf worker: %(message)s")
-    worker = JobWorker(settings.store, open_queue(settings.store), worker_id=args.worker_id or _default_worker_id(),
+    worker = JobWorker(settings.store, open_queue(settings.store, settings.queue_url), worker_id=args.worker_id or _default_worker_id(),
                        concurrency=settings.worker_concurrency, lease_s=settings.job_lease_s,
                        poll_s=settings.job_poll_s, parent_pid=args.parent_pid)
     for signum in (signal.SIGTERM, signal.SIGINT):

@@ -49,10 +49,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_bundle_bytes=settings.max_bundle_bytes,
     )
 
-    jobs = JobService(open_queue(settings.store), JobFiles(settings.store),
+    jobs = JobService(open_queue(settings.store, settings.queue_url), JobFiles(settings.store),
                       JobLimits(max_queued=settings.job_max_queued, max_attempts=settings.job_max_attempts))
     supervisor = WorkerSupervisor(settings.store, settings.workers, concurrency=settings.worker_concurrency,
-                                  lease_s=settings.job_lease_s, poll_s=settings.job_poll_s)
+                                  lease_s=settings.job_lease_s, poll_s=settings.job_poll_s,
+                                  queue_url=settings.queue_url)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

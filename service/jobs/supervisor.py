@@ -42,16 +42,20 @@ class WorkerSupervisor:
       Fits each worker runs at once.
     lease_s, poll_s : float
       Passed to each worker (``--lease-seconds``, ``--poll-seconds``).
+    queue_url : str, optional
+      The shared queue (``LIPSDF_QUEUE_URL``) the workers claim from; passed in
+      their environment, not their command line, as it may hold a password.
     """
 
     def __init__(self, store, count: int, *, concurrency: int = 1, lease_s: float = 30.0, poll_s: float = 1.0,
-                 stop_grace_s: float = 15.0):
+                 stop_grace_s: float = 15.0, queue_url: str | None = None):
         self.store = Path(store)
         self.count = int(count)
         self.concurrency = int(concurrency)
         self.lease_s = float(lease_s)
         self.poll_s = float(poll_s)
         self.stop_grace_s = float(stop_grace_s)
+        self.queue_url = queue_url
         self._processes: list[subprocess.Popen | None] = [None] * self.count
         self._next_start = [0.0] * self.count
         self._given_up: set[int] = set()
@@ -67,7 +71,8 @@ class WorkerSupervisor:
                 "--worker-id", f"{self._tag}-w{index}"]
 
     def _spawn(self, index: int) -> None:
-        process = subprocess.Popen(self.command(index), stdin=subprocess.DEVNULL, cwd=os.getcwd())
+        env = {**os.environ, "LIPSDF_QUEUE_URL": self.queue_url} if self.queue_url else None
+        process = subprocess.Popen(self.command(index), stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env)
         self._processes[index] = process
         logger.info("embedded worker %d started (pid %d)", index, process.pid)
 
