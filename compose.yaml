@@ -4,8 +4,7 @@
 # Configuration is only through LIPSDF_ variables (docs/deploy.md). Put API keys in .env next to this
 # file (LIPSDF_API_KEYS=key1,key2) rather than here.
 #
-# Redis: the job queue is the embedded SQLite queue in the store volume until the Redis-backed queue
-# (LIPSDF_QUEUE_URL, issue 7) lands; the variable is set already and ignored until then.
+# Redis holds the job queue (LIPSDF_QUEUE_URL); bundles and uploaded meshes stay on the shared store volume.
 
 x-lipsdf-environment: &lipsdf-environment
   LIPSDF_STORE: /data/store
