@@ -24,6 +24,24 @@ from service.core.kernels import MAX_ABS_DPHI, phi
 SPHERE_RADIUS = 0.5  # normalised units
 
 
+def sdf_network(nodes, constants, name: str) -> bytes:
+    """Wrap analytic nodes (input ``points`` -> outputs ``value``, ``gradient``) into a checked ONNX model."""
+    graph = helper.make_graph(
+        nodes,
+        name,
+        [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["n", 3])],
+        [
+            helper.make_tensor_value_info("value", TensorProto.FLOAT, ["n", 1]),
+            helper.make_tensor_value_info("gradient", TensorProto.FLOAT, ["n", 3]),
+        ],
+        constants,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
 def sphere_network(radius: float = SPHERE_RADIUS) -> bytes:
     """ONNX graph: points (n, 3) -> value (n, 1) = |x| - radius, gradient (n, 3) = x / |x|."""
     constants = [
@@ -39,20 +57,7 @@ def sphere_network(radius: float = SPHERE_RADIUS) -> bytes:
         helper.make_node("Max", ["norm", "tiny"], ["safe_norm"]),
         helper.make_node("Div", ["points", "safe_norm"], ["gradient"]),
     ]
-    graph = helper.make_graph(
-        nodes,
-        "sphere_sdf",
-        [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["n", 3])],
-        [
-            helper.make_tensor_value_info("value", TensorProto.FLOAT, ["n", 1]),
-            helper.make_tensor_value_info("gradient", TensorProto.FLOAT, ["n", 3]),
-        ],
-        constants,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    return model.SerializeToString()
+    return sdf_network(nodes, constants, "sphere_sdf")
 
 
 def bumpy_detail(count: int = 200, sigma: float = 0.15, amplitude: float = 0.03, seed: int = 0):

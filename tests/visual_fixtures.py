@@ -10,10 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnx
-from onnx import TensorProto, helper, numpy_helper
+from onnx import helper, numpy_helper
 
 from service.core.bundle import write_bundle
+from tests.service_fixtures import sdf_network
 
 TORUS_MAJOR = 0.6  # normalised units
 TORUS_MINOR = 0.25
@@ -51,20 +51,7 @@ def torus_network(major: float = TORUS_MAJOR, minor: float = TORUS_MINOR) -> byt
         helper.make_node("Mul", ["up", "height_factor"], ["vertical"]),
         helper.make_node("Add", ["radial", "vertical"], ["gradient"]),
     ]
-    graph = helper.make_graph(
-        nodes,
-        "torus_sdf",
-        [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["n", 3])],
-        [
-            helper.make_tensor_value_info("value", TensorProto.FLOAT, ["n", 1]),
-            helper.make_tensor_value_info("gradient", TensorProto.FLOAT, ["n", 3]),
-        ],
-        constants,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    return model.SerializeToString()
+    return sdf_network(nodes, constants, "torus_sdf")
 
 
 def torus_sdf(x) -> np.ndarray:
