@@ -223,3 +223,75 @@ def test_centres_are_thinned_to_respect_the_matrix_memory_cap(tmp_path):
     # the matrix of the kept centres respects the cap (up to the sampling error of the estimate)
     assert rbf_matrix(bundle.centers, bundle.sigma, bundle.kernel).nnz < 1.5 * 20_000
     assert bundle.manifest["fit"]["solver"]["relative_residual"] <= TINY.solver_tolerance
+
+
+def test_block_jacobi_preconditioner_gives_the_same_weights_in_fewer_iterations():
+    from scipy.spatial import cKDTree
+
+    from worker.detail import block_jacobi
+
+    mesh = procedural_mesh("sphere")
+    rng = np.random.default_rng(5)
+    centers = random_surface_points(mesh, 6000, seed=5).astype(np.float64)
+    # close pairs are what make RBF matrices ill-conditioned
+    spacing = float(np.median(cKDTree(centers).query(centers, k=2)[0][:, 1]))
+    centers = centers[cKDTree(centers).query(centers, k=2)[0][:, 1] > 0.2 * spacing]
+    sigma = 5.0 * spacing
+    matrix = rbf_matrix(centers, sigma, "wendland-c2")
+    rhs = np.sin(7.0 * centers[:, 0]) + 0.1 * rng.normal(size=len(centers))
+    plain = solve_weights(matrix, rhs, tolerance=1e-8, max_iterations=20_000)
+    preconditioned = solve_weights(matrix, rhs, tolerance=1e-8, max_iterations=20_000,
+                                   preconditioner=block_jacobi(matrix, centers, sigma))
+    assert np.linalg.norm(matrix @ preconditioned.weights - rhs) <= 1e-8 * np.linalg.norm(rhs)
+    assert preconditioned.iterations < 0.5 * plain.iterations
+    # same system, same solution (up to the conditioning times the tolerance)
+    assert np.abs(preconditioned.weights - plain.weights).max() < 1e-3 * np.abs(plain.weights).max()
+
+
+def test_select_refinement_takes_the_worst_candidates_and_keeps_them_apart():
+    from scipy.spatial import cKDTree
+
+    from worker.detail import select_refinement
+
+    rng = np.random.default_rng(6)
+    centers = rng.uniform(-1, 1, size=(500, 3))
+    candidates = rng.uniform(-1, 1, size=(5000, 3))
+    errors = rng.uniform(size=5000)
+    chosen = select_refinement(candidates, errors, centers, separation=0.05, count=200)
+    assert 0 < len(chosen) <= 200 and len(set(chosen.tolist())) == len(chosen)
+    picked = candidates[chosen]
+    assert cKDTree(centers).query(picked)[0].min() > 0.05
+    assert len(cKDTree(picked).query_pairs(0.05)) == 0
+    # every candidate that was eligible but left out has a smaller error than the chosen ones,
+    # unless it was too close to a chosen one
+    eligible = np.flatnonzero(cKDTree(centers).query(candidates)[0] > 0.05)
+    skipped = np.setdiff1d(eligible, chosen)
+    better = skipped[errors[skipped] > errors[chosen].min()]
+    assert (cKDTree(picked).query(candidates[better])[0] <= 0.05).all()
+
+
+def test_refinement_places_centres_where_F_was_worst(torus_fit):
+    from worker.fit import _onnx_field, fit_detail_field
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    surface = random_surface_points(mesh, 20000, seed=21)
+    f_values, _ = network(surface)
+    results = {}
+    for rounds in (0, 2):
+        config = TINY.replace(refine_rounds=rounds, refine_fraction=0.4)
+        fit = fit_detail_field(mesh, network, config, np.random.default_rng(0), Reporter())
+        detail = DetailField(fit.centers, fit.weights, fit.sigma, config.kernel)
+        results[rounds] = (fit, np.abs(f_values + detail.evaluate(surface)))
+    uniform, refined = results[0][0], results[2][0]
+    assert uniform.refinement is None
+    record = refined.refinement
+    assert record["rounds"] == 2 and len(record["added"]) == 2
+    assert len(refined.centers) == record["uniform_centers"] + sum(r["centers"] for r in record["added"])
+    assert abs(len(refined.centers) - len(uniform.centers)) < 0.1 * len(uniform.centers)
+    assert refined.solve.relative_residual <= TINY.solver_tolerance
+    # the same number of centres, placed where the error was: a smaller worst-case error on fresh points
+    assert np.quantile(results[2][1], 0.99) < np.quantile(results[0][1], 0.99)
+    values, _ = network(refined.centers)
+    at_centers = values + DetailField(refined.centers, refined.weights, refined.sigma, TINY.kernel).evaluate(refined.centers)
+    assert np.abs(at_centers).max() < 2e-5

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
@@ -153,6 +154,69 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str) -> scipy.sparse.c
     return scipy.sparse.csr_matrix((data, (rows, cols)), shape=(count, count))
 
 
+@numba.njit(parallel=True, cache=True)
+def _apply_blocks(inverses, members, counts, residual, out):
+    for block in numba.prange(inverses.shape[0]):
+        size = counts[block]
+        for row in range(size):
+            total = 0.0
+            for col in range(size):
+                total += inverses[block, row, col] * residual[members[block, col]]
+            out[members[block, row]] = total
+
+
+def block_jacobi(matrix, centers: np.ndarray, cell: float, max_block: int = 96) -> scipy.sparse.linalg.LinearOperator:
+    """SPD block-Jacobi preconditioner for conjugate gradients on an RBF matrix.
+
+    The small eigenvalues of an RBF interpolation matrix belong to modes that
+    oscillate at the scale of the centre spacing, which are local: inverting
+    the diagonal blocks of spatially compact groups of centres (grid cells of
+    side ``cell``, split to at most ``max_block`` centres) removes most of the
+    ill-conditioning that close centres cause. Each block is a principal
+    submatrix of an SPD matrix, so it is SPD and so is the preconditioner.
+
+    Parameters
+    ----------
+    matrix : (n, n) sparse SPD
+    centers : (n, 3) float
+      The centres the rows belong to.
+    cell : float
+      Grid cell side (normalised); about sigma works well.
+
+    Returns
+    -------
+    M : LinearOperator
+      Applies the block-diagonal inverse.
+    """
+    matrix = scipy.sparse.csr_matrix(matrix)
+    count = len(centers)
+    index = np.floor(np.asarray(centers, dtype=np.float64) / cell).astype(np.int64)
+    index -= index.min(axis=0)
+    keys = (index[:, 0] * (index[:, 1].max() + 1) + index[:, 1]) * (index[:, 2].max() + 1) + index[:, 2]
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+    ends = np.r_[starts[1:], count]
+    blocks = [order[s:min(e, s + max_block)] for first, e in zip(starts, ends) for s in range(first, e, max_block)]
+    size = max(len(b) for b in blocks)
+    members = np.zeros((len(blocks), size), dtype=np.int64)
+    counts = np.array([len(b) for b in blocks], dtype=np.int64)
+    dense = np.zeros((len(blocks), size, size))
+    dense[:] = np.eye(size)
+    for number, block in enumerate(blocks):
+        members[number, : len(block)] = block
+        dense[number, : len(block), : len(block)] = matrix[block][:, block].toarray()
+    inverses = np.linalg.inv(dense)
+    inverses = 0.5 * (inverses + inverses.transpose(0, 2, 1))
+
+    def apply(residual):
+        out = np.empty(count)
+        _apply_blocks(inverses, members, counts, np.ascontiguousarray(residual, dtype=np.float64).ravel(), out)
+        return out
+
+    return scipy.sparse.linalg.LinearOperator((count, count), matvec=apply, rmatvec=apply, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class Solve:
     weights: np.ndarray
@@ -161,8 +225,13 @@ class Solve:
 
 
 def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_iterations: int | None = None,
+                  preconditioner=None, initial: np.ndarray | None = None,
                   on_iteration: Progress | None = None) -> Solve:
     """Conjugate gradients on ``A w = rhs`` with an explicitly checked residual.
+
+    ``preconditioner`` (an SPD operator, e.g. :func:`block_jacobi`) and an
+    ``initial`` guess (e.g. the previous solution padded with zeros) only change
+    the iteration count, never the accepted residual.
 
     Raises
     ------
@@ -182,12 +251,52 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
         if on_iteration is not None and iterations % 10 == 0:
             on_iteration(min(1.0, iterations / limit), f"CG iteration {iterations}")
 
-    weights, _ = scipy.sparse.linalg.cg(matrix, rhs, rtol=tolerance * 0.5, atol=0.0, maxiter=limit, callback=count)
+    weights, _ = scipy.sparse.linalg.cg(matrix, rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
+                                        M=preconditioner, callback=count)
     relative = float(np.linalg.norm(matrix @ weights - rhs) / norm)
     if not relative <= tolerance:
         raise SolverError(f"conjugate gradients reached relative residual {relative:.2e} > {tolerance:.0e} "
                           f"after {iterations} iterations")
     return Solve(weights, iterations, relative)
+
+
+def select_refinement(candidates: np.ndarray, errors: np.ndarray, centers: np.ndarray, separation: float,
+                      count: int) -> np.ndarray:
+    """Pick up to ``count`` new centres among candidates where |F| is largest (greedy refinement).
+
+    A candidate closer than ``separation`` to an existing centre or to a
+    better candidate is skipped: near-duplicate centres make the matrix
+    ill-conditioned and add little.
+
+    Parameters
+    ----------
+    candidates : (m, 3) float
+      Fresh surface samples, normalised.
+    errors : (m,) float
+      |F| at the candidates.
+    centers : (n, 3) float
+      Current centres.
+    separation : float
+      Minimum distance to keep, normalised.
+    count : int
+
+    Returns
+    -------
+    chosen : (k,) int
+      Indices into ``candidates``, k <= count, largest error first.
+    """
+    candidates = np.asarray(candidates, dtype=np.float64)
+    errors = np.asarray(errors, dtype=np.float64)
+    distance, _ = cKDTree(centers).query(candidates, distance_upper_bound=separation)
+    index = np.flatnonzero(distance > separation)
+    index = index[np.argsort(-errors[index], kind="stable")][: 2 * count]
+    if len(index) == 0:
+        return index
+    pairs = cKDTree(candidates[index]).query_pairs(separation, output_type="ndarray")
+    keep = np.ones(len(index), dtype=bool)
+    # index is sorted by decreasing error: of each close pair drop the later (smaller) one
+    keep[np.unique(pairs.max(axis=1))] = False
+    return index[keep][:count]
 
 
 def mean_neighbours(matrix) -> float:

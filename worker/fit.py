@@ -22,7 +22,6 @@ from scipy.spatial import cKDTree
 
 from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
 from service.core.detail import DetailField
-from service.core.kernels import MAX_ABS_DPHI
 
 from . import detail as detail_fit
 from service.core.fit_config import FitConfig
@@ -44,6 +43,13 @@ STAGE_WEIGHTS = {
     "writing": 0.02,
 }
 STAGES = tuple(STAGE_WEIGHTS)
+
+# Refinement adds no centre closer than this x the median spacing of the
+# uniform centres to another: closer pairs made conjugate gradients several
+# times slower for no gain in accuracy (bench/results/fit.md).
+REFINE_SEPARATION = 0.7
+# Fresh surface candidates scored per centre a refinement round adds.
+REFINE_CANDIDATES = 8
 
 
 class FitCancelled(RuntimeError):
@@ -125,11 +131,10 @@ def _full_field(network_field, detail: DetailField) -> detail_fit.FieldFunction:
     return field
 
 
-def _step_bound(detail: DetailField):
-    factor = MAX_ABS_DPHI[detail.kernel] / detail.sigma
-
+def _step_bound(detail: DetailField, lipschitz_bound: float):
+    """Lambda(points, radii): the service's rigorous bound on |grad F| over each ball (at most K)."""
     def bound(points: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        return 1.0 + factor * detail.local_weight_sum(points, detail.sigma + radii)
+        return np.minimum(1.0 + detail.gradient_bound(points, radii), lipschitz_bound)
 
     return bound
 
@@ -167,6 +172,7 @@ class DetailFit:
     solve: detail_fit.Solve
     pruning: dict | None
     thinned: dict | None  # centres dropped to respect the matrix memory cap, if any
+    refinement: dict | None  # centres added where |F| was largest, per round, if any
 
 
 def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
@@ -190,37 +196,80 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     if config.region_box is not None:
         box = np.asarray(config.region_box, dtype=np.float64)
         region = ((box[:3] - mesh.center) / mesh.scale, (box[3:] - mesh.center) / mesh.scale)
-    reporter.update("detail", 0.0, f"placing {config.centers} centres")
-    centers = blue_noise_centers(tm, config.centers, rng, region=region, oversampling=4 if config.blue_noise else 1)
+    refining = config.refine_rounds > 0 and config.refine_fraction > 0.0
+    uniform_count = int(round(config.centers * (1.0 - config.refine_fraction))) if refining else config.centers
+    reporter.update("detail", 0.0, f"placing {uniform_count} centres")
+    centers = blue_noise_centers(tm, uniform_count, rng, region=region, oversampling=4 if config.blue_noise else 1)
     if len(centers) < 2:
         raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
     projection = detail_fit.project_to_zero_set(
         network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
-        on_step=lambda fraction, message: reporter.update("detail", 0.3 * fraction, f"projection: {message}"))
+        on_step=lambda fraction, message: reporter.update("detail", 0.2 * fraction, f"projection: {message}"))
     distances = projection.distances
     sigma, sigma_rule = _support_radius(centers, distances, config)
     thinned = None
     entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
+    if refining:
+        # refinement roughly scales the entries by (centers / uniform_count)^2
+        entries *= (config.centers / max(len(centers), 1)) ** 2
     if entries > config.max_matrix_entries:
         # A's non-zeros grow with the square of the centre count at fixed sigma:
         # keep the share of centres that fits the memory cap instead of failing.
         keep = max(2, int(len(centers) * np.sqrt(config.max_matrix_entries / entries)))
+        keep = min(keep, len(centers))
         chosen = np.sort(rng.choice(len(centers), size=keep, replace=False))
         thinned = {"placed": int(len(centers)), "kept": keep, "estimated_entries": entries,
                    "reason": f"sigma {sigma:.3g} would give about {entries:.3g} matrix entries "
-                             f"(cap max_matrix_entries = {config.max_matrix_entries})"}
+                             f"(cap max_matrix_entries = {config.max_matrix_entries}); no refinement"}
         centers = centers[chosen]
+        refining = False
     network_at_centers, _ = network_field(centers.astype(np.float32))
-    reporter.update("detail", 0.35, f"sparse matrix, sigma {sigma:.4g}")
-    matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
-    neighbours = detail_fit.mean_neighbours(matrix)
+    reporter.update("detail", 0.25, f"sparse matrix, sigma {sigma:.4g}")
 
-    def on_iteration(fraction: float, message: str) -> None:
-        reporter.update("detail", 0.4 + 0.3 * fraction, message)
+    def solve_for(centers: np.ndarray, rhs: np.ndarray, initial: np.ndarray | None, start: float, share: float):
+        matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
+        preconditioner = detail_fit.block_jacobi(matrix, centers, sigma)
+        solve = detail_fit.solve_weights(matrix, rhs, tolerance=config.solver_tolerance, initial=initial,
+                                         preconditioner=preconditioner,
+                                         on_iteration=lambda f, m: reporter.update("detail", start + share * f, m))
+        return solve, detail_fit.mean_neighbours(matrix)
 
-    solve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
-                                     on_iteration=on_iteration)
-    del matrix
+    rounds = config.refine_rounds if refining else 0
+    solve, neighbours = solve_for(centers, -network_at_centers, None, 0.3, 0.5 / (rounds + 1))
+    refinement = None
+    if rounds:
+        spacing, _ = cKDTree(centers).query(centers, k=2)
+        separation = REFINE_SEPARATION * float(np.median(spacing[:, 1]))
+        per_round = max(1, int(round((config.centers - len(centers)) / rounds)))
+        refinement = {"rounds": rounds, "uniform_centers": int(len(centers)), "added": [],
+                      "dropped_far_from_zero_set": 0, "separation_normalised": separation}
+        max_distance = float(distances.max())
+        for number in range(rounds):
+            start = 0.3 + 0.5 * (number + 1) / (rounds + 1)
+            reporter.update("detail", start, f"refinement {number + 1}/{rounds}: {per_round} centres")
+            detail = DetailField(centers.astype(np.float32), solve.weights.astype(np.float32), sigma, config.kernel)
+            candidates = blue_noise_centers(tm, REFINE_CANDIDATES * per_round, rng, region=region,
+                                            oversampling=1 if region is None else 4)
+            values, _ = network_field(candidates.astype(np.float32))
+            errors = np.abs(values + detail.evaluate(candidates.astype(np.float32)))
+            chosen = detail_fit.select_refinement(candidates, errors, centers, separation, per_round)
+            added = candidates[chosen]
+            # sigma was set from the uniform centres' distances to f = 0: a new
+            # centre farther than that would need a larger support, so it is left out
+            moved = detail_fit.project_to_zero_set(network_field, added, tolerance=config.solver_tolerance,
+                                                   max_steps=config.projection_steps)
+            near = moved.distances <= max_distance
+            refinement["dropped_far_from_zero_set"] += int((~near).sum())
+            added = added[near]
+            refinement["added"].append({"centers": int(len(added)),
+                                        "min_abs_F_normalised": float(errors[chosen][near].min()) if near.any() else None})
+            if len(added) == 0:
+                break
+            centers = np.concatenate([centers, added])
+            added_values, _ = network_field(added.astype(np.float32))
+            network_at_centers = np.concatenate([network_at_centers, added_values])
+            initial = np.concatenate([solve.weights, np.zeros(len(added))])
+            solve, neighbours = solve_for(centers, -network_at_centers, initial, start, 0.5 / (rounds + 1))
     weights = solve.weights
     pruning = None
     if config.prune > 0.0:
@@ -228,14 +277,11 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         if keep.sum() < 2:
             raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
         centers, network_at_centers = centers[keep], network_at_centers[keep]
-        matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
-        reporter.update("detail", 0.75, f"re-solving with {len(centers)} centres")
-        resolve = detail_fit.solve_weights(matrix, -network_at_centers, tolerance=config.solver_tolerance,
-                                           on_iteration=lambda f, m: reporter.update("detail", 0.75 + 0.15 * f, m))
+        reporter.update("detail", 0.8, f"re-solving with {len(centers)} centres")
+        resolve, pruned_neighbours = solve_for(centers, -network_at_centers, weights[keep], 0.8, 0.15)
         pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
                    "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
-                   "mean_neighbours": detail_fit.mean_neighbours(matrix)}
-        del matrix
+                   "mean_neighbours": pruned_neighbours}
         weights = resolve.weights
     reporter.update("detail", 0.95, "Lipschitz bound")
     # Stored arrays are float32: bound the field the service evaluates, the rounded one.
@@ -245,7 +291,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
 
     return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
-                     pruning=pruning, thinned=thinned)
+                     pruning=pruning, thinned=thinned, refinement=refinement)
 
 
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
@@ -326,7 +372,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     reporter.update("quality", 0.0, "against the input mesh")
     detail = DetailField(centers32, weights32, sigma, config.kernel)
     full_field = _full_field(network_field, detail)
-    quality = quality_report(tm, full_field, network_field, detail.support_mask, _step_bound(detail), rng,
+    step_bound = _step_bound(detail, detail_result.lipschitz_bound)
+    quality = quality_report(tm, full_field, network_field, detail.support_mask, step_bound, rng,
                              samples=config.quality_samples, tolerance=config.solver_tolerance)
     residual_at_centers = np.abs(full_field(centers32)[0])
 
@@ -387,6 +434,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
             "pruning": detail_result.pruning,
             "thinned_for_memory": detail_result.thinned,
+            "refinement": detail_result.refinement,
             "centers_placed": int(len(projection.points)),
             "max_abs_F_at_centers_normalised": float(residual_at_centers.max()),
         },

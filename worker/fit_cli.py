@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--kernel", choices=KERNELS, help="radial kernel of the detail field")
     parser.add_argument("--support-scale", type=float, help="sigma = S x max distance of a centre to f's zero set (1.1)")
     parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
+    parser.add_argument("--refine-rounds", type=int,
+                        help="rounds that place centres where |F| is still largest (0 = uniform centres only)")
     parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                         help="partial detail field: centres only in this box (mesh units)")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast in training")
@@ -112,6 +114,11 @@ def summary_lines(manifest: dict) -> list[str]:
     if fit.get("thinned_for_memory"):
         thinned = fit["thinned_for_memory"]
         rows.append(("centres thinned", f"{thinned['placed']} -> {thinned['kept']}: {thinned['reason']}"))
+    if fit.get("refinement"):
+        refine = fit["refinement"]
+        added = ", ".join(str(r["centers"]) for r in refine["added"])
+        rows.append(("refinement", f"{refine['uniform_centers']} uniform + {added} where |F| was largest "
+                                   f"({refine['rounds']} round(s))"))
     if fit.get("pruning"):
         prune = fit["pruning"]
         rows.append(("pruning", f"|w| < {prune['threshold']}: dropped {prune['dropped']}, re-solved in {prune['iterations']} iterations"))

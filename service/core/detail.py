@@ -34,6 +34,9 @@ CHUNK_POINTS = 65536
 # grows past sigma (more centres per cell, same results).
 MAX_GRID_CELLS = 1 << 22
 
+# Cells along the longest side of the coarse grid behind nearest_center_lower_bound.
+COARSE_CELLS = 48
+
 _KERNEL_CODES = {"quadratic": 0, "wendland-c2": 1}
 
 
@@ -141,10 +144,27 @@ def _max_abs_dphi_between(r_lo, r_hi, kernel_code):
     return 20.0 * r * s * s * s
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _max_hessian_between(r_lo, r_hi, kernel_code):
+    """max over r in [r_lo, r_hi] of max(|phi''(r)|, |phi'(r) / r|), the Hessian norm of phi(|x| / sigma) x sigma^2.
+
+    Infinite for the quadratic kernel when the range reaches its centre (a cone).
+    """
+    if kernel_code == 0:
+        if r_lo <= 0.0:
+            return math.inf
+        return max(2.0, 2.0 * (1.0 - r_lo) / r_lo)  # phi'' = 2, |phi' / r| = 2 (1 - r) / r
+    # phi'' = 20 (1 - r)^2 (4 r - 1) and phi' / r = -20 (1 - r)^3; |4 r - 1| is convex
+    s = 1.0 - r_lo
+    return 20.0 * s * s * max(s, abs(4.0 * r_lo - 1.0), abs(4.0 * r_hi - 1.0))
+
+
 @numba.njit(cache=True, nogil=True)
-def _grid_gradient_bound(points, radii, centers, abs_weights, cell_start, origin, cell_size, dims,
-                         sigma, kernel_code, out):
+def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_start, origin, cell_size, dims,
+                         sigma, kernel_code, out, nearest_out):
     inv_sigma = 1.0 / sigma
+    inv_sigma2 = inv_sigma * inv_sigma
+    sigma2 = sigma * sigma
     ny = dims[1]
     nz = dims[2]
     for q in range(points.shape[0]):
@@ -157,7 +177,12 @@ def _grid_gradient_bound(points, radii, centers, abs_weights, cell_start, origin
         x0, x1 = _cell_range(px, reach, origin[0], cell_size, dims[0])
         y0, y1 = _cell_range(py, reach, origin[1], cell_size, dims[1])
         z0, z1 = _cell_range(pz, reach, origin[2], cell_size, dims[2])
-        total = 0.0
+        slope_total = 0.0
+        hessian_total = 0.0
+        nearest2 = math.inf
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
         for ix in range(x0, x1 + 1):
             for iy in range(y0, y1 + 1):
                 row = (ix * ny + iy) * nz
@@ -167,12 +192,26 @@ def _grid_gradient_bound(points, radii, centers, abs_weights, cell_start, origin
                     dz = pz - centers[k, 2]
                     d2 = dx * dx + dy * dy + dz * dz
                     if d2 < reach2:
+                        if d2 < nearest2:
+                            nearest2 = d2
                         distance = math.sqrt(d2)
                         r_lo = max(distance - rho, 0.0) * inv_sigma
                         if r_lo < 1.0:
                             r_hi = min((distance + rho) * inv_sigma, 1.0)
-                            total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code)
-        out[q] = total * inv_sigma
+                            slope_total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code)
+                            hessian_total += abs_weights[k] * _max_hessian_between(r_lo, r_hi, kernel_code)
+                            if d2 < sigma2:
+                                _, factor = _kernel_terms(distance * inv_sigma, kernel_code)
+                                scale = weights[k] * factor * inv_sigma2
+                                gx += scale * dx
+                                gy += scale * dy
+                                gz += scale * dz
+        slope_bound = slope_total * inv_sigma
+        # |grad d(y)| <= |grad d(x)| + |y - x| max ||Hess d|| on the ball
+        taylor_bound = math.sqrt(gx * gx + gy * gy + gz * gz) + hessian_total * inv_sigma2 * rho
+        # written out: a NaN Taylor bound (inf * 0, quadratic cone at radius 0) must lose
+        out[q] = taylor_bound if taylor_bound < slope_bound else slope_bound
+        nearest_out[q] = math.sqrt(nearest2)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -250,6 +289,7 @@ class DetailField:
         # distances at any range, where the grid is fast only for balls of
         # radius about sigma.
         self._tree = cKDTree(centers) if self.count else None
+        self._coarse = None  # (lo, hi, cell, dims, distances) for nearest_center_lower_bound, built on first use
         if index == "kdtree":
             self.centers = centers
             self.weights = weights
@@ -413,12 +453,19 @@ class DetailField:
     def gradient_bound(self, points, radius) -> np.ndarray:
         """Rigorous upper bound of ``|grad d|`` on each closed ball ``B(x, radius)``.
 
-        Each centre ``c`` contributes ``|w| max |phi'(r)| / sigma`` with the
-        maximum taken over the scaled radii ``r`` the ball can reach,
-        ``[(|x - c| - radius) / sigma, (|x - c| + radius) / sigma]``; this never
-        exceeds ``MAX_ABS_DPHI[kernel] / sigma * local_weight_sum(x, sigma + radius)``
-        and is usually about half of it. Zero when no centre is within
-        ``sigma + radius``.
+        The smaller of two bounds, both over the scaled radii ``r`` the ball
+        can reach, ``[(|x - c| - radius) / sigma, (|x - c| + radius) / sigma]``:
+
+        - slopes: each centre ``c`` contributes ``|w| max |phi'(r)| / sigma``;
+          this never exceeds ``MAX_ABS_DPHI[kernel] / sigma * local_weight_sum(x,
+          sigma + radius)`` and is usually about half of it;
+        - Taylor: ``|grad d(x)| + radius * sum |w| max(|phi''|, |phi' / r|) / sigma^2``
+          (the second factor bounds the Hessian's norm on the ball), far
+          tighter on the small balls of the last sphere-tracing steps; not
+          available for the quadratic kernel on a ball that holds a centre (a
+          cone).
+
+        Zero when no centre is within ``sigma + radius``.
 
         Parameters
         ----------
@@ -432,19 +479,78 @@ class DetailField:
         bounds : (n,) float64
           Unit-free; ``1 + bound`` bounds ``|grad F|`` on the ball.
         """
+        return self.step_bound(points, radius)[0]
+
+    def step_bound(self, points, radius) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`gradient_bound` and, from the same pass, the nearest centre within ``sigma + radius``.
+
+        Returns
+        -------
+        bounds : (n,) float64
+          As :meth:`gradient_bound`.
+        nearest : (n,) float64
+          Exact distance to the nearest centre when it lies within ``sigma +
+          radius``, else inf (normalised units).
+        """
         points = self._check_points(points)
         radii = self._check_radii(radius, points.shape[0])
         out = np.zeros(points.shape[0])
+        nearest = np.full(points.shape[0], np.inf)
         if not (self.count and points.shape[0]):
-            return out
+            return out, nearest
         for start, stop, chunk in self._chunks(points):
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
-                _grid_gradient_bound(chunk, chunk_radii, self.centers, self._abs_weights, *self._grid_args(),
-                                     self.sigma, _KERNEL_CODES[self.kernel], out[start:stop])
+                _grid_gradient_bound(chunk, chunk_radii, self.centers, self.weights, self._abs_weights,
+                                     *self._grid_args(), self.sigma, _KERNEL_CODES[self.kernel],
+                                     out[start:stop], nearest[start:stop])
             else:
                 out[start:stop] = self._kdtree_gradient_bound(chunk, chunk_radii)
-        return out
+                distance, _ = self._tree.query(chunk, k=1)
+                nearest[start:stop] = np.where(distance < self.sigma + chunk_radii, distance, np.inf)
+        return out, nearest
+
+    def nearest_center_lower_bound(self, points) -> np.ndarray:
+        """A cheap lower bound on the distance from each point to the nearest centre.
+
+        From a coarse grid of exact distances at cell centres, built on first
+        use: ``|x - c| >= D(cell centre) - |x - cell centre|``, and never less
+        than the distance to the centres' bounding box. Lets far-field steps
+        skip the exact lookup.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Normalised coordinates.
+
+        Returns
+        -------
+        lower : (n,) float64
+          Normalised units, >= 0 (inf when N = 0).
+        """
+        points = np.asarray(self._check_points(points), dtype=np.float64)
+        if not self.count:
+            return np.full(points.shape[0], np.inf)
+        if self._coarse is None:
+            self._coarse = self._build_coarse_distances()
+        lo, hi, cell, dims, distances = self._coarse
+        clamped = np.clip(points, lo, hi)
+        outside = np.linalg.norm(points - clamped, axis=1)
+        index = np.minimum(np.floor((clamped - lo) / cell).astype(np.int64), dims - 1)
+        centre = lo + (index + 0.5) * cell
+        lower = distances[index[:, 0], index[:, 1], index[:, 2]] - np.linalg.norm(points - centre, axis=1)
+        return np.maximum(np.maximum(lower, outside), 0.0)
+
+    def _build_coarse_distances(self):
+        lo = self._tree.mins.astype(np.float64)
+        hi = self._tree.maxes.astype(np.float64)
+        extent = np.maximum(hi - lo, 1e-9)
+        cell = max(float(extent.max()) / COARSE_CELLS, self.sigma / 2.0)
+        dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
+        axes = [lo[i] + (np.arange(dims[i]) + 0.5) * cell for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        distances, _ = self._tree.query(grid, k=1)
+        return lo, hi, cell, dims, distances.reshape(tuple(dims))
 
     def _kdtree_gradient_bound(self, chunk: np.ndarray, radii: np.ndarray) -> np.ndarray:
         query_index, centre_index = self._kdtree_pairs(chunk, self.sigma + radii)
@@ -454,12 +560,24 @@ class DetailField:
         r_hi = np.minimum((distance + rho) / self.sigma, 1.0)
         if self.kernel == "quadratic":
             slope = 2.0 * np.clip(1.0 - r_lo, 0.0, None)
+            with np.errstate(divide="ignore"):
+                hessian = np.where(r_lo > 0.0, np.maximum(2.0, 2.0 * (1.0 - r_lo) / np.where(r_lo > 0, r_lo, 1.0)),
+                                   np.inf)
         else:
             r = np.where(r_hi < 0.25, r_hi, np.where(r_lo > 0.25, r_lo, 0.25))
             slope = 20.0 * r * np.clip(1.0 - r, 0.0, None) ** 3
-        slope = np.where(r_lo < 1.0, slope, 0.0)
-        contribution = np.abs(self.weights[centre_index]) * slope
-        return np.bincount(query_index, contribution, minlength=len(chunk)) / self.sigma
+            s = 1.0 - r_lo
+            hessian = 20.0 * s * s * np.maximum(s, np.maximum(np.abs(4.0 * r_lo - 1.0), np.abs(4.0 * r_hi - 1.0)))
+        reached = r_lo < 1.0
+        abs_w = np.abs(self.weights[centre_index])
+        slopes = np.bincount(query_index, np.where(reached, abs_w * slope, 0.0), minlength=len(chunk)) / self.sigma
+        hessians = np.zeros(len(chunk))
+        np.add.at(hessians, query_index[reached], abs_w[reached] * hessian[reached])
+        values, gradients = np.zeros(len(chunk)), np.zeros((len(chunk), 3))
+        self._kdtree_evaluate(chunk, True, values, gradients)
+        with np.errstate(invalid="ignore"):
+            taylor = np.linalg.norm(gradients, axis=1) + hessians / self.sigma**2 * radii
+        return np.minimum(slopes, np.where(np.isnan(taylor), np.inf, taylor))
 
     def local_weight_sum(self, points, radius) -> np.ndarray:
         """Sum of ``|w_i|`` over centres within ``radius`` of each point.

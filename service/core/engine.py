@@ -45,6 +45,10 @@ NEWTON_MAX_STEP_FACTOR = 2.0
 # Ray marching: steps per ray before giving up (reported as a miss).
 MAX_RAY_STEPS = 2000
 BISECTION_STEPS = 40
+# Over-relaxed sphere tracing (Keinert et al. 2014): try steps this many
+# times the certified radius; a step is kept only when the zero-free balls at
+# both ends cover it, otherwise the ray falls back to one certified step.
+RAY_OVERRELAXATION = 1.6
 # Hits are searched in the model's domain: the box around the mesh bounds
 # (or [-1, 1]^3 and the centres) padded by this much plus sigma, normalised.
 DOMAIN_PADDING = 0.1
@@ -251,13 +255,17 @@ class SdfModel:
         radius = np.array(abs_value, dtype=np.float64)
         if self.detail.count == 0 or x.shape[0] == 0:
             return radius
-        support_free = np.maximum(self.detail.nearest_center_distance(x) - self.sigma, 0.0)
-        near = radius > support_free
+        # a lower bound on the support-free radius settles far points without a lookup
+        free_lower = np.maximum(self.detail.nearest_center_lower_bound(x) - self.sigma, 0.0)
+        near = radius > free_lower
         if near.any():
-            value, free = radius[near], support_free[near]
-            rho = np.minimum(value, free + BOUND_REACH_SIGMAS * self.sigma)
-            bound = np.minimum(1.0 + self.detail.gradient_bound(x[near], rho), self.lipschitz_bound)
-            radius[near] = np.minimum(free + (value - free) / bound, rho)
+            value = radius[near]
+            rho = np.minimum(value, free_lower[near] + BOUND_REACH_SIGMAS * self.sigma)
+            gradient_bound, nearest = self.detail.step_bound(x[near], rho)
+            # no centre within sigma + rho: the ball B(x, rho) misses the support
+            free = np.where(np.isfinite(nearest), np.maximum(nearest - self.sigma, 0.0), rho)
+            bound = np.minimum(1.0 + gradient_bound, self.lipschitz_bound)
+            radius[near] = np.minimum(free + np.maximum(value - free, 0.0) / bound, rho)
         return radius
 
     # -------------------------------------------------------------- helpers
@@ -471,34 +479,61 @@ class SdfModel:
         return t_enter, t_exit
 
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float):
+        """March each ray from its domain entry; (hit, t, point), normalised.
+
+        Invariant: the segment from the entry to ``t`` holds no zero of F.
+        A candidate ``t + omega * radius`` is accepted when the zero-free balls
+        around ``t`` and around the candidate overlap (so they cover the
+        segment) and F keeps its sign; a plain step (``omega = 1``) lies in the
+        first ball and is always safe.
+        """
         n = len(o)
         t, t_exit = self._ray_domain(o, u, t_max)
         hit = np.zeros(n, dtype=bool)
         active = t <= t_exit
-        start_sign = np.full(n, np.nan)  # sign of F where the march starts, set on the first step
-        t_previous = t.copy()
+        value = np.full(n, np.nan)
+        radius = np.zeros(n)
+        relax = np.full(n, RAY_OVERRELAXATION)
+        start = np.flatnonzero(active)
+        x = o[start] + t[start, None] * u[start]
+        value[start] = self.field(x)
+        radius[start] = self.zero_free_radius(x, np.abs(value[start]))
+        start_sign = np.sign(value)
+        close = np.abs(value[start]) <= tol
+        hit[start[close]] = True
+        active[start[close]] = False
         for _ in range(MAX_RAY_STEPS):
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 break
-            x = o[idx] + t[idx, None] * u[idx]
-            value = self.field(x)
-            first = np.isnan(start_sign[idx])
-            start_sign[idx[first]] = np.sign(value[first])
-            crossed = np.sign(value) != start_sign[idx]
-            close = np.abs(value) <= tol
+            room = t_exit[idx] - t[idx]
+            leaves = radius[idx] > room  # the certified ball reaches past the exit: nothing before it
+            active[idx[leaves]] = False
+            idx, room = idx[~leaves], room[~leaves]
+            if idx.size == 0:
+                break
+            length = np.minimum(relax[idx] * radius[idx], room)
+            candidate = t[idx] + length
+            x = o[idx] + candidate[:, None] * u[idx]
+            new_value = self.field(x)
+            new_radius = self.zero_free_radius(x, np.abs(new_value))
+            same = np.sign(new_value) == start_sign[idx]
+            certified = (length <= radius[idx]) | (radius[idx] + new_radius >= length)
+            accept = certified & same
+            crossed = (length <= radius[idx]) & ~same  # a certified step that rounding carried across
+            relax[idx] = np.where(accept | crossed, RAY_OVERRELAXATION, 1.0)
             if crossed.any():
                 rays = idx[crossed]
-                t[rays] = self._bisect_crossing(o[rays], u[rays], t_previous[rays], t[rays], start_sign[rays])
-            ended = crossed | close
-            hit[idx[ended]] = True
-            active[idx[ended]] = False
-            marching = ~ended
-            idx, x, value = idx[marching], x[marching], value[marching]
-            t_previous[idx] = t[idx]
-            t[idx] += self.zero_free_radius(x, np.abs(value))
-            left = t[idx] > t_exit[idx]
-            active[idx[left]] = False
+                t[rays] = self._bisect_crossing(o[rays], u[rays], t[rays], candidate[crossed], start_sign[rays])
+                hit[rays] = True
+                active[rays] = False
+            rays = idx[accept]
+            t[rays] = candidate[accept]
+            value[rays] = new_value[accept]
+            radius[rays] = new_radius[accept]
+            landed = rays[np.abs(new_value[accept]) <= tol]
+            hit[landed] = True
+            active[landed] = False
         return hit, t, o + t[:, None] * u
 
     def _bisect_crossing(self, o, u, t_near, t_far, start_sign):

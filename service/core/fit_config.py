@@ -30,7 +30,9 @@ class FitConfig:
     lambdas: tuple[float, ...] = (10.0, 100.0, 1000.0)  # hKR hinge weight, one per equal share of the epochs
     bf16: bool = False  # bf16 autocast of matmuls on CPU (AMX) / CUDA
     # --- detail field (paper 3.2-3.4) ---
-    centers: int = 100_000  # RBF centres sampled on the surface
+    centers: int = 100_000  # RBF centres sampled on the surface (in all, refinement included)
+    refine_rounds: int = 0  # rounds that add centres where |F| on fresh surface samples is largest (0 = off)
+    refine_fraction: float = 0.2  # share of `centers` placed by those rounds rather than spread uniformly
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper) or wendland-c2
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
@@ -73,6 +75,10 @@ class FitConfig:
             raise ValueError("uniform_fraction must be in [0, 1]")
         if not (isinstance(self.min_support_spacing, (int, float)) and 0.0 <= self.min_support_spacing < 100.0):
             raise ValueError("min_support_spacing must be in [0, 100)")
+        if isinstance(self.refine_rounds, bool) or not isinstance(self.refine_rounds, int) or self.refine_rounds < 0:
+            raise ValueError(f"refine_rounds must be a non-negative integer, got {self.refine_rounds!r}")
+        if not (isinstance(self.refine_fraction, (int, float)) and 0.0 <= self.refine_fraction < 1.0):
+            raise ValueError("refine_fraction must be in [0, 1)")
         if not (isinstance(self.prune, (int, float)) and 0.0 <= self.prune < float("inf")):
             raise ValueError(f"prune must be a non-negative number, got {self.prune!r}")
         if not self.lambdas or any(not value > 0 for value in self.lambdas):
@@ -103,10 +109,14 @@ PAPER = FitConfig()
 # is what buys accuracy, so the presets keep small batches, train on fewer
 # samples for more epochs, and use a Muon learning rate ~100x the paper's
 # (which left |grad f| near 0.15 after 30 epochs and inflated sigma).
-# 200k centres: surface accuracy is set by the centre spacing far more than by
-# sigma or the kernel (bench/results/fit.md), and the 5-minute budget affords it.
+# Detail field: between centres an RBF interpolant ripples by a share of the
+# residual that depends only on sigma / spacing and the kernel (reproducing
+# a constant: quadratic 10% at 3 spacings, 2.4% at 5; Wendland C2 0.8% at 5),
+# so the default takes Wendland C2 with sigma >= 5 spacings, and puts a quarter
+# of its centres where |F| is still largest after a first solve.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
-                        centers=200_000)
+                        centers=200_000, kernel="wendland-c2", min_support_spacing=5.0, refine_rounds=1,
+                        refine_fraction=0.25)
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
 
 PRESETS: dict[str, FitConfig] = {
@@ -128,7 +138,7 @@ def preset(name: str) -> FitConfig:
 # Options a user may set, by the CLI or in a fit job's JSON, with their types.
 USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
-    "kernel": str, "support_scale": float, "prune": float, "region_box": list, "bf16": bool,
+    "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool,
 }
 
