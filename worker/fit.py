@@ -45,8 +45,9 @@ STAGE_WEIGHTS = {
 STAGES = tuple(STAGE_WEIGHTS)
 
 # Refinement adds no centre closer than this x the median spacing of the
-# uniform centres to another: closer pairs made conjugate gradients several
-# times slower for no gain in accuracy (bench/results/fit.md).
+# uniform centres to another: close pairs make A ill-conditioned (on the bunny
+# the re-solve took 4.6x the first solve's CG iterations at 0.5, 2.6x at 0.7;
+# bench/results/fit.md).
 REFINE_SEPARATION = 0.7
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
