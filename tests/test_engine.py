@@ -349,3 +349,62 @@ def test_raycast_never_passes_the_first_crossing(bumpy):
         agree += hit[i] == np.isfinite(first)
     assert agree >= n - 2
     assert hit.sum() > n // 2
+
+
+def test_zero_free_radius_is_rigorous_and_beats_the_global_bound(bumpy):
+    """No sign change of F inside any certified ball; near the surface the local bounds beat |F| / K."""
+    model, oracle = bumpy
+    rng = np.random.default_rng(13)
+    x_world = random_points(rng, 600, spread=0.9)
+    x = (x_world - CENTER) / SCALE
+    value = oracle(x_world) / SCALE
+    radius = model.zero_free_radius(x, np.abs(value))
+    assert (radius >= np.abs(value) / model.lipschitz_bound - 1e-15).all() and (radius <= np.abs(value) + 1e-15).all()
+    directions = rng.normal(size=(800, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    shells = np.concatenate([np.ones(400), rng.uniform(0, 1, size=400) ** (1 / 3)])
+    for point, v, r in zip(x, value, radius):
+        samples = point + directions * (r * shells)[:, None]
+        assert (np.sign(oracle(CENTER + SCALE * samples)) == np.sign(v)).all()
+    in_support = model.detail.support_mask(x)
+    assert in_support.sum() > 100
+    assert np.median(radius[in_support] / np.abs(value[in_support])) > 2.0 / model.lipschitz_bound
+
+
+def test_step_terms_bound_the_gradient_on_every_smaller_ball():
+    rng = np.random.default_rng(14)
+    centers = rng.uniform(-0.3, 0.3, size=(200, 3))
+    weights = rng.normal(scale=0.02, size=200)
+    field = DetailField(centers, weights, 0.15, "wendland-c2")
+    tree = DetailField(centers, weights, 0.15, "wendland-c2", index="kdtree")
+    balls = rng.uniform(-0.4, 0.4, size=(40, 3))
+    radii = rng.uniform(0.0, 0.1, size=40)
+    bounds, nearest, terms = field.step_terms(balls, radii)
+    tree_bounds, tree_nearest, tree_terms = tree.step_terms(balls, radii)
+    np.testing.assert_allclose(terms, tree_terms, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(nearest, tree_nearest)
+    exact = np.linalg.norm(balls[:, None] - centers[None], axis=2).min(axis=1)
+    np.testing.assert_allclose(nearest[np.isfinite(nearest)], exact[np.isfinite(nearest)])
+    assert (exact[~np.isfinite(nearest)] >= 0.15 + radii[~np.isfinite(nearest)]).all()
+    _, gradient_at_centre = field.evaluate(balls, gradient=True)
+    np.testing.assert_allclose(terms[:, 1], np.linalg.norm(gradient_at_centre, axis=1), atol=1e-12)
+    for centre, radius, (slope, norm, hessian) in zip(balls, radii, terms):
+        for fraction in (1.0, 0.3, 0.05):
+            r = radius * fraction
+            directions = rng.normal(size=(1000, 3))
+            directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+            samples = centre + directions * r * rng.uniform(0, 1, size=(1000, 1)) ** (1 / 3)
+            _, gradients = field.evaluate(samples, gradient=True)
+            assert np.linalg.norm(gradients, axis=1).max() <= min(slope, norm + hessian * r) + 1e-12
+
+
+def test_nearest_center_lower_bound_never_exceeds_the_distance():
+    rng = np.random.default_rng(15)
+    centers = rng.normal(scale=0.3, size=(3000, 3))
+    field = DetailField(centers, rng.normal(size=3000), 0.05, "quadratic")
+    points = np.vstack([rng.uniform(-1.5, 1.5, size=(20000, 3)), centers[:100]])
+    exact = field.nearest_center_distance(points)
+    lower = field.nearest_center_lower_bound(points)
+    assert (lower <= exact + 1e-12).all() and (lower >= 0).all()
+    far = exact > 0.5
+    assert np.median(lower[far] / exact[far]) > 0.8  # it is a useful bound, not just zero

@@ -36,6 +36,8 @@ MAX_GRID_CELLS = 1 << 22
 
 # Cells along the longest side of the coarse grid behind nearest_center_lower_bound.
 COARSE_CELLS = 48
+# ...over the centres' bounding box grown by this share of its longest side (plus 2 sigma).
+COARSE_PADDING = 0.25
 
 _KERNEL_CODES = {"quadratic": 0, "wendland-c2": 1}
 
@@ -161,7 +163,7 @@ def _max_hessian_between(r_lo, r_hi, kernel_code):
 
 @numba.njit(cache=True, nogil=True)
 def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_start, origin, cell_size, dims,
-                         sigma, kernel_code, out, nearest_out):
+                         sigma, kernel_code, out, nearest_out, terms_out):
     inv_sigma = 1.0 / sigma
     inv_sigma2 = inv_sigma * inv_sigma
     sigma2 = sigma * sigma
@@ -212,6 +214,9 @@ def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_star
         # written out: a NaN Taylor bound (inf * 0, quadratic cone at radius 0) must lose
         out[q] = taylor_bound if taylor_bound < slope_bound else slope_bound
         nearest_out[q] = math.sqrt(nearest2)
+        terms_out[q, 0] = slope_bound
+        terms_out[q, 1] = math.sqrt(gx * gx + gy * gy + gz * gz)
+        terms_out[q, 2] = hessian_total * inv_sigma2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -492,30 +497,50 @@ class DetailField:
           Exact distance to the nearest centre when it lies within ``sigma +
           radius``, else inf (normalised units).
         """
+        bounds, nearest, _ = self.step_terms(points, radius)
+        return bounds, nearest
+
+    def step_terms(self, points, radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pieces of :meth:`gradient_bound`, for callers that pick their own ball.
+
+        Returns
+        -------
+        bounds : (n,) float64
+          As :meth:`gradient_bound`.
+        nearest : (n,) float64
+          As :meth:`step_bound`.
+        terms : (n, 3) float64
+          Per point: the slope bound on ``B(x, radius)``, ``|grad d(x)|`` and
+          the bound on the Hessian's norm on ``B(x, radius)`` (inf for the
+          quadratic kernel's cone), so that ``|grad d| <= |grad d(x)| + H r``
+          on every smaller ball ``B(x, r)``, r <= radius.
+        """
         points = self._check_points(points)
         radii = self._check_radii(radius, points.shape[0])
         out = np.zeros(points.shape[0])
         nearest = np.full(points.shape[0], np.inf)
+        terms = np.zeros((points.shape[0], 3))
         if not (self.count and points.shape[0]):
-            return out, nearest
+            return out, nearest, terms
         for start, stop, chunk in self._chunks(points):
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
                 _grid_gradient_bound(chunk, chunk_radii, self.centers, self.weights, self._abs_weights,
                                      *self._grid_args(), self.sigma, _KERNEL_CODES[self.kernel],
-                                     out[start:stop], nearest[start:stop])
+                                     out[start:stop], nearest[start:stop], terms[start:stop])
             else:
-                out[start:stop] = self._kdtree_gradient_bound(chunk, chunk_radii)
+                out[start:stop], terms[start:stop] = self._kdtree_gradient_bound(chunk, chunk_radii)
                 distance, _ = self._tree.query(chunk, k=1)
                 nearest[start:stop] = np.where(distance < self.sigma + chunk_radii, distance, np.inf)
-        return out, nearest
+        return out, nearest, terms
 
     def nearest_center_lower_bound(self, points) -> np.ndarray:
         """A cheap lower bound on the distance from each point to the nearest centre.
 
-        From a coarse grid of exact distances at cell centres, built on first
-        use: ``|x - c| >= D(cell centre) - |x - cell centre|``, and never less
-        than the distance to the centres' bounding box. Lets far-field steps
+        From a coarse grid of exact distances at cell centres over the padded
+        bounding box of the centres, built on first use: ``|x - c| >= D(cell
+        centre) - |x - cell centre|``, and never less than the distance to the
+        grid's box minus its padding (the centres' bounding box). Lets far-field steps
         skip the exact lookup.
 
         Parameters
@@ -535,15 +560,17 @@ class DetailField:
             self._coarse = self._build_coarse_distances()
         lo, hi, cell, dims, distances = self._coarse
         clamped = np.clip(points, lo, hi)
-        outside = np.linalg.norm(points - clamped, axis=1)
+        outside = np.linalg.norm(points - np.clip(points, self._tree.mins, self._tree.maxes), axis=1)
         index = np.minimum(np.floor((clamped - lo) / cell).astype(np.int64), dims - 1)
         centre = lo + (index + 0.5) * cell
         lower = distances[index[:, 0], index[:, 1], index[:, 2]] - np.linalg.norm(points - centre, axis=1)
         return np.maximum(np.maximum(lower, outside), 0.0)
 
     def _build_coarse_distances(self):
-        lo = self._tree.mins.astype(np.float64)
-        hi = self._tree.maxes.astype(np.float64)
+        # padded so that queries around the model (rays, clearance) fall inside it
+        padding = COARSE_PADDING * float(np.max(self._tree.maxes - self._tree.mins)) + 2.0 * self.sigma
+        lo = self._tree.mins.astype(np.float64) - padding
+        hi = self._tree.maxes.astype(np.float64) + padding
         extent = np.maximum(hi - lo, 1e-9)
         cell = max(float(extent.max()) / COARSE_CELLS, self.sigma / 2.0)
         dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
@@ -575,9 +602,12 @@ class DetailField:
         np.add.at(hessians, query_index[reached], abs_w[reached] * hessian[reached])
         values, gradients = np.zeros(len(chunk)), np.zeros((len(chunk), 3))
         self._kdtree_evaluate(chunk, True, values, gradients)
+        gradient_norm = np.linalg.norm(gradients, axis=1)
+        hessian_bound = hessians / self.sigma**2
         with np.errstate(invalid="ignore"):
-            taylor = np.linalg.norm(gradients, axis=1) + hessians / self.sigma**2 * radii
-        return np.minimum(slopes, np.where(np.isnan(taylor), np.inf, taylor))
+            taylor = gradient_norm + hessian_bound * radii
+        bounds = np.minimum(slopes, np.where(np.isnan(taylor), np.inf, taylor))
+        return bounds, np.stack([slopes, gradient_norm, hessian_bound], axis=1)
 
     def local_weight_sum(self, points, radius) -> np.ndarray:
         """Sum of ``|w_i|`` over centres within ``radius`` of each point.

@@ -149,6 +149,25 @@ class EngineConfig:
     detail_index: str = "grid"
 
 
+def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
+    """Largest r with ``r <= free + excess / (1 + |grad d(x)| + H r)``: the zero-free radius the Taylor bound proves.
+
+    On ``B(x, r)``, ``|grad F| <= 1 + |grad d(x)| + H r``; the radius is the
+    fixed point of the safe-step rule, the root of
+    ``H r^2 + (A - H free) r - (A free + excess) = 0`` with ``A = 1 + |grad d(x)|``.
+    Zero where H is infinite (no Taylor bound).
+    """
+    a = 1.0 + gradient_norm
+    c = a * free + excess
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        b = a - hessian * free
+        root = np.sqrt(b * b + 4.0 * hessian * c)
+        # the two algebraically equal forms, each without cancellation on its side
+        r = np.where(b >= 0.0, 2.0 * c / (b + root), (root - b) / (2.0 * hessian))
+        r = np.where(hessian > 0.0, r, free + excess / a)
+    return np.where(np.isfinite(hessian) & np.isfinite(r), r, 0.0)
+
+
 class SdfModel:
     """A loaded bundle: network sessions, detail field and the queries.
 
@@ -261,11 +280,13 @@ class SdfModel:
         if near.any():
             value = radius[near]
             rho = np.minimum(value, free_lower[near] + BOUND_REACH_SIGMAS * self.sigma)
-            gradient_bound, nearest = self.detail.step_bound(x[near], rho)
+            _, nearest, terms = self.detail.step_terms(x[near], rho)
             # no centre within sigma + rho: the ball B(x, rho) misses the support
             free = np.where(np.isfinite(nearest), np.maximum(nearest - self.sigma, 0.0), rho)
-            bound = np.minimum(1.0 + gradient_bound, self.lipschitz_bound)
-            radius[near] = np.minimum(free + np.maximum(value - free, 0.0) / bound, rho)
+            excess = np.maximum(value - free, 0.0)
+            slope, gradient_norm, hessian = terms.T
+            by_slope = np.minimum(free + excess / np.minimum(1.0 + slope, self.lipschitz_bound), rho)
+            radius[near] = np.maximum(by_slope, np.minimum(_taylor_radius(free, excess, gradient_norm, hessian), rho))
         return radius
 
     # -------------------------------------------------------------- helpers
