@@ -408,3 +408,21 @@ def test_nearest_center_lower_bound_never_exceeds_the_distance():
     assert (lower <= exact + 1e-12).all() and (lower >= 0).all()
     far = exact > 0.5
     assert np.median(lower[far] / exact[far]) > 0.8  # it is a useful bound, not just zero
+
+
+def test_far_field_radius_certifies_empty_balls_without_the_network(bumpy):
+    model, oracle = bumpy
+    rng = np.random.default_rng(16)
+    x = rng.uniform(model._domain_lo, model._domain_hi, size=(3000, 3))
+    radius, sign = model.far_field_radius(x)
+    certified = radius > 0
+    assert certified.mean() > 0.3
+    value = oracle(CENTER + SCALE * x) / SCALE
+    assert (radius <= np.abs(value) + 1e-12).all()
+    assert (sign[certified] == np.sign(value[certified])).all()
+    assert not model.detail.support_mask(x[certified]).any()
+    directions = rng.normal(size=(300, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    for point, r, s in zip(x[certified][:300], radius[certified][:300], sign[certified][:300]):
+        samples = point + directions * r * rng.uniform(0, 1, size=(300, 1)) ** (1 / 3)
+        assert (np.sign(oracle(CENTER + SCALE * samples)) == s).all()

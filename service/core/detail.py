@@ -20,6 +20,7 @@ import math
 
 import numba
 import numpy as np
+import scipy.ndimage
 from scipy.spatial import cKDTree
 
 from .kernels import check_kernel, dphi_over_r, phi
@@ -35,7 +36,7 @@ CHUNK_POINTS = 65536
 MAX_GRID_CELLS = 1 << 22
 
 # Cells along the longest side of the coarse grid behind nearest_center_lower_bound.
-COARSE_CELLS = 48
+COARSE_CELLS = 128
 # ...over the centres' bounding box grown by this share of its longest side (plus 2 sigma).
 COARSE_PADDING = 0.25
 
@@ -537,10 +538,12 @@ class DetailField:
     def nearest_center_lower_bound(self, points) -> np.ndarray:
         """A cheap lower bound on the distance from each point to the nearest centre.
 
-        From a coarse grid of exact distances at cell centres over the padded
-        bounding box of the centres, built on first use: ``|x - c| >= D(cell
-        centre) - |x - cell centre|``, and never less than the distance to the
-        grid's box minus its padding (the centres' bounding box). Lets far-field steps
+        From a grid over the padded bounding box of the centres, built on
+        first use: D(cell centre), a lower bound on the distance from each cell
+        centre to the centres (Euclidean distance transform of the occupied
+        cells, minus half a cell diagonal), and ``|x - c| >= D(cell centre) -
+        |x - cell centre|``; never less than the distance to the centres'
+        bounding box. Lets far-field steps
         skip the exact lookup.
 
         Parameters
@@ -572,12 +575,16 @@ class DetailField:
         lo = self._tree.mins.astype(np.float64) - padding
         hi = self._tree.maxes.astype(np.float64) + padding
         extent = np.maximum(hi - lo, 1e-9)
-        cell = max(float(extent.max()) / COARSE_CELLS, self.sigma / 2.0)
+        cell = float(extent.max()) / COARSE_CELLS
         dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
-        axes = [lo[i] + (np.arange(dims[i]) + 0.5) * cell for i in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        distances, _ = self._tree.query(grid, k=1)
-        return lo, hi, cell, dims, distances.reshape(tuple(dims))
+        occupied = np.zeros(tuple(dims), dtype=bool)
+        index = np.minimum(np.floor((self._tree.data - lo) / cell).astype(np.int64), dims - 1)
+        occupied[index[:, 0], index[:, 1], index[:, 2]] = True
+        # cell-centre to occupied-cell-centre distances; a centre lies within
+        # half a cell diagonal of its cell's centre, hence the subtraction
+        between = scipy.ndimage.distance_transform_edt(~occupied) * cell
+        distances = np.maximum(between - 0.5 * np.sqrt(3.0) * cell, 0.0)
+        return lo, hi, cell, dims, distances
 
     def _kdtree_gradient_bound(self, chunk: np.ndarray, radii: np.ndarray) -> np.ndarray:
         query_index, centre_index = self._kdtree_pairs(chunk, self.sigma + radii)

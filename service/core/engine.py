@@ -22,6 +22,7 @@ configured number of cores.
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import Executor
 from dataclasses import dataclass
 
@@ -45,10 +46,20 @@ NEWTON_MAX_STEP_FACTOR = 2.0
 # Ray marching: steps per ray before giving up (reported as a miss).
 MAX_RAY_STEPS = 2000
 BISECTION_STEPS = 40
-# Over-relaxed sphere tracing (Keinert et al. 2014): try steps this many
-# times the certified radius; a step is kept only when the zero-free balls at
-# both ends cover it, otherwise the ray falls back to one certified step.
-RAY_OVERRELAXATION = 1.6
+# Over-relaxed sphere tracing (Keinert et al. 2014): try steps a factor
+# (fitted per ray to how fast |F| falls along it) times the certified radius;
+# a step is kept only when the zero-free balls at both ends cover it,
+# otherwise the ray falls back to one certified step.
+RAY_OVERRELAXATION = 1.9  # the largest factor tried
+RAY_RELAX_MARGIN = 0.9
+# Far-field pre-march: f sampled once per model at the centres of a grid with
+# this many cells along the domain's longest side. A ray first advances by the
+# certified radius |f(cell centre)| - |x - cell centre| (1-Lipschitz f, outside
+# the support) without evaluating the network, while that radius exceeds this
+# many cell sides.
+COARSE_FIELD_CELLS = 64
+COARSE_MIN_STEP_CELLS = 0.5
+COARSE_MAX_STEPS = 64
 # Hits are searched in the model's domain: the box around the mesh bounds
 # (or [-1, 1]^3 and the centres) padded by this much plus sigma, normalised.
 DOMAIN_PADDING = 0.1
@@ -201,6 +212,8 @@ class SdfModel:
         self._value_session = ort.InferenceSession(build_value_only_network(bundle.network), options,
                                                    providers=providers)
         self._domain_lo, self._domain_hi = self._domain_box(bundle)
+        self._coarse_field = None  # (lo, cell, dims, f at cell centres), built by the first raycast
+        self._coarse_lock = threading.Lock()
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -499,6 +512,64 @@ class SdfModel:
         t_exit = np.minimum(far.min(axis=1), t_max)
         return t_enter, t_exit
 
+    def _coarse(self):
+        with self._coarse_lock:
+            if self._coarse_field is None:
+                lo, hi = self._domain_lo, self._domain_hi
+                cell = float(np.max(hi - lo)) / COARSE_FIELD_CELLS
+                dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+                axes = [lo[i] + (np.arange(dims[i]) + 0.5) * cell for i in range(3)]
+                nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+                values = np.concatenate([self._network(nodes[start:start + self._chunk_points], False)
+                                         for start in range(0, len(nodes), self._chunk_points)])
+                self._coarse_field = (lo, cell, dims, values.reshape(tuple(dims)))
+            return self._coarse_field
+
+    def far_field_radius(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A zero-free radius and the sign of F at each point, without evaluating the network.
+
+        For x outside the detail support, ``F = f`` on ``B(x, a)`` (``a`` the
+        support-free radius) and, f being 1-Lipschitz, ``|f(x)| >= |f(c)| -
+        |x - c| = L`` for the centre c of x's coarse cell; so ``B(x, min(L, a))``
+        holds no zero and F has the sign of ``f(c)`` there.
+
+        Parameters
+        ----------
+        x : (m, 3) float
+          Normalised points.
+
+        Returns
+        -------
+        radius : (m,) float64
+          Normalised units; 0 where nothing is certified.
+        sign : (m,) float64
+          Sign of F where ``radius > 0``.
+        """
+        lo, cell, dims, values = self._coarse()
+        index = np.floor((x - lo) / cell).astype(np.int64)
+        inside = np.all((index >= 0) & (index < dims), axis=1)
+        index = np.clip(index, 0, dims - 1)
+        at_node = values[index[:, 0], index[:, 1], index[:, 2]]
+        bound = np.abs(at_node) - np.linalg.norm(x - (lo + (index + 0.5) * cell), axis=1)
+        if self.detail.count:
+            bound = np.minimum(bound, self.detail.nearest_center_lower_bound(x) - self.sigma)
+        radius = np.where(inside & (bound > 0.0), bound, 0.0)
+        return radius, np.sign(at_node)
+
+    def _pre_march(self, o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray) -> np.ndarray:
+        """Advance rays through empty space by far-field radii; ``t`` beyond ``t_exit`` means a miss."""
+        cell = self._coarse()[1]
+        moving = np.flatnonzero(t <= t_exit)
+        for _ in range(COARSE_MAX_STEPS):
+            if moving.size == 0:
+                break
+            radius, _ = self.far_field_radius(o[moving] + t[moving, None] * u[moving])
+            far = radius > COARSE_MIN_STEP_CELLS * cell
+            moving = moving[far]
+            t[moving] += radius[far]
+            moving = moving[t[moving] <= t_exit[moving]]
+        return t
+
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float):
         """March each ray from its domain entry; (hit, t, point), normalised.
 
@@ -510,6 +581,7 @@ class SdfModel:
         """
         n = len(o)
         t, t_exit = self._ray_domain(o, u, t_max)
+        t = self._pre_march(o, u, t, t_exit)
         hit = np.zeros(n, dtype=bool)
         active = t <= t_exit
         value = np.full(n, np.nan)
@@ -542,7 +614,14 @@ class SdfModel:
             certified = (length <= radius[idx]) | (radius[idx] + new_radius >= length)
             accept = certified & same
             crossed = (length <= radius[idx]) & ~same  # a certified step that rounding carried across
-            relax[idx] = np.where(accept | crossed, RAY_OVERRELAXATION, 1.0)
+            # the next factor from the observed rate at which |F| falls along the ray:
+            # with radii r and r' at both ends, a step omega r stays covered while
+            # omega <= 2 / (1 + rate r / |F|) (Keinert et al.), kept with a margin
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rate = (np.abs(value[idx]) - np.abs(new_value)) / length
+                fitted = RAY_RELAX_MARGIN * 2.0 / (1.0 + np.maximum(rate, 0.0) * new_radius / np.abs(new_value))
+            fitted = np.clip(np.where(np.isfinite(fitted), fitted, 1.0), 1.0, RAY_OVERRELAXATION)
+            relax[idx] = np.where(accept | crossed, fitted, 1.0)
             if crossed.any():
                 rays = idx[crossed]
                 t[rays] = self._bisect_crossing(o[rays], u[rays], t[rays], candidate[crossed], start_sign[rays])
