@@ -176,7 +176,7 @@ def main(argv=None) -> int:
     parser.add_argument("--closest-points", type=int, default=100_000, help="near-surface points for closest point")
     parser.add_argument("--rays", type=int, default=100_000)
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
-    parser.add_argument("--chunk-points", type=int, default=8192)
+    parser.add_argument("--chunk-points", type=int, default=EngineConfig.chunk_points)
     parser.add_argument("--no-http", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, help="write the markdown report here")
@@ -204,6 +204,8 @@ def main(argv=None) -> int:
     # warm-up (numba, onnxruntime)
     model.gradient(near[:20000])
     model.closest_point(near[:2000])
+    # the first raycast of a model samples its far-field grid (about a second, once per loaded model)
+    model.raycast(near[:100], np.ones((100, 3)))
 
     report = {}
     for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
@@ -272,6 +274,7 @@ def main(argv=None) -> int:
         server = HttpBench(args.bundle, args.threads, args.chunk_points)
         try:
             server.query("value", near32[:20000])
+            server.query("raycast", np.hstack([origins[:100], units[:100]]))
             for name, data in (("value", uniform32), ("value_near", near32), ("gradient", near32)):
                 _, seconds = timed(server.query, name.replace("_near", ""), data)
                 http[name] = rate(len(data), seconds)
@@ -309,7 +312,7 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"sigma {bundle.sigma:.4g} normalised, K {bundle.lipschitz_bound:.3g}); mesh `{args.mesh}`. "
         f"{args.points:,} points per set, {args.closest_points:,} closest-point queries, {args.rays:,} rays, "
         f"{threads} threads (engine query threads; Open3D {o3d_version} uses the same cores), chunks of "
-        f"{args.chunk_points}. Command: `python bench/query.py {args.bundle} {args.mesh} --points {args.points}`.",
+        f"{args.chunk_points} ({EngineConfig.march_chunk_points} for raycast and closest point). Command: `python bench/query.py {args.bundle} {args.mesh} --points {args.points}`.",
         "",
         "Throughput in M points/s (rays: k rays/s). HTTP: binary transport (.npy in, .npz out, 250k rows per "
         "request) to a uvicorn server in the same process; percentage of in-process.",

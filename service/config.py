@@ -57,7 +57,11 @@ class Settings(BaseSettings):
     query_threads: int = Field(default_factory=_cpu_count, ge=1,
                                description="Worker threads the chunks of all queries run on (default: CPU cores).")
     onnx_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per chunk.")
-    chunk_points: int = Field(8192, ge=1, le=1_000_000, description="Points per chunk (bounds memory per thread).")
+    chunk_points: int = Field(1024, ge=1, le=1_000_000,
+                              description="Points per chunk of value, gradient and clearance queries (bounds memory "
+                                          "per thread; small chunks keep the network in cache).")
+    march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
+                                    description="Rays or points per chunk of raycast and closest-point queries.")
     detail_index: Literal["grid", "kdtree"] = Field("grid", description="Spatial index of the detail field.")
     max_points: int = Field(2_000_000, ge=1, description="Most points (rows) per query request.")
     max_request_bytes: int = Field(256 * 1024 * 1024, ge=1024, description="Largest query request body.")

@@ -44,6 +44,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.store,
         executor,
         EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
+                     march_chunk_points=settings.march_chunk_points,
                      detail_index=settings.detail_index),
         max_loaded=settings.max_loaded_models,
         max_bundle_bytes=settings.max_bundle_bytes,

@@ -150,13 +150,19 @@ class EngineConfig:
       onnxruntime intra-op threads per session (chunks already run in
       parallel on the executor, so 1 is usually best).
     chunk_points : int
-      Rows per chunk (onnxruntime is fastest around 1k-10k).
+      Rows per chunk of the one-pass queries (value, gradient, clearance):
+      small chunks keep the network's activations in cache (bench/results/
+      query.md: 1024 rows ran 1.2-1.3x faster than 8192 on 2 cores).
+    march_chunk_points : int
+      Rows per chunk of the iterative queries (raycast, closest point),
+      whose per-iteration overhead favours larger chunks.
     detail_index : str
       ``"grid"`` or ``"kdtree"`` (see ``DetailField``).
     """
 
     onnx_threads: int = 1
-    chunk_points: int = 8192
+    chunk_points: int = 1024
+    march_chunk_points: int = 8192
     detail_index: str = "grid"
 
 
@@ -203,6 +209,7 @@ class SdfModel:
                                   index=config.detail_index)
         self._executor = executor
         self._chunk_points = max(1, int(config.chunk_points))
+        self._march_chunk_points = max(1, int(config.march_chunk_points))
         options = ort.SessionOptions()
         options.intra_op_num_threads = max(1, int(config.onnx_threads))
         options.inter_op_num_threads = 1
@@ -309,13 +316,14 @@ class SdfModel:
     def _to_world(self, x: np.ndarray) -> np.ndarray:
         return self.center + self.scale * x
 
-    def _map_chunks(self, function, *arrays):
+    def _map_chunks(self, function, *arrays, rows: int | None = None):
         """Run ``function`` on row chunks of ``arrays`` on the executor; concatenate results.
 
         ``function`` returns a tuple of arrays whose first axis matches the chunk's.
         """
         n = arrays[0].shape[0]
-        bounds = [(start, min(start + self._chunk_points, n)) for start in range(0, n, self._chunk_points)]
+        rows = rows or self._chunk_points
+        bounds = [(start, min(start + rows, n)) for start in range(0, n, rows)]
         if not bounds:
             return function(*(array[:0] for array in arrays))
         futures = [self._executor.submit(function, *(array[start:stop] for array in arrays))
@@ -404,7 +412,7 @@ class SdfModel:
             x, value, converged = self._closest_normalised(self._to_normalised(chunk), iterations, tol)
             return self._to_world(x), value * self.scale, converged
 
-        return self._map_chunks(run, points)
+        return self._map_chunks(run, points, rows=self._march_chunk_points)
 
     def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float):
         x = x0.copy()
@@ -497,7 +505,7 @@ class SdfModel:
                 points[hit] = self._to_world(x[hit])
             return hit, np.where(hit, t * self.scale, np.nan), points, normals
 
-        return self._map_chunks(run, origins, units)
+        return self._map_chunks(run, origins, units, rows=self._march_chunk_points)
 
     def _ray_domain(self, o: np.ndarray, u: np.ndarray, t_max: float):
         """Per ray, the parameter interval [t_enter, t_exit] inside the domain box (t_enter > t_exit: none)."""
