@@ -543,8 +543,7 @@ class DetailField:
         centre to the centres (Euclidean distance transform of the occupied
         cells, minus half a cell diagonal), and ``|x - c| >= D(cell centre) -
         |x - cell centre|``; never less than the distance to the centres'
-        bounding box. Lets far-field steps
-        skip the exact lookup.
+        bounding box. Lets far-field steps skip the exact lookup.
 
         Parameters
         ----------
