@@ -17,6 +17,7 @@ Both compute in float64 and agree to rounding (summation order differs).
 from __future__ import annotations
 
 import math
+import threading
 
 import numba
 import numpy as np
@@ -296,6 +297,7 @@ class DetailField:
         # radius about sigma.
         self._tree = cKDTree(centers) if self.count else None
         self._coarse = None  # (lo, hi, cell, dims, distances) for nearest_center_lower_bound, built on first use
+        self._coarse_lock = threading.Lock()
         if index == "kdtree":
             self.centers = centers
             self.weights = weights
@@ -558,8 +560,9 @@ class DetailField:
         points = np.asarray(self._check_points(points), dtype=np.float64)
         if not self.count:
             return np.full(points.shape[0], np.inf)
-        if self._coarse is None:
-            self._coarse = self._build_coarse_distances()
+        with self._coarse_lock:
+            if self._coarse is None:
+                self._coarse = self._build_coarse_distances()
         lo, hi, cell, dims, distances = self._coarse
         clamped = np.clip(points, lo, hi)
         outside = np.linalg.norm(points - np.clip(points, self._tree.mins, self._tree.maxes), axis=1)
