@@ -176,6 +176,39 @@ class DetailFit:
     refinement: dict | None  # centres added where |F| was largest, per round, if any
 
 
+def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
+                      weights: np.ndarray, sigma: float, config: FitConfig, region, separation: float, count: int,
+                      max_distance: float, rng: np.random.Generator):
+    """New centres where |F| of the current field is largest on fresh surface samples.
+
+    Returns
+    -------
+    added : (k, 3) float64
+      New centres, k <= count.
+    network_at_added : (k,) float64
+      f at them (the right-hand side of their rows).
+    record : dict
+      ``centers``, ``min_abs_F_normalised`` and ``dropped_far_from_zero_set``.
+    """
+    detail = DetailField(centers.astype(np.float32), weights.astype(np.float32), sigma, config.kernel)
+    candidates = blue_noise_centers(mesh.trimesh, REFINE_CANDIDATES * count, rng, region=region,
+                                    oversampling=1 if region is None else 4)
+    values, _ = network_field(candidates.astype(np.float32))
+    errors = np.abs(values + detail.evaluate(candidates.astype(np.float32)))
+    chosen = detail_fit.select_refinement(candidates, errors, centers, separation, count)
+    # sigma was set from the uniform centres' distances to f = 0: a new centre
+    # farther than that would need a larger support, so it is left out
+    moved = detail_fit.project_to_zero_set(network_field, candidates[chosen], tolerance=config.solver_tolerance,
+                                           max_steps=config.projection_steps)
+    near = moved.converged & (moved.distances <= max_distance)
+    chosen = chosen[near]
+    return candidates[chosen], values[chosen], {
+        "centers": int(len(chosen)),
+        "min_abs_F_normalised": float(errors[chosen].min()) if len(chosen) else None,
+        "dropped_far_from_zero_set": int((~near).sum()),
+    }
+
+
 def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
                      rng: np.random.Generator, reporter: Reporter) -> DetailFit:
     """Place centres, project them onto f's zero set, choose sigma, solve (and prune) the weights, bound K.
@@ -248,26 +281,14 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         for number in range(rounds):
             start = 0.3 + 0.5 * (number + 1) / (rounds + 1)
             reporter.update("detail", start, f"refinement {number + 1}/{rounds}: {per_round} centres")
-            detail = DetailField(centers.astype(np.float32), solve.weights.astype(np.float32), sigma, config.kernel)
-            candidates = blue_noise_centers(tm, REFINE_CANDIDATES * per_round, rng, region=region,
-                                            oversampling=1 if region is None else 4)
-            values, _ = network_field(candidates.astype(np.float32))
-            errors = np.abs(values + detail.evaluate(candidates.astype(np.float32)))
-            chosen = detail_fit.select_refinement(candidates, errors, centers, separation, per_round)
-            added = candidates[chosen]
-            # sigma was set from the uniform centres' distances to f = 0: a new
-            # centre farther than that would need a larger support, so it is left out
-            moved = detail_fit.project_to_zero_set(network_field, added, tolerance=config.solver_tolerance,
-                                                   max_steps=config.projection_steps)
-            near = moved.distances <= max_distance
-            refinement["dropped_far_from_zero_set"] += int((~near).sum())
-            added = added[near]
-            refinement["added"].append({"centers": int(len(added)),
-                                        "min_abs_F_normalised": float(errors[chosen][near].min()) if near.any() else None})
+            added, added_values, record = _refinement_round(
+                mesh, network_field, centers, solve.weights, sigma, config, region, separation, per_round,
+                max_distance, rng)
+            refinement["dropped_far_from_zero_set"] += record.pop("dropped_far_from_zero_set")
+            refinement["added"].append(record)
             if len(added) == 0:
                 break
             centers = np.concatenate([centers, added])
-            added_values, _ = network_field(added.astype(np.float32))
             network_at_centers = np.concatenate([network_at_centers, added_values])
             initial = np.concatenate([solve.weights, np.zeros(len(added))])
             solve, neighbours = solve_for(centers, -network_at_centers, initial, start, 0.5 / (rounds + 1))
