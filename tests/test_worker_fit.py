@@ -295,3 +295,27 @@ def test_refinement_places_centres_where_F_was_worst(torus_fit):
     values, _ = network(refined.centers)
     at_centers = values + DetailField(refined.centers, refined.weights, refined.sigma, TINY.kernel).evaluate(refined.centers)
     assert np.abs(at_centers).max() < 2e-5
+
+
+def test_auto_kernel_takes_wendland_for_a_few_spacings_and_quadratic_beyond():
+    from scipy.spatial import cKDTree
+
+    from worker.fit import AUTO_WENDLAND_MAX_SPACINGS, _choose_kernel
+
+    centers = random_surface_points(procedural_mesh("sphere"), 3000, seed=30).astype(np.float64)
+    spacing = float(np.median(cKDTree(centers).query(centers, k=2)[0][:, 1]))
+    auto = TINY.replace(kernel="auto")
+    assert _choose_kernel(centers, 5.0 * spacing, auto)[0] == "wendland-c2"
+    kernel, rule = _choose_kernel(centers, 2.0 * AUTO_WENDLAND_MAX_SPACINGS * spacing, auto)
+    assert kernel == "quadratic" and rule.startswith("auto")
+    assert _choose_kernel(centers, 50.0 * spacing, TINY.replace(kernel="wendland-c2")) == ("wendland-c2", "requested")
+
+
+def test_auto_kernel_is_resolved_in_the_bundle(tmp_path):
+    mesh = procedural_mesh("sphere")
+    bundle = fit_mesh(mesh, tmp_path / "auto", TINY.replace(kernel="auto", epochs=2, centers=2000,
+                                                            min_support_spacing=5.0)).bundle
+    detail = bundle.manifest["detail"]
+    assert bundle.kernel in ("quadratic", "wendland-c2") and detail["kernel"] == bundle.kernel
+    assert detail["kernel_rule"].startswith("auto")
+    assert bundle.manifest["fit"]["config"]["kernel"] == "auto"

@@ -49,6 +49,11 @@ STAGES = tuple(STAGE_WEIGHTS)
 # the re-solve took 4.6x the first solve's CG iterations at 0.5, 2.6x at 0.7;
 # bench/results/fit.md).
 REFINE_SEPARATION = 0.7
+# kernel "auto": Wendland C2 up to this sigma / median spacing. Beyond it (an
+# open mesh whose centres lie far from f = 0) its matrix was too ill-conditioned
+# for CG (suzanne, 17-27 spacings: no convergence in 1900 preconditioned
+# iterations) while the quadratic kernel's ripple is already small.
+AUTO_WENDLAND_MAX_SPACINGS = 10.0
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
 
@@ -155,6 +160,17 @@ def _support_radius(centers: np.ndarray, distances: np.ndarray, config: FitConfi
     return from_distance, f"{config.support_scale} x max centre distance to f=0"
 
 
+def _choose_kernel(centers: np.ndarray, sigma: float, config: FitConfig) -> tuple[str, str]:
+    """The kernel to fit with, and why: ``config.kernel``, or for "auto" one chosen from sigma / spacing."""
+    if config.kernel != "auto":
+        return config.kernel, "requested"
+    spacing, _ = cKDTree(centers).query(centers, k=2)
+    ratio = sigma / float(np.median(spacing[:, 1]))
+    if ratio <= AUTO_WENDLAND_MAX_SPACINGS:
+        return "wendland-c2", f"auto: sigma = {ratio:.1f} median spacings <= {AUTO_WENDLAND_MAX_SPACINGS:g}"
+    return "quadratic", f"auto: sigma = {ratio:.1f} median spacings > {AUTO_WENDLAND_MAX_SPACINGS:g}"
+
+
 def _threads(config: FitConfig) -> int:
     return config.threads or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
@@ -167,6 +183,8 @@ class DetailFit:
     weights: np.ndarray  # (N,) float32
     sigma: float  # normalised
     sigma_rule: str
+    kernel: str  # the kernel used ("auto" resolved)
+    kernel_rule: str  # why
     lipschitz_bound: float
     mean_neighbours: float
     projection: detail_fit.Projection
@@ -177,8 +195,8 @@ class DetailFit:
 
 
 def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
-                      weights: np.ndarray, sigma: float, config: FitConfig, region, separation: float, count: int,
-                      max_distance: float, rng: np.random.Generator):
+                      weights: np.ndarray, sigma: float, kernel: str, config: FitConfig, region, separation: float,
+                      count: int, max_distance: float, rng: np.random.Generator):
     """New centres where |F| of the current field is largest on fresh surface samples.
 
     Returns
@@ -190,7 +208,7 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
     record : dict
       ``centers``, ``min_abs_F_normalised`` and ``dropped_far_from_zero_set``.
     """
-    detail = DetailField(centers.astype(np.float32), weights.astype(np.float32), sigma, config.kernel)
+    detail = DetailField(centers.astype(np.float32), weights.astype(np.float32), sigma, kernel)
     candidates = blue_noise_centers(mesh.trimesh, REFINE_CANDIDATES * count, rng, region=region,
                                     oversampling=1 if region is None else 4)
     values, _ = network_field(candidates.astype(np.float32))
@@ -241,6 +259,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         on_step=lambda fraction, message: reporter.update("detail", 0.2 * fraction, f"projection: {message}"))
     distances = projection.distances
     sigma, sigma_rule = _support_radius(centers, distances, config)
+    kernel, kernel_rule = _choose_kernel(centers, sigma, config)
     thinned = None
     entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
     if refining:
@@ -261,7 +280,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     reporter.update("detail", 0.25, f"sparse matrix, sigma {sigma:.4g}")
 
     def solve_for(centers: np.ndarray, rhs: np.ndarray, initial: np.ndarray | None, start: float, share: float):
-        matrix = detail_fit.rbf_matrix(centers, sigma, config.kernel)
+        matrix = detail_fit.rbf_matrix(centers, sigma, kernel)
         preconditioner = detail_fit.block_jacobi(matrix, centers, sigma)
         solve = detail_fit.solve_weights(matrix, rhs, tolerance=config.solver_tolerance, initial=initial,
                                          preconditioner=preconditioner,
@@ -282,7 +301,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             start = 0.3 + 0.5 * (number + 1) / (rounds + 1)
             reporter.update("detail", start, f"refinement {number + 1}/{rounds}: {per_round} centres")
             added, added_values, record = _refinement_round(
-                mesh, network_field, centers, solve.weights, sigma, config, region, separation, per_round,
+                mesh, network_field, centers, solve.weights, sigma, kernel, config, region, separation, per_round,
                 max_distance, rng)
             refinement["dropped_far_from_zero_set"] += record.pop("dropped_far_from_zero_set")
             refinement["added"].append(record)
@@ -309,9 +328,10 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     # Stored arrays are float32: bound the field the service evaluates, the rounded one.
     centers32 = centers.astype(np.float32)
     weights32 = weights.astype(np.float32)
-    bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, config.kernel)
+    bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel)
 
-    return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule,
+    return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule, kernel=kernel,
+                     kernel_rule=kernel_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
                      pruning=pruning, thinned=thinned, refinement=refinement)
 
@@ -392,7 +412,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
 
     timer.start("quality")
     reporter.update("quality", 0.0, "against the input mesh")
-    detail = DetailField(centers32, weights32, sigma, config.kernel)
+    detail = DetailField(centers32, weights32, sigma, detail_result.kernel)
     full_field = _full_field(network_field, detail)
     step_bound = _step_bound(detail, detail_result.lipschitz_bound)
     quality = quality_report(tm, full_field, network_field, detail.support_mask, step_bound, rng,
@@ -421,7 +441,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "export_check": export_check,
         },
         "detail": {
-            "kernel": config.kernel,
+            "kernel": detail_result.kernel,
+            "kernel_rule": detail_result.kernel_rule,
             "sigma_normalised": sigma,
             "sigma_world": sigma * mesh.scale,
             "support_scale": config.support_scale,

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from service.core.bundle import MANIFEST_FILE
-from service.core.kernels import KERNELS
+from service.core.kernels import FIT_KERNELS
 
 from service.core.fit_config import DEVICES, PRESETS, USER_OPTIONS, config_from_options
 
@@ -33,7 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--width", type=int, help="hidden width")
     parser.add_argument("--groupsort", action=argparse.BooleanOptionalAction, default=None,
                         help="GroupSort2 between layers")
-    parser.add_argument("--kernel", choices=KERNELS, help="radial kernel of the detail field")
+    parser.add_argument("--kernel", choices=FIT_KERNELS,
+                        help="radial kernel of the detail field (auto: Wendland C2 unless sigma is many spacings)")
     parser.add_argument("--support-scale", type=float, help="sigma = S x max distance of a centre to f's zero set (1.1)")
     parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
     parser.add_argument("--refine-rounds", type=int,

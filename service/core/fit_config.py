@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from .kernels import KERNELS
+from .kernels import FIT_KERNELS
 
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -34,7 +34,7 @@ class FitConfig:
     refine_rounds: int = 0  # rounds that add centres where |F| on fresh surface samples is largest (0 = off)
     refine_fraction: float = 0.2  # share of `centers` placed by those rounds rather than spread uniformly
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
-    kernel: str = "quadratic"  # radial kernel: quadratic (paper) or wendland-c2
+    kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
     min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
@@ -60,8 +60,8 @@ class FitConfig:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.width < 3 or (self.groupsort and self.width % 2):
             raise ValueError("width must be >= 3, and even with groupsort")
-        if self.kernel not in KERNELS:
-            raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
+        if self.kernel not in FIT_KERNELS:
+            raise ValueError(f"kernel must be one of {', '.join(FIT_KERNELS)}, got {self.kernel!r}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         positive_floats = ("muon_lr", "adam_lr", "margin", "support_scale", "solver_tolerance", "surface_noise")
@@ -113,9 +113,12 @@ PAPER = FitConfig()
 # residual that depends only on sigma / spacing and the kernel (reproducing
 # a constant: quadratic 10% at 3 spacings, 2.4% at 5; Wendland C2 0.8% at 5),
 # so the default takes Wendland C2 with sigma >= 5 spacings, and puts a quarter
-# of its centres where |F| is still largest after a first solve.
+# of its centres where |F| is still largest after a first solve. Where the
+# distance rule makes sigma many spacings (an open mesh's outliers), Wendland's
+# matrix is too ill-conditioned for CG and the quadratic kernel ripples little:
+# "auto" switches to it.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
-                        centers=200_000, kernel="wendland-c2", min_support_spacing=5.0, refine_rounds=1,
+                        centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25)
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
 

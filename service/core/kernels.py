@@ -15,6 +15,10 @@ from __future__ import annotations
 import numpy as np
 
 KERNELS = ("quadratic", "wendland-c2")
+# What a fit may ask for: a kernel, or "auto" (Wendland C2 while sigma is a few
+# centre spacings, quadratic beyond; chosen once sigma is known, stored as the
+# kernel it resolved to).
+FIT_KERNELS = KERNELS + ("auto",)
 
 # max_r |phi'(r)| for r in [0, 1]; used by the Lipschitz bound of the detail
 # field: |grad d(x)| <= MAX_ABS_DPHI / sigma * sum_i |w_i| over centres near x.
