@@ -92,6 +92,7 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     assert result.returncode == 0, result.stderr
     for key in ("sigma", "centres kept", "solver", "Lipschitz bound K", "|F| on surface", "zero set to mesh", "watertight"):
         assert key in result.stdout
+    assert "wendland-c2 (requested)" in result.stdout
     from service.core.bundle import read_bundle
 
     bundle = read_bundle(out)

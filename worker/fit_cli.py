@@ -109,6 +109,7 @@ def summary_lines(manifest: dict) -> list[str]:
                        f"max |f| {_fmt(fit['projection']['max_residual_normalised'])}"),
         ("centre distance to f=0", ", ".join(f"{k} {_fmt(v)}" for k, v in fit["projection"]["distance_normalised"].items())),
         ("sigma", f"{_fmt(detail['sigma_normalised'], 4)} normalised = {_fmt(detail['sigma_world'], 4)} world ({detail['sigma_rule']})"),
+        ("kernel", f"{detail['kernel']} ({detail.get('kernel_rule', 'requested')})"),
         ("centres kept", f"{detail['count']} (placed {fit['centers_placed']}), {_fmt(detail['mean_neighbours'])} neighbours each"),
         ("solver", f"{fit['solver']['iterations']} CG iterations, relative residual {_fmt(fit['solver']['relative_residual'])}"),
     ]
