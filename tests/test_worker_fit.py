@@ -319,3 +319,43 @@ def test_auto_kernel_is_resolved_in_the_bundle(tmp_path):
     assert bundle.kernel in ("quadratic", "wendland-c2") and detail["kernel"] == bundle.kernel
     assert detail["kernel_rule"].startswith("auto")
     assert bundle.manifest["fit"]["config"]["kernel"] == "auto"
+
+
+def test_zero_set_refinement_adds_centres_where_F_strays_from_the_mesh(torus_fit):
+    from worker.fit import ZERO_SET_DEVIATION, _onnx_field, fit_detail_field
+    from worker.quality import mesh_distance
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    config = TINY.replace(zero_set_rounds=1)
+    plain = fit_detail_field(mesh, network, TINY, np.random.default_rng(0), Reporter())
+    refined = fit_detail_field(mesh, network, config, np.random.default_rng(0), Reporter())
+    record = refined.zero_set_refinement
+    added = record["added"][0]["centers"]
+    assert plain.zero_set_refinement is None and added > 0
+    assert len(refined.centers) == len(plain.centers) + added
+    assert record["added"][0]["max_deviation_normalised"] > ZERO_SET_DEVIATION
+    new = refined.centers[len(plain.centers):]
+    assert mesh_distance(mesh.trimesh, new).max() < 1e-5  # the new centres lie on the mesh
+    assert refined.solve.relative_residual <= TINY.solver_tolerance
+    values, _ = network(new)
+    at_new = values + DetailField(refined.centers, refined.weights, refined.sigma, TINY.kernel).evaluate(new)
+    assert np.abs(at_new).max() < 2e-5
+
+
+def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
+    from worker.fit import _full_field, _onnx_field, _step_bound, fit_detail_field
+    from worker.quality import mesh_distance
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    rng = np.random.default_rng(40)
+    starts = random_surface_points(mesh, 6000, seed=41) + rng.normal(0.0, 0.02, size=(6000, 3))
+    deviations = []
+    for rounds in (0, 1):
+        fit = fit_detail_field(mesh, network, TINY.replace(zero_set_rounds=rounds), np.random.default_rng(0), Reporter())
+        detail = DetailField(fit.centers, fit.weights, fit.sigma, TINY.kernel)
+        landed = project_to_zero_set(_full_field(network, detail), starts, tolerance=1e-6, max_steps=120,
+                                     step_bound=_step_bound(detail, fit.lipschitz_bound))
+        deviations.append(mesh_distance(mesh.trimesh, landed.points[landed.converged]))
+    assert np.quantile(deviations[1], 0.99) < 0.9 * np.quantile(deviations[0], 0.99)

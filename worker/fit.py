@@ -27,8 +27,9 @@ from . import detail as detail_fit
 from service.core.fit_config import FitConfig
 from .export import build_onnx, onnx_session, verify_export
 from service.core.mesh_input import NormalisedMesh, load_mesh
-from .quality import quality_report
-from .sampling import balance_classes, blue_noise_centers, draw_training_points, sample_surface, winding_inside
+from .quality import mesh_closest_points, quality_report
+from .sampling import (BOX_PADDING, balance_classes, blue_noise_centers, draw_training_points, sample_surface,
+                       winding_inside)
 from .train import evaluate_network, resolve_device, train_network
 
 # Share of the overall progress bar each stage takes (for the CPU default preset).
@@ -54,6 +55,15 @@ REFINE_SEPARATION = 0.7
 # for CG (suzanne, 17-27 spacings: no convergence in 1900 preconditioned
 # iterations) while the quadratic kernel's ripple is already small.
 AUTO_WENDLAND_MAX_SPACINGS = 10.0
+# Zero-set refinement: starts projected onto F = 0 per round (half near the
+# surface, half anywhere in the box, like the quality report's own, which
+# draws its own), the deviation from the mesh worth a centre (normalised), the
+# separation of the new centres (x median spacing) and their cap (share of
+# `centers`).
+ZERO_SET_STARTS = 40_000
+ZERO_SET_DEVIATION = 2e-4
+ZERO_SET_SEPARATION = 0.5
+ZERO_SET_MAX_SHARE = 0.05
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
 
@@ -192,6 +202,7 @@ class DetailFit:
     pruning: dict | None
     thinned: dict | None  # centres dropped to respect the matrix memory cap, if any
     refinement: dict | None  # centres added where |F| was largest, per round, if any
+    zero_set_refinement: dict | None  # centres added where F's zero set strayed from the mesh, if any
 
 
 def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
@@ -223,6 +234,48 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
     return candidates[chosen], values[chosen], {
         "centers": int(len(chosen)),
         "min_abs_F_normalised": float(errors[chosen].min()) if len(chosen) else None,
+        "dropped_far_from_zero_set": int((~near).sum()),
+    }
+
+
+def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
+                    weights: np.ndarray, sigma: float, kernel: str, config: FitConfig, region, separation: float,
+                    count: int, max_distance: float, rng: np.random.Generator):
+    """New centres at the mesh points nearest to where F's zero set lies farther than ZERO_SET_DEVIATION.
+
+    Points are projected onto F = 0 with the service's safe steps; where one
+    lands away from the mesh (a sharp edge the field rounds, a bubble), the
+    mesh point closest to it becomes a centre, so F = 0 is enforced there.
+
+    Returns
+    -------
+    added, network_at_added, record
+      As :func:`_refinement_round`; ``record`` has ``centers``,
+      ``max_deviation_normalised`` and ``dropped_far_from_zero_set``.
+    """
+    c32, w32 = centers.astype(np.float32), weights.astype(np.float32)
+    detail = DetailField(c32, w32, sigma, kernel)
+    bound = detail_fit.lipschitz_bound(c32, w32, sigma, kernel)
+    half = ZERO_SET_STARTS // 2
+    starts = np.concatenate([
+        sample_surface(mesh.trimesh, half, rng) + rng.normal(0.0, config.surface_noise, size=(half, 3)),
+        rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(ZERO_SET_STARTS - half, 3))])
+    landed = detail_fit.project_to_zero_set(_full_field(network_field, detail), starts,
+                                            tolerance=config.solver_tolerance, max_steps=120,
+                                            step_bound=_step_bound(detail, bound))
+    deviation, closest = mesh_closest_points(mesh.trimesh, landed.points[landed.converged])
+    if region is not None:
+        inside = np.all((closest >= region[0]) & (closest <= region[1]), axis=1)
+        deviation, closest = deviation[inside], closest[inside]
+    chosen = detail_fit.select_refinement(closest, deviation, centers, separation, count)
+    chosen = chosen[deviation[chosen] > ZERO_SET_DEVIATION]
+    moved = detail_fit.project_to_zero_set(network_field, closest[chosen], tolerance=config.solver_tolerance,
+                                           max_steps=config.projection_steps)
+    near = moved.converged & (moved.distances <= max_distance)
+    values, _ = network_field(closest[chosen][near].astype(np.float32))
+    return closest[chosen][near], values, {
+        "centers": int(near.sum()),
+        "max_deviation_normalised": float(deviation.max()) if len(deviation) else None,
         "dropped_far_from_zero_set": int((~near).sum()),
     }
 
@@ -311,6 +364,26 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             network_at_centers = np.concatenate([network_at_centers, added_values])
             initial = np.concatenate([solve.weights, np.zeros(len(added))])
             solve, neighbours = solve_for(centers, -network_at_centers, initial, start, 0.5 / (rounds + 1))
+    zero_set = None
+    if config.zero_set_rounds and thinned is None:
+        spacing, _ = cKDTree(centers).query(centers, k=2)
+        separation = ZERO_SET_SEPARATION * float(np.median(spacing[:, 1]))
+        max_distance = float(distances.max())
+        zero_set = {"rounds": config.zero_set_rounds, "added": [], "dropped_far_from_zero_set": 0,
+                    "deviation_normalised": ZERO_SET_DEVIATION, "separation_normalised": separation}
+        for number in range(config.zero_set_rounds):
+            reporter.update("detail", 0.8, f"zero-set refinement {number + 1}/{config.zero_set_rounds}")
+            added, added_values, record = _zero_set_round(
+                mesh, network_field, centers, solve.weights, sigma, kernel, config, region, separation,
+                max(1, int(ZERO_SET_MAX_SHARE * config.centers)), max_distance, rng)
+            zero_set["dropped_far_from_zero_set"] += record.pop("dropped_far_from_zero_set")
+            zero_set["added"].append(record)
+            if len(added) == 0:
+                break
+            centers = np.concatenate([centers, added])
+            network_at_centers = np.concatenate([network_at_centers, added_values])
+            initial = np.concatenate([solve.weights, np.zeros(len(added))])
+            solve, neighbours = solve_for(centers, -network_at_centers, initial, 0.8, 0.1)
     weights = solve.weights
     pruning = None
     if config.prune > 0.0:
@@ -318,8 +391,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         if keep.sum() < 2:
             raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
         centers, network_at_centers = centers[keep], network_at_centers[keep]
-        reporter.update("detail", 0.8, f"re-solving with {len(centers)} centres")
-        resolve, pruned_neighbours = solve_for(centers, -network_at_centers, weights[keep], 0.8, 0.15)
+        reporter.update("detail", 0.9, f"re-solving with {len(centers)} centres")
+        resolve, pruned_neighbours = solve_for(centers, -network_at_centers, weights[keep], 0.9, 0.05)
         pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
                    "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
                    "mean_neighbours": pruned_neighbours}
@@ -333,7 +406,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule, kernel=kernel,
                      kernel_rule=kernel_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
-                     pruning=pruning, thinned=thinned, refinement=refinement)
+                     pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set)
 
 
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
@@ -478,6 +551,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "pruning": detail_result.pruning,
             "thinned_for_memory": detail_result.thinned,
             "refinement": detail_result.refinement,
+            "zero_set_refinement": detail_result.zero_set_refinement,
             "centers_placed": int(len(projection.points)),
             "max_abs_F_at_centers_normalised": float(residual_at_centers.max()),
         },

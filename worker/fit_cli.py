@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
     parser.add_argument("--refine-rounds", type=int,
                         help="rounds that place centres where |F| is still largest (0 = uniform centres only)")
+    parser.add_argument("--zero-set-rounds", type=int,
+                        help="rounds that add centres where F's zero set strays from the mesh (0 = off)")
     parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                         help="partial detail field: centres only in this box (mesh units)")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast in training")
@@ -121,6 +123,11 @@ def summary_lines(manifest: dict) -> list[str]:
         added = ", ".join(str(r["centers"]) for r in refine["added"])
         rows.append(("refinement", f"{refine['uniform_centers']} uniform + {added} where |F| was largest "
                                    f"({refine['rounds']} round(s))"))
+    if fit.get("zero_set_refinement"):
+        zero_set = fit["zero_set_refinement"]
+        added = ", ".join(str(r["centers"]) for r in zero_set["added"])
+        rows.append(("zero-set refinement", f"+{added} centres where F = 0 strayed more than "
+                                            f"{_fmt(zero_set['deviation_normalised'])} from the mesh"))
     if fit.get("pruning"):
         prune = fit["pruning"]
         rows.append(("pruning", f"|w| < {prune['threshold']}: dropped {prune['dropped']}, re-solved in {prune['iterations']} iterations"))

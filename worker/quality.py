@@ -21,12 +21,20 @@ def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 
     points : (n, 3) float -> (n,) float64
     """
-    squared, _, _ = igl.point_mesh_squared_distance(
+    return mesh_closest_points(mesh, points)[0]
+
+
+def mesh_closest_points(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distance to the mesh and the closest point on it.
+
+    points : (n, 3) float -> distances (n,) float64, closest (n, 3) float64
+    """
+    squared, _, closest = igl.point_mesh_squared_distance(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(mesh.vertices, dtype=np.float64),
         np.ascontiguousarray(mesh.faces, dtype=np.int64),
     )
-    return np.sqrt(squared)
+    return np.sqrt(squared), np.asarray(closest, dtype=np.float64)
 
 
 def signed_mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:

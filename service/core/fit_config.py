@@ -33,6 +33,7 @@ class FitConfig:
     centers: int = 100_000  # RBF centres sampled on the surface (in all, refinement included)
     refine_rounds: int = 0  # rounds that add centres where |F| on fresh surface samples is largest (0 = off)
     refine_fraction: float = 0.2  # share of `centers` placed by those rounds rather than spread uniformly
+    zero_set_rounds: int = 0  # then rounds that add centres where F's zero set strays from the mesh (0 = off)
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
@@ -77,6 +78,9 @@ class FitConfig:
             raise ValueError("min_support_spacing must be in [0, 100)")
         if isinstance(self.refine_rounds, bool) or not isinstance(self.refine_rounds, int) or self.refine_rounds < 0:
             raise ValueError(f"refine_rounds must be a non-negative integer, got {self.refine_rounds!r}")
+        if isinstance(self.zero_set_rounds, bool) or not isinstance(self.zero_set_rounds, int) \
+                or self.zero_set_rounds < 0:
+            raise ValueError(f"zero_set_rounds must be a non-negative integer, got {self.zero_set_rounds!r}")
         if not (isinstance(self.refine_fraction, (int, float)) and 0.0 <= self.refine_fraction < 1.0):
             raise ValueError("refine_fraction must be in [0, 1)")
         if not (isinstance(self.prune, (int, float)) and 0.0 <= self.prune < float("inf")):
@@ -113,13 +117,15 @@ PAPER = FitConfig()
 # residual that depends only on sigma / spacing and the kernel (reproducing
 # a constant: quadratic 10% at 3 spacings, 2.4% at 5; Wendland C2 0.8% at 5),
 # so the default takes Wendland C2 with sigma >= 5 spacings, and puts a quarter
-# of its centres where |F| is still largest after a first solve. Where the
+# of its centres where |F| is still largest after a first solve, then a few
+# where F's zero set strays from the mesh (sharp edges: fandisk's zero set
+# p99 1.11e-3 -> 8.4e-4 for 1.9k more centres). Where the
 # distance rule makes sigma many spacings (an open mesh's outliers), Wendland's
 # matrix is too ill-conditioned for CG and the quadratic kernel ripples little:
 # "auto" switches to it.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
-                        refine_fraction=0.25)
+                        refine_fraction=0.25, zero_set_rounds=1)
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
 
 PRESETS: dict[str, FitConfig] = {
@@ -141,7 +147,8 @@ def preset(name: str) -> FitConfig:
 # Options a user may set, by the CLI or in a fit job's JSON, with their types.
 USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
-    "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int, "region_box": list, "bf16": bool,
+    "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
+    "zero_set_rounds": int, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool,
 }
 
