@@ -117,15 +117,15 @@ PAPER = FitConfig()
 # residual that depends only on sigma / spacing and the kernel (reproducing
 # a constant: quadratic 10% at 3 spacings, 2.4% at 5; Wendland C2 0.8% at 5),
 # so the default takes Wendland C2 with sigma >= 5 spacings, and puts a quarter
-# of its centres where |F| is still largest after a first solve, then a few
-# where F's zero set strays from the mesh (sharp edges: fandisk's zero set
-# p99 1.11e-3 -> 8.4e-4 for 1.9k more centres). Where the
+# of its centres where |F| is still largest after a first solve. Zero-set
+# refinement (fandisk's zero set p99 1.19e-3 -> 8.3e-4) stays opt-in: it added
+# 30-55 s, and on a slow run spot's default then took 307 s. Where the
 # distance rule makes sigma many spacings (an open mesh's outliers), Wendland's
 # matrix is too ill-conditioned for CG and the quadratic kernel ripples little:
 # "auto" switches to it.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
-                        refine_fraction=0.25, zero_set_rounds=1)
+                        refine_fraction=0.25)
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
 
 PRESETS: dict[str, FitConfig] = {
