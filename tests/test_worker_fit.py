@@ -305,10 +305,10 @@ def test_auto_kernel_takes_wendland_for_a_few_spacings_and_quadratic_beyond():
     centers = random_surface_points(procedural_mesh("sphere"), 3000, seed=30).astype(np.float64)
     spacing = float(np.median(cKDTree(centers).query(centers, k=2)[0][:, 1]))
     auto = TINY.replace(kernel="auto")
-    assert _choose_kernel(centers, 5.0 * spacing, auto)[0] == "wendland-c2"
-    kernel, rule = _choose_kernel(centers, 2.0 * AUTO_WENDLAND_MAX_SPACINGS * spacing, auto)
+    assert _choose_kernel(spacing, 5.0 * spacing, auto)[0] == "wendland-c2"
+    kernel, rule = _choose_kernel(spacing, 2.0 * AUTO_WENDLAND_MAX_SPACINGS * spacing, auto)
     assert kernel == "quadratic" and rule.startswith("auto")
-    assert _choose_kernel(centers, 50.0 * spacing, TINY.replace(kernel="wendland-c2")) == ("wendland-c2", "requested")
+    assert _choose_kernel(spacing, 50.0 * spacing, TINY.replace(kernel="wendland-c2")) == ("wendland-c2", "requested")
 
 
 def test_auto_kernel_is_resolved_in_the_bundle(tmp_path):

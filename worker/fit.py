@@ -155,7 +155,13 @@ def _step_bound(detail: DetailField, lipschitz_bound: float):
     return bound
 
 
-def _support_radius(centers: np.ndarray, distances: np.ndarray, config: FitConfig) -> tuple[float, str]:
+def _median_spacing(centers: np.ndarray) -> float:
+    """Median distance from a centre to its nearest other centre, normalised."""
+    distance, _ = cKDTree(centers).query(centers, k=2)
+    return float(np.median(distance[:, 1]))
+
+
+def _support_radius(spacing: float, distances: np.ndarray, config: FitConfig) -> tuple[float, str]:
     """sigma = support_scale x max projection distance, floored by the centre spacing.
 
     Where the network is already close to the surface, 1.1 x the distance can
@@ -163,19 +169,17 @@ def _support_radius(centers: np.ndarray, distances: np.ndarray, config: FitConfi
     overlap and the corrected zero set would break into bumps between them.
     """
     from_distance = config.support_scale * float(distances.max())
-    spacing, _ = cKDTree(centers).query(centers, k=2)
-    from_spacing = config.min_support_spacing * float(np.median(spacing[:, 1]))
+    from_spacing = config.min_support_spacing * spacing
     if from_spacing > from_distance:
         return from_spacing, f"{config.min_support_spacing} x median centre spacing"
     return from_distance, f"{config.support_scale} x max centre distance to f=0"
 
 
-def _choose_kernel(centers: np.ndarray, sigma: float, config: FitConfig) -> tuple[str, str]:
-    """The kernel to fit with, and why: ``config.kernel``, or for "auto" one chosen from sigma / spacing."""
+def _choose_kernel(spacing: float, sigma: float, config: FitConfig) -> tuple[str, str]:
+    """The kernel to fit with, and why: ``config.kernel``, or for "auto" one chosen from sigma / median spacing."""
     if config.kernel != "auto":
         return config.kernel, "requested"
-    spacing, _ = cKDTree(centers).query(centers, k=2)
-    ratio = sigma / float(np.median(spacing[:, 1]))
+    ratio = sigma / spacing
     if ratio <= AUTO_WENDLAND_MAX_SPACINGS:
         return "wendland-c2", f"auto: sigma = {ratio:.1f} median spacings <= {AUTO_WENDLAND_MAX_SPACINGS:g}"
     return "quadratic", f"auto: sigma = {ratio:.1f} median spacings > {AUTO_WENDLAND_MAX_SPACINGS:g}"
@@ -205,6 +209,18 @@ class DetailFit:
     zero_set_refinement: dict | None  # centres added where F's zero set strayed from the mesh, if any
 
 
+def _within_support_rule(network_field: detail_fit.FieldFunction, points: np.ndarray, max_distance: float,
+                         config: FitConfig) -> np.ndarray:
+    """Which new centres converge onto f = 0 within ``max_distance``.
+
+    sigma was set from the uniform centres' distances to f = 0: a new centre
+    farther than that would need a larger support, so it is left out.
+    """
+    moved = detail_fit.project_to_zero_set(network_field, points, tolerance=config.solver_tolerance,
+                                           max_steps=config.projection_steps)
+    return moved.converged & (moved.distances <= max_distance)
+
+
 def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
                       weights: np.ndarray, sigma: float, kernel: str, config: FitConfig, region, separation: float,
                       count: int, max_distance: float, rng: np.random.Generator):
@@ -225,11 +241,7 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
     values, _ = network_field(candidates.astype(np.float32))
     errors = np.abs(values + detail.evaluate(candidates.astype(np.float32)))
     chosen = detail_fit.select_refinement(candidates, errors, centers, separation, count)
-    # sigma was set from the uniform centres' distances to f = 0: a new centre
-    # farther than that would need a larger support, so it is left out
-    moved = detail_fit.project_to_zero_set(network_field, candidates[chosen], tolerance=config.solver_tolerance,
-                                           max_steps=config.projection_steps)
-    near = moved.converged & (moved.distances <= max_distance)
+    near = _within_support_rule(network_field, candidates[chosen], max_distance, config)
     chosen = chosen[near]
     return candidates[chosen], values[chosen], {
         "centers": int(len(chosen)),
@@ -269,9 +281,7 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
         deviation, closest = deviation[inside], closest[inside]
     chosen = detail_fit.select_refinement(closest, deviation, centers, separation, count)
     chosen = chosen[deviation[chosen] > ZERO_SET_DEVIATION]
-    moved = detail_fit.project_to_zero_set(network_field, closest[chosen], tolerance=config.solver_tolerance,
-                                           max_steps=config.projection_steps)
-    near = moved.converged & (moved.distances <= max_distance)
+    near = _within_support_rule(network_field, closest[chosen], max_distance, config)
     values, _ = network_field(closest[chosen][near].astype(np.float32))
     return closest[chosen][near], values, {
         "centers": int(near.sum()),
@@ -311,8 +321,10 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
         on_step=lambda fraction, message: reporter.update("detail", 0.2 * fraction, f"projection: {message}"))
     distances = projection.distances
-    sigma, sigma_rule = _support_radius(centers, distances, config)
-    kernel, kernel_rule = _choose_kernel(centers, sigma, config)
+    spacing = _median_spacing(centers)
+    sigma, sigma_rule = _support_radius(spacing, distances, config)
+    kernel, kernel_rule = _choose_kernel(spacing, sigma, config)
+    max_distance = float(distances.max())
     thinned = None
     entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
     if refining:
@@ -342,48 +354,47 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
 
     rounds = config.refine_rounds if refining else 0
     solve, neighbours = solve_for(centers, -network_at_centers, None, 0.3, 0.5 / (rounds + 1))
+
+    def add_rounds(propose, count: int, record: dict, progress) -> dict:
+        """Run ``count`` rounds of ``propose(centers, weights) -> (added, f at added, round record)``, re-solving after each."""
+        nonlocal centers, network_at_centers, solve, neighbours
+        for number in range(count):
+            start, share = progress(number)
+            reporter.update("detail", start, f"{record['kind']} {number + 1}/{count}")
+            added, added_values, round_record = propose(centers, solve.weights)
+            record["dropped_far_from_zero_set"] += round_record.pop("dropped_far_from_zero_set")
+            record["added"].append(round_record)
+            if len(added) == 0:
+                break
+            centers = np.concatenate([centers, added])
+            network_at_centers = np.concatenate([network_at_centers, added_values])
+            initial = np.concatenate([solve.weights, np.zeros(len(added))])
+            solve, neighbours = solve_for(centers, -network_at_centers, initial, start, share)
+        return record
+
     refinement = None
     if rounds:
-        spacing, _ = cKDTree(centers).query(centers, k=2)
-        separation = REFINE_SEPARATION * float(np.median(spacing[:, 1]))
+        separation = REFINE_SEPARATION * spacing
         per_round = max(1, int(round((config.centers - len(centers)) / rounds)))
-        refinement = {"rounds": rounds, "uniform_centers": int(len(centers)), "added": [],
-                      "dropped_far_from_zero_set": 0, "separation_normalised": separation}
-        max_distance = float(distances.max())
-        for number in range(rounds):
-            start = 0.3 + 0.5 * (number + 1) / (rounds + 1)
-            reporter.update("detail", start, f"refinement {number + 1}/{rounds}: {per_round} centres")
-            added, added_values, record = _refinement_round(
-                mesh, network_field, centers, solve.weights, sigma, kernel, config, region, separation, per_round,
-                max_distance, rng)
-            refinement["dropped_far_from_zero_set"] += record.pop("dropped_far_from_zero_set")
-            refinement["added"].append(record)
-            if len(added) == 0:
-                break
-            centers = np.concatenate([centers, added])
-            network_at_centers = np.concatenate([network_at_centers, added_values])
-            initial = np.concatenate([solve.weights, np.zeros(len(added))])
-            solve, neighbours = solve_for(centers, -network_at_centers, initial, start, 0.5 / (rounds + 1))
+        refinement = add_rounds(
+            lambda c, w: _refinement_round(mesh, network_field, c, w, sigma, kernel, config, region, separation,
+                                           per_round, max_distance, rng),
+            rounds,
+            {"kind": "refinement", "rounds": rounds, "uniform_centers": int(len(centers)), "added": [],
+             "dropped_far_from_zero_set": 0, "separation_normalised": separation},
+            lambda number: (0.3 + 0.5 * (number + 1) / (rounds + 1), 0.5 / (rounds + 1)))
     zero_set = None
     if config.zero_set_rounds and thinned is None:
-        spacing, _ = cKDTree(centers).query(centers, k=2)
-        separation = ZERO_SET_SEPARATION * float(np.median(spacing[:, 1]))
-        max_distance = float(distances.max())
-        zero_set = {"rounds": config.zero_set_rounds, "added": [], "dropped_far_from_zero_set": 0,
-                    "deviation_normalised": ZERO_SET_DEVIATION, "separation_normalised": separation}
-        for number in range(config.zero_set_rounds):
-            reporter.update("detail", 0.8, f"zero-set refinement {number + 1}/{config.zero_set_rounds}")
-            added, added_values, record = _zero_set_round(
-                mesh, network_field, centers, solve.weights, sigma, kernel, config, region, separation,
-                max(1, int(ZERO_SET_MAX_SHARE * config.centers)), max_distance, rng)
-            zero_set["dropped_far_from_zero_set"] += record.pop("dropped_far_from_zero_set")
-            zero_set["added"].append(record)
-            if len(added) == 0:
-                break
-            centers = np.concatenate([centers, added])
-            network_at_centers = np.concatenate([network_at_centers, added_values])
-            initial = np.concatenate([solve.weights, np.zeros(len(added))])
-            solve, neighbours = solve_for(centers, -network_at_centers, initial, 0.8, 0.1)
+        separation = ZERO_SET_SEPARATION * spacing
+        cap = max(1, int(ZERO_SET_MAX_SHARE * config.centers))
+        zero_set = add_rounds(
+            lambda c, w: _zero_set_round(mesh, network_field, c, w, sigma, kernel, config, region, separation,
+                                         cap, max_distance, rng),
+            config.zero_set_rounds,
+            {"kind": "zero-set refinement", "rounds": config.zero_set_rounds, "added": [],
+             "dropped_far_from_zero_set": 0, "deviation_normalised": ZERO_SET_DEVIATION,
+             "separation_normalised": separation},
+            lambda number: (0.8, 0.1))
     weights = solve.weights
     pruning = None
     if config.prune > 0.0:
