@@ -225,6 +225,32 @@ def test_centres_are_thinned_to_respect_the_matrix_memory_cap(tmp_path):
     assert bundle.manifest["fit"]["solver"]["relative_residual"] <= TINY.solver_tolerance
 
 
+def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_parallel_product_is_the_matrix_product():
+    from worker.detail import block_jacobi, parallel_operator
+    from worker.sampling import blue_noise_centers
+
+    # well-spread centres keep A well-conditioned enough to compare inverses
+    # (shifted into the positive octant: a cell of side 100 then holds them all)
+    centers = blue_noise_centers(procedural_mesh("torus").trimesh, 300, np.random.default_rng(2)) + 10.0
+    rng = np.random.default_rng(2)
+    vector = rng.normal(size=len(centers))
+    for kernel in ("quadratic", "wendland-c2"):
+        matrix = rbf_matrix(centers, 0.5, kernel)
+        np.testing.assert_allclose(parallel_operator(matrix) @ vector, matrix @ vector, rtol=1e-12, atol=1e-12)
+        # one cell holding every centre: the preconditioner is the exact inverse
+        whole = block_jacobi(centers, 0.5, kernel, cell=100.0, max_block=len(centers))
+        np.testing.assert_allclose(whole @ (matrix @ vector), vector, rtol=1e-6, atol=1e-6)
+        # blocks of 40: the inverse of A's principal submatrix on each block's rows
+        split = block_jacobi(centers, 0.5, kernel, cell=100.0, max_block=40)
+        order = np.argsort(np.zeros(len(centers)), kind="stable")
+        for start in (0, 40, 280):
+            rows = order[start:start + 40]
+            probe = np.zeros(len(centers))
+            probe[rows] = vector[rows]
+            expected = np.linalg.solve(matrix[rows][:, rows].toarray(), vector[rows])
+            np.testing.assert_allclose((split @ probe)[rows], expected, rtol=1e-8, atol=1e-8)
+
+
 def test_block_jacobi_preconditioner_gives_the_same_weights_in_fewer_iterations():
     from scipy.spatial import cKDTree
 
@@ -241,7 +267,7 @@ def test_block_jacobi_preconditioner_gives_the_same_weights_in_fewer_iterations(
     rhs = np.sin(7.0 * centers[:, 0]) + 0.1 * rng.normal(size=len(centers))
     plain = solve_weights(matrix, rhs, tolerance=1e-8, max_iterations=20_000)
     preconditioned = solve_weights(matrix, rhs, tolerance=1e-8, max_iterations=20_000,
-                                   preconditioner=block_jacobi(matrix, centers, sigma))
+                                   preconditioner=block_jacobi(centers, sigma, "wendland-c2"))
     assert np.linalg.norm(matrix @ preconditioned.weights - rhs) <= 1e-8 * np.linalg.norm(rhs)
     assert preconditioned.iterations < 0.5 * plain.iterations
     # same system, same solution (up to the conditioning times the tolerance)
@@ -295,6 +321,46 @@ def test_refinement_places_centres_where_F_was_worst(torus_fit):
     values, _ = network(refined.centers)
     at_centers = values + DetailField(refined.centers, refined.weights, refined.sigma, TINY.kernel).evaluate(refined.centers)
     assert np.abs(at_centers).max() < 2e-5
+
+
+def test_refinement_target_adds_rounds_until_met_or_the_cap(torus_fit):
+    from worker.fit import _onnx_field, fit_detail_field
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    surface = random_surface_points(mesh, 20000, seed=22)
+    f_values, _ = network(surface)
+    base = TINY.replace(refine_rounds=1, refine_fraction=0.25)
+
+    def mean_abs_F(fit):
+        return np.abs(f_values + DetailField(fit.centers, fit.weights, fit.sigma, TINY.kernel).evaluate(surface)).mean()
+
+    plain = fit_detail_field(mesh, network, base, np.random.default_rng(0), Reporter())
+    # a target nothing reaches: rounds of the same size until the centres reach refine_cap x centers
+    capped = fit_detail_field(mesh, network, base.replace(refine_target=1e-12, refine_cap=1.5),
+                              np.random.default_rng(0), Reporter())
+    record = capped.refinement
+    assert record["stopped"].startswith("centre cap") and record["max_centers"] == int(1.5 * TINY.centers)
+    assert len(record["added"]) >= 3
+    assert int(1.4 * TINY.centers) <= len(capped.centers) <= record["max_centers"]
+    assert capped.solve.relative_residual <= TINY.solver_tolerance
+    # each round's estimate (mean |F| on its fresh candidates) falls, and so does the true error
+    estimates = [r["mean_abs_F_normalised"] for r in record["added"]]
+    assert estimates[-1] < estimates[0]
+    assert mean_abs_F(capped) < mean_abs_F(plain)
+    # a target already met after the configured round: one more scoring, no more centres
+    met = fit_detail_field(mesh, network, base.replace(refine_target=1.0), np.random.default_rng(0), Reporter())
+    assert met.refinement["stopped"] == "target met" and len(met.refinement["added"]) == 1
+    assert len(met.centers) == len(plain.centers)
+    assert met.refinement["final_estimate"]["mean_abs_F_normalised"] <= 1.0
+    np.testing.assert_allclose(met.weights, plain.weights, rtol=1e-3, atol=1e-4 * np.abs(plain.weights).max())
+
+
+@pytest.mark.parametrize("changes", [{"refine_target": -1.0}, {"refine_target": float("nan")},
+                                     {"refine_cap": 0.5}, {"refine_cap": True}])
+def test_refinement_target_options_are_validated(changes):
+    with pytest.raises(ValueError, match=next(iter(changes))):
+        TINY.replace(**changes).validate()
 
 
 def test_auto_kernel_takes_wendland_for_a_few_spacings_and_quadratic_beyond():

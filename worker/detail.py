@@ -14,6 +14,7 @@ Everything is in normalised coordinates.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,8 +24,8 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
-from service.core.detail import DetailField
-from service.core.kernels import MAX_ABS_DPHI, phi
+from service.core.detail import KERNEL_CODES, DetailField
+from service.core.kernels import MAX_ABS_DPHI, check_kernel, phi
 
 # A field evaluator: points (n, 3) float32 -> (values (n,), gradients (n, 3)).
 FieldFunction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -126,12 +127,59 @@ def project_to_zero_set(
     )
 
 
+@numba.njit(cache=True, inline="always")
+def _phi(r, kernel_code):
+    s = 1.0 - r
+    if s <= 0.0:
+        return 0.0
+    if kernel_code == 0:
+        return s * s
+    s2 = s * s
+    return s2 * s2 * (4.0 * r + 1.0)
+
+
+@numba.njit(parallel=True, cache=True)
+def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diagonal, fill, indptr, indices, data):
+    """Row i of A: the centres in the 27 cells around centre i's, those within sigma.
+
+    With ``fill`` False only counts them into ``indptr[i + 1]``.
+    """
+    sigma2 = sigma * sigma
+    inv_sigma = 1.0 / sigma
+    for i in numba.prange(centers.shape[0]):
+        cx, cy, cz = cells[i, 0], cells[i, 1], cells[i, 2]
+        slot = indptr[i] if fill else 0
+        count = 0
+        for ix in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+            for iy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+                row = (ix * dims[1] + iy) * dims[2]
+                for k in range(cell_start[row + max(cz - 1, 0)], cell_start[row + min(cz + 2, dims[2])]):
+                    j = order[k]
+                    dx = centers[i, 0] - centers[j, 0]
+                    dy = centers[i, 1] - centers[j, 1]
+                    dz = centers[i, 2] - centers[j, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < sigma2:
+                        if fill:
+                            indices[slot + count] = j
+                            data[slot + count] = diagonal if j == i else _phi(math.sqrt(d2) * inv_sigma, kernel_code)
+                        count += 1
+        if not fill:
+            indptr[i + 1] = count
+
+
+# Most grid cells behind rbf_matrix; beyond it cells grow past sigma.
+MAX_MATRIX_GRID_CELLS = 1 << 24
+
+
 def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str) -> scipy.sparse.csr_matrix:
     """The sparse SPD interpolation matrix ``A_ij = phi(|x_i - x_j| / sigma)``.
 
-    Pairs closer than sigma come from one kd-tree pass (each unordered pair
-    once, as an array, never as Python lists); the matrix is assembled from
-    them and its unit diagonal.
+    Built on all cores from a uniform grid of cells of side sigma (or more
+    when the box would need over MAX_MATRIX_GRID_CELLS cells): one pass
+    counts each row's neighbours, a second writes them into the CSR arrays.
+    300k centres: 0.4 s, against 7 s for kd-tree pairs, numpy and a COO ->
+    CSR conversion. Column indices within a row are not sorted.
 
     Parameters
     ----------
@@ -141,31 +189,111 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str) -> scipy.sparse.c
     -------
     A : (n, n) csr float64
     """
-    centers = np.asarray(centers, dtype=np.float64)
+    centers = np.ascontiguousarray(centers, dtype=np.float64)
     count = len(centers)
-    pairs = cKDTree(centers).query_pairs(sigma, output_type="ndarray")
-    first, second = pairs[:, 0], pairs[:, 1]
-    del pairs
-    values = phi(np.linalg.norm(centers[first] - centers[second], axis=1) / sigma, kernel)
-    diagonal = np.arange(count)
-    rows = np.concatenate([first, second, diagonal])
-    cols = np.concatenate([second, first, diagonal])
-    data = np.concatenate([values, values, np.full(count, float(phi(0.0, kernel)))])
-    return scipy.sparse.csr_matrix((data, (rows, cols)), shape=(count, count))
+    low = centers.min(axis=0)
+    extent = centers.max(axis=0) - low
+    cell = max(sigma, float(np.prod(extent + sigma)) ** (1.0 / 3.0) / MAX_MATRIX_GRID_CELLS ** (1.0 / 3.0))
+    cells = np.floor((centers - low) / cell).astype(np.int64)
+    dims = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    cell_start = np.searchsorted(keys[order], np.arange(int(np.prod(dims)) + 1))
+    code = KERNEL_CODES[check_kernel(kernel)]
+    diagonal = float(phi(0.0, kernel))
+    indptr = np.zeros(count + 1, dtype=np.int64)
+    empty_i, empty_f = np.empty(0, dtype=np.int64), np.empty(0)
+    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, False, indptr, empty_i, empty_f)
+    np.cumsum(indptr, out=indptr)
+    # 32-bit indices where they fit: the product streams a third less memory
+    index_type = np.int32 if indptr[-1] < np.iinfo(np.int32).max else np.int64
+    indices = np.empty(indptr[-1], dtype=index_type)
+    data = np.empty(indptr[-1], dtype=np.float64)
+    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, True, indptr, indices, data)
+    return scipy.sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=(count, count))
 
 
 @numba.njit(parallel=True, cache=True)
-def _apply_blocks(inverses, members, counts, residual, out):
-    for block in numba.prange(inverses.shape[0]):
-        size = counts[block]
+def _csr_matvec(indptr, indices, data, vector, out):
+    for row in numba.prange(out.shape[0]):
+        total = 0.0
+        for k in range(indptr[row], indptr[row + 1]):
+            total += data[k] * vector[indices[k]]
+        out[row] = total
+
+
+def parallel_operator(matrix) -> scipy.sparse.linalg.LinearOperator:
+    """``matrix @ x`` on all cores (scipy's CSR product runs on one), for conjugate gradients.
+
+    Parameters
+    ----------
+    matrix : (n, n) csr float64, symmetric
+    """
+    matrix = scipy.sparse.csr_matrix(matrix)
+    indptr, indices, data = matrix.indptr, matrix.indices, matrix.data
+
+    def apply(vector):
+        out = np.empty(matrix.shape[0])
+        _csr_matvec(indptr, indices, data, np.ascontiguousarray(vector, dtype=np.float64).ravel(), out)
+        return out
+
+    return scipy.sparse.linalg.LinearOperator(matrix.shape, matvec=apply, rmatvec=apply, dtype=np.float64)
+
+
+@numba.njit(parallel=True, cache=True)
+def _apply_blocks(inverses, inverse_start, order, block_start, block_size, residual, out):
+    for block in numba.prange(block_start.shape[0]):
+        size = block_size[block]
+        first = block_start[block]
+        base = inverse_start[block]
         for row in range(size):
             total = 0.0
             for col in range(size):
-                total += inverses[block, row, col] * residual[members[block, col]]
-            out[members[block, row]] = total
+                total += inverses[base + row * size + col] * residual[order[first + col]]
+            out[order[first + row]] = total
 
 
-def block_jacobi(matrix, centers: np.ndarray, cell: float, max_block: int = 96) -> scipy.sparse.linalg.LinearOperator:
+@numba.njit(parallel=True, cache=True)
+def _dense_blocks(centers, order, block_start, block_size, inv_sigma, kernel_code, diagonal, dense):
+    """A's principal submatrix on each block's rows, padded with the identity to dense's size."""
+    for number in numba.prange(block_start.shape[0]):
+        size = block_size[number]
+        first = block_start[number]
+        for row in range(dense.shape[1]):
+            for col in range(dense.shape[1]):
+                dense[number, row, col] = 0.0
+            if row >= size:
+                dense[number, row, row] = 1.0
+        for row in range(size):
+            i = order[first + row]
+            dense[number, row, row] = diagonal
+            for col in range(row + 1, size):
+                j = order[first + col]
+                dx = centers[i, 0] - centers[j, 0]
+                dy = centers[i, 1] - centers[j, 1]
+                dz = centers[i, 2] - centers[j, 2]
+                value = _phi(math.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma, kernel_code)
+                dense[number, row, col] = value
+                dense[number, col, row] = value
+
+
+@numba.njit(parallel=True, cache=True)
+def _store_inverses(inverse, block_size, inverse_start, out):
+    """Each padded inverse's leading block, symmetrised, into the flat store."""
+    for number in numba.prange(inverse.shape[0]):
+        size = block_size[number]
+        base = inverse_start[number]
+        for row in range(size):
+            for col in range(size):
+                out[base + row * size + col] = 0.5 * (inverse[number, row, col] + inverse[number, col, row])
+
+
+# Blocks are inverted in groups padded to a multiple of this many rows.
+BLOCK_PAD = 16
+
+
+def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float | None = None,
+                 max_block: int = 96) -> scipy.sparse.linalg.LinearOperator:
     """SPD block-Jacobi preconditioner for conjugate gradients on an RBF matrix.
 
     The small eigenvalues of an RBF interpolation matrix belong to modes that
@@ -173,45 +301,56 @@ def block_jacobi(matrix, centers: np.ndarray, cell: float, max_block: int = 96) 
     the diagonal blocks of spatially compact groups of centres (grid cells of
     side ``cell``, split to at most ``max_block`` centres) removes most of the
     ill-conditioning that close centres cause. Each block is a principal
-    submatrix of an SPD matrix, so it is SPD and so is the preconditioner.
+    submatrix of the SPD matrix :func:`rbf_matrix` builds, computed here from
+    the coordinates, so it is SPD and so is the preconditioner. Blocks are
+    inverted in groups of similar size (padding every block to the largest
+    made inversion 3x slower).
 
     Parameters
     ----------
-    matrix : (n, n) sparse SPD
     centers : (n, 3) float
-      The centres the rows belong to.
-    cell : float
-      Grid cell side (normalised); about sigma works well.
+      The centres, in the order of the matrix's rows.
+    sigma : float
+      Support radius (normalised).
+    kernel : str
+    cell : float, optional
+      Grid cell side (normalised); default sigma, which works well.
 
     Returns
     -------
     M : LinearOperator
       Applies the block-diagonal inverse.
     """
-    matrix = scipy.sparse.csr_matrix(matrix)
+    centers = np.ascontiguousarray(centers, dtype=np.float64)
     count = len(centers)
-    index = np.floor(np.asarray(centers, dtype=np.float64) / cell).astype(np.int64)
+    index = np.floor(centers / (cell or sigma)).astype(np.int64)
     index -= index.min(axis=0)
     keys = (index[:, 0] * (index[:, 1].max() + 1) + index[:, 1]) * (index[:, 2].max() + 1) + index[:, 2]
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
     starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
     ends = np.r_[starts[1:], count]
-    blocks = [order[s:min(e, s + max_block)] for first, e in zip(starts, ends) for s in range(first, e, max_block)]
-    size = max(len(b) for b in blocks)
-    members = np.zeros((len(blocks), size), dtype=np.int64)
-    counts = np.array([len(b) for b in blocks], dtype=np.int64)
-    dense = np.zeros((len(blocks), size, size))
-    dense[:] = np.eye(size)
-    for number, block in enumerate(blocks):
-        members[number, : len(block)] = block
-        dense[number, : len(block), : len(block)] = matrix[block][:, block].toarray()
-    inverses = np.linalg.inv(dense)
-    inverses = 0.5 * (inverses + inverses.transpose(0, 2, 1))
+    # split each cell into runs of at most max_block consecutive members of `order`
+    pieces = (ends - starts + max_block - 1) // max_block
+    block_start = np.repeat(starts, pieces) + max_block * (
+        np.arange(pieces.sum()) - np.repeat(np.cumsum(pieces) - pieces, pieces))
+    block_size = np.minimum(block_start + max_block, np.repeat(ends, pieces)) - block_start
+    inverse_start = np.zeros(len(block_size), dtype=np.int64)
+    np.cumsum(block_size[:-1] ** 2, out=inverse_start[1:])
+    inverses = np.empty(int((block_size ** 2).sum()))
+    code = KERNEL_CODES[check_kernel(kernel)]
+    diagonal = float(phi(0.0, kernel))
+    padded = -(-block_size // BLOCK_PAD) * BLOCK_PAD
+    for size in np.unique(padded):
+        group = np.flatnonzero(padded == size)
+        dense = np.empty((len(group), int(size), int(size)))
+        _dense_blocks(centers, order, block_start[group], block_size[group], 1.0 / sigma, code, diagonal, dense)
+        _store_inverses(np.linalg.inv(dense), block_size[group], inverse_start[group], inverses)
 
     def apply(residual):
         out = np.empty(count)
-        _apply_blocks(inverses, members, counts, np.ascontiguousarray(residual, dtype=np.float64).ravel(), out)
+        _apply_blocks(inverses, inverse_start, order, block_start, block_size,
+                      np.ascontiguousarray(residual, dtype=np.float64).ravel(), out)
         return out
 
     return scipy.sparse.linalg.LinearOperator((count, count), matvec=apply, rmatvec=apply, dtype=np.float64)
@@ -251,13 +390,55 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
         if on_iteration is not None and iterations % 10 == 0:
             on_iteration(min(1.0, iterations / limit), f"CG iteration {iterations}")
 
-    weights, _ = scipy.sparse.linalg.cg(matrix, rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
+    weights, _ = scipy.sparse.linalg.cg(parallel_operator(matrix), rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
                                         M=preconditioner, callback=count)
     relative = float(np.linalg.norm(matrix @ weights - rhs) / norm)
     if not relative <= tolerance:
         raise SolverError(f"conjugate gradients reached relative residual {relative:.2e} > {tolerance:.0e} "
                           f"after {iterations} iterations")
     return Solve(weights, iterations, relative)
+
+
+class RbfSystem:
+    """A ws = rhs for one set of centres: matrix, preconditioner and solves, built once.
+
+    The rows are ordered along a grid of cells of side sigma so that a
+    row's neighbours sit near it in memory (the matrix product on the
+    bunny's 300k centres: 58 -> 44 ms); weights go in and come out in the
+    caller's order.
+
+    Parameters
+    ----------
+    centers : (n, 3) float
+      Normalised.
+    sigma : float
+    kernel : str
+    """
+
+    def __init__(self, centers: np.ndarray, sigma: float, kernel: str) -> None:
+        centers = np.asarray(centers, dtype=np.float64)
+        index = np.floor(centers / sigma).astype(np.int64)
+        index -= index.min(axis=0)
+        keys = (index[:, 0] * (index[:, 1].max() + 1) + index[:, 1]) * (index[:, 2].max() + 1) + index[:, 2]
+        self.order = np.argsort(keys, kind="stable")
+        ordered = centers[self.order]
+        self.matrix = rbf_matrix(ordered, sigma, kernel)
+        self.preconditioner = block_jacobi(ordered, sigma, kernel)
+
+    @property
+    def mean_neighbours(self) -> float:
+        return mean_neighbours(self.matrix)
+
+    def solve(self, rhs: np.ndarray, *, tolerance: float, initial: np.ndarray | None = None,
+              on_iteration: Progress | None = None) -> "Solve":
+        """:func:`solve_weights` on this system; ``rhs`` and ``initial`` (n,) in the centres' order."""
+        rhs = np.asarray(rhs, dtype=np.float64)
+        start = None if initial is None else np.asarray(initial, dtype=np.float64)[self.order]
+        solve = solve_weights(self.matrix, rhs[self.order], tolerance=tolerance, initial=start,
+                              preconditioner=self.preconditioner, on_iteration=on_iteration)
+        weights = np.empty_like(solve.weights)
+        weights[self.order] = solve.weights
+        return Solve(weights, solve.iterations, solve.relative_residual)
 
 
 def select_refinement(candidates: np.ndarray, errors: np.ndarray, centers: np.ndarray, separation: float,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
 from service.core.detail import DetailField
+from service.core.engine import build_value_only_network
 
 from . import detail as detail_fit
 from service.core.fit_config import FitConfig
@@ -46,10 +48,11 @@ STAGE_WEIGHTS = {
 STAGES = tuple(STAGE_WEIGHTS)
 
 # Refinement adds no centre closer than this x the median spacing of the
-# uniform centres to another: close pairs make A ill-conditioned (on the bunny
-# the re-solve took 4.6x the first solve's CG iterations at 0.5, 2.6x at 0.7;
-# bench/results/fit.md).
-REFINE_SEPARATION = 0.7
+# uniform centres to another: close pairs make A ill-conditioned. With the
+# block-Jacobi preconditioner 0.5 costs no more CG iterations than 0.7 did and
+# places its centres better (bunny, 150k + 2 x 25k: mean |F| 4.2e-5 vs 4.4e-5;
+# without the preconditioner 0.5 had taken 4.6x the iterations).
+REFINE_SEPARATION = 0.5
 # kernel "auto": Wendland C2 up to this sigma / median spacing. Beyond it (an
 # open mesh whose centres lie far from f = 0) its matrix was too ill-conditioned
 # for CG (suzanne, 17-27 spacings: no convergence in 1900 preconditioned
@@ -66,6 +69,13 @@ ZERO_SET_SEPARATION = 0.5
 ZERO_SET_MAX_SHARE = 0.05
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
+# Rows per onnxruntime call in the worker: the activations of 4096 rows stay
+# in cache (200k points with gradients: 1.18 s, against 1.90 s in 65536-row calls).
+FIELD_CHUNK_POINTS = 4096
+# Relative residual of the solves between refinement rounds (the last one is
+# solved to solver_tolerance): they only rank candidates, and at 1e-4 the
+# weights' error moves |F| by ~1e-7, far below the ~1e-5 being ranked.
+ROUND_TOLERANCE = 1e-4
 
 
 class FitCancelled(RuntimeError):
@@ -123,18 +133,28 @@ class _Timer:
             self._stage = None
 
 
-def _onnx_field(session) -> detail_fit.FieldFunction:
-    def field(points: np.ndarray):
-        chunks_v, chunks_g = [], []
-        for start in range(0, len(points), 65536):
-            value, gradient = session.run([ONNX_VALUE, ONNX_GRADIENT],
-                                          {ONNX_INPUT: np.ascontiguousarray(points[start : start + 65536], dtype=np.float32)})
-            chunks_v.append(value[:, 0].astype(np.float64))
-            chunks_g.append(gradient.astype(np.float64))
-        if not chunks_v:
-            return np.zeros(0), np.zeros((0, 3))
-        return np.concatenate(chunks_v), np.concatenate(chunks_g)
+def _onnx_field(session, value_session=None) -> detail_fit.FieldFunction:
+    """f and grad f from an onnxruntime session, in chunks of FIELD_CHUNK_POINTS rows.
 
+    The returned function also has ``.values(points) -> (n,)``, f alone, from
+    ``value_session`` (the network without its gradient sweep, about half the
+    work: :func:`service.core.engine.build_value_only_network`) when given.
+    """
+    def run(session, outputs, points):
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        results = [np.empty(len(points)), np.empty((len(points), 3))][: len(outputs)]
+        for start in range(0, len(points), FIELD_CHUNK_POINTS):
+            chunk = session.run(outputs, {ONNX_INPUT: points[start : start + FIELD_CHUNK_POINTS]})
+            results[0][start : start + FIELD_CHUNK_POINTS] = chunk[0][:, 0]
+            if len(outputs) > 1:
+                results[1][start : start + FIELD_CHUNK_POINTS] = chunk[1]
+        return results
+
+    def field(points: np.ndarray):
+        values, gradients = run(session, [ONNX_VALUE, ONNX_GRADIENT], points)
+        return values, gradients
+
+    field.values = lambda points: run(value_session or session, [ONNX_VALUE], points)[0]
     return field
 
 
@@ -233,18 +253,21 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
     network_at_added : (k,) float64
       f at them (the right-hand side of their rows).
     record : dict
-      ``centers``, ``min_abs_F_normalised`` and ``dropped_far_from_zero_set``.
+      ``centers``, ``mean_abs_F_normalised`` (over all candidates: an estimate
+      of the current field's mean |F| on the surface), ``min_abs_F_normalised``
+      (of the chosen) and ``dropped_far_from_zero_set``.
     """
     detail = DetailField(centers.astype(np.float32), weights.astype(np.float32), sigma, kernel)
     candidates = blue_noise_centers(mesh.trimesh, REFINE_CANDIDATES * count, rng, region=region,
                                     oversampling=1 if region is None else 4)
-    values, _ = network_field(candidates.astype(np.float32))
+    values = network_field.values(candidates)
     errors = np.abs(values + detail.evaluate(candidates.astype(np.float32)))
     chosen = detail_fit.select_refinement(candidates, errors, centers, separation, count)
     near = _within_support_rule(network_field, candidates[chosen], max_distance, config)
     chosen = chosen[near]
     return candidates[chosen], values[chosen], {
         "centers": int(len(chosen)),
+        "mean_abs_F_normalised": float(errors.mean()),
         "min_abs_F_normalised": float(errors[chosen].min()) if len(chosen) else None,
         "dropped_far_from_zero_set": int((~near).sum()),
     }
@@ -282,7 +305,7 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
     chosen = detail_fit.select_refinement(closest, deviation, centers, separation, count)
     chosen = chosen[deviation[chosen] > ZERO_SET_DEVIATION]
     near = _within_support_rule(network_field, closest[chosen], max_distance, config)
-    values, _ = network_field(closest[chosen][near].astype(np.float32))
+    values = network_field.values(closest[chosen][near])
     return closest[chosen][near], values, {
         "centers": int(near.sum()),
         "max_deviation_normalised": float(deviation.max()) if len(deviation) else None,
@@ -341,60 +364,99 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                              f"(cap max_matrix_entries = {config.max_matrix_entries}); no refinement"}
         centers = centers[chosen]
         refining = False
-    network_at_centers, _ = network_field(centers.astype(np.float32))
+    network_at_centers = network_field.values(centers)
     reporter.update("detail", 0.25, f"sparse matrix, sigma {sigma:.4g}")
 
-    def solve_for(centers: np.ndarray, rhs: np.ndarray, initial: np.ndarray | None, start: float, share: float):
-        matrix = detail_fit.rbf_matrix(centers, sigma, kernel)
-        preconditioner = detail_fit.block_jacobi(matrix, centers, sigma)
-        solve = detail_fit.solve_weights(matrix, rhs, tolerance=config.solver_tolerance, initial=initial,
-                                         preconditioner=preconditioner,
-                                         on_iteration=lambda f, m: reporter.update("detail", start + share * f, m))
-        return solve, detail_fit.mean_neighbours(matrix)
-
     rounds = config.refine_rounds if refining else 0
-    solve, neighbours = solve_for(centers, -network_at_centers, None, 0.3, 0.5 / (rounds + 1))
+    per_round = max(1, int(round((config.centers - len(centers)) / rounds))) if rounds else 0
+    targeting = rounds > 0 and config.refine_target > 0.0
+    cap = int(round(config.refine_cap * config.centers)) if targeting else config.centers
+    extra_rounds = max(0, math.ceil((cap - config.centers) / per_round)) if targeting else 0
+    zero_set_rounds = config.zero_set_rounds if thinned is None else 0
+    planned = rounds + extra_rounds + zero_set_rounds
+    # A round's solve only scores the field to place the next centres, so it
+    # stops at a looser residual (at 300k centres 117 instead of 315 CG
+    # iterations); the last system is then solved to solver_tolerance.
+    round_tolerance = max(config.solver_tolerance, ROUND_TOLERANCE) if planned else config.solver_tolerance
+    system = solve = None
 
-    def add_rounds(propose, count: int, record: dict, progress) -> dict:
-        """Run ``count`` rounds of ``propose(centers, weights) -> (added, f at added, round record)``, re-solving after each."""
-        nonlocal centers, network_at_centers, solve, neighbours
-        for number in range(count):
-            start, share = progress(number)
-            reporter.update("detail", start, f"{record['kind']} {number + 1}/{count}")
+    def solve_for(tolerance: float, initial: np.ndarray | None, start: float, share: float) -> None:
+        nonlocal system, solve
+        system = detail_fit.RbfSystem(centers, sigma, kernel)
+        solve = system.solve(-network_at_centers, tolerance=tolerance, initial=initial,
+                             on_iteration=lambda f, m: reporter.update("detail", start + share * f, m))
+
+    def progress(number: int) -> tuple[float, float]:
+        return 0.3 + 0.55 * (number + 1) / (planned + 1), 0.55 / (planned + 1)
+
+    solve_for(round_tolerance, None, 0.3, 0.55 / (planned + 1))
+    done = 0
+
+    def add_rounds(propose, count: int, record: dict, *, keep_going=None, limit: int | None = None) -> dict:
+        """Rounds of ``propose(centers, weights) -> (added, f at added, round record)``, re-solving after each.
+
+        ``count`` rounds; then, with ``keep_going(round record) -> bool``, more
+        while it says so and the centres stay within ``limit``.
+        """
+        nonlocal centers, network_at_centers, done
+        number = 0
+        while True:
+            extra = number >= count
+            if extra and (keep_going is None or len(centers) >= limit):
+                if keep_going is not None:
+                    record["stopped"] = f"centre cap {limit} reached"
+                break
+            start, share = progress(done)
+            reporter.update("detail", start, f"{record['kind']} {number + 1}")
             added, added_values, round_record = propose(centers, solve.weights)
             record["dropped_far_from_zero_set"] += round_record.pop("dropped_far_from_zero_set")
+            if extra and not keep_going(round_record):
+                record["stopped"] = "target met"
+                record["final_estimate"] = round_record
+                break
+            if limit is not None and len(centers) + len(added) > limit:
+                added, added_values = added[: limit - len(centers)], added_values[: limit - len(centers)]
+                round_record["centers"] = int(len(added))
             record["added"].append(round_record)
             if len(added) == 0:
                 break
             centers = np.concatenate([centers, added])
             network_at_centers = np.concatenate([network_at_centers, added_values])
-            initial = np.concatenate([solve.weights, np.zeros(len(added))])
-            solve, neighbours = solve_for(centers, -network_at_centers, initial, start, share)
+            solve_for(round_tolerance, np.concatenate([solve.weights, np.zeros(len(added))]), start, share)
+            round_record["iterations"] = solve.iterations
+            number += 1
+            done += 1
         return record
 
     refinement = None
     if rounds:
         separation = REFINE_SEPARATION * spacing
-        per_round = max(1, int(round((config.centers - len(centers)) / rounds)))
         refinement = add_rounds(
             lambda c, w: _refinement_round(mesh, network_field, c, w, sigma, kernel, config, region, separation,
                                            per_round, max_distance, rng),
             rounds,
             {"kind": "refinement", "rounds": rounds, "uniform_centers": int(len(centers)), "added": [],
-             "dropped_far_from_zero_set": 0, "separation_normalised": separation},
-            lambda number: (0.3 + 0.5 * (number + 1) / (rounds + 1), 0.5 / (rounds + 1)))
+             "dropped_far_from_zero_set": 0, "separation_normalised": separation,
+             "target_mean_abs_F_normalised": config.refine_target if targeting else None,
+             "max_centers": cap if targeting else None},
+            keep_going=(lambda record: record["mean_abs_F_normalised"] > config.refine_target) if targeting else None,
+            limit=cap if targeting else None)
     zero_set = None
-    if config.zero_set_rounds and thinned is None:
+    if zero_set_rounds:
         separation = ZERO_SET_SEPARATION * spacing
-        cap = max(1, int(ZERO_SET_MAX_SHARE * config.centers))
+        share_cap = max(1, int(ZERO_SET_MAX_SHARE * config.centers))
         zero_set = add_rounds(
             lambda c, w: _zero_set_round(mesh, network_field, c, w, sigma, kernel, config, region, separation,
-                                         cap, max_distance, rng),
-            config.zero_set_rounds,
-            {"kind": "zero-set refinement", "rounds": config.zero_set_rounds, "added": [],
+                                         share_cap, max_distance, rng),
+            zero_set_rounds,
+            {"kind": "zero-set refinement", "rounds": zero_set_rounds, "added": [],
              "dropped_far_from_zero_set": 0, "deviation_normalised": ZERO_SET_DEVIATION,
-             "separation_normalised": separation},
-            lambda number: (0.8, 0.1))
+             "separation_normalised": separation})
+    neighbours = system.mean_neighbours
+    if round_tolerance > config.solver_tolerance:
+        reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
+        solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=solve.weights,
+                             on_iteration=lambda f, m: reporter.update("detail", 0.85 + 0.05 * f, m))
     weights = solve.weights
     pruning = None
     if config.prune > 0.0:
@@ -403,7 +465,10 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
         centers, network_at_centers = centers[keep], network_at_centers[keep]
         reporter.update("detail", 0.9, f"re-solving with {len(centers)} centres")
-        resolve, pruned_neighbours = solve_for(centers, -network_at_centers, weights[keep], 0.9, 0.05)
+        pruned = detail_fit.RbfSystem(centers, sigma, kernel)
+        resolve = pruned.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights[keep],
+                               on_iteration=lambda f, m: reporter.update("detail", 0.9 + 0.05 * f, m))
+        pruned_neighbours = pruned.mean_neighbours
         pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
                    "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
                    "mean_neighbours": pruned_neighbours}
@@ -486,7 +551,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     reporter.update("exporting", 0.0, "ONNX with explicit gradient")
     network = build_onnx(model.export_arrays())
     export_check = verify_export(model, network, rng)
-    network_field = _onnx_field(onnx_session(network, threads=threads))
+    network_field = _onnx_field(onnx_session(network, threads=threads),
+                                onnx_session(build_value_only_network(network), threads=threads))
 
     timer.start("detail")
     detail_result = fit_detail_field(mesh, network_field, config, rng, reporter)

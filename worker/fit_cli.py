@@ -39,6 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
     parser.add_argument("--refine-rounds", type=int,
                         help="rounds that place centres where |F| is still largest (0 = uniform centres only)")
+    parser.add_argument("--refine-target", type=float,
+                        help="then more refinement rounds while mean |F| on the surface exceeds this "
+                             "(normalised units; default preset 3e-5, 0 = off)")
+    parser.add_argument("--refine-cap", type=float,
+                        help="those extra rounds stop when the centres reach this x --centers (1.5)")
     parser.add_argument("--zero-set-rounds", type=int,
                         help="rounds that add centres where F's zero set strays from the mesh (0 = off)")
     parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
@@ -122,7 +127,14 @@ def summary_lines(manifest: dict) -> list[str]:
         refine = fit["refinement"]
         added = ", ".join(str(r["centers"]) for r in refine["added"])
         rows.append(("refinement", f"{refine['uniform_centers']} uniform + {added} where |F| was largest "
-                                   f"({refine['rounds']} round(s))"))
+                                   f"({len(refine['added'])} round(s))"))
+        if refine.get("target_mean_abs_F_normalised"):
+            estimates = ", ".join(_fmt(r["mean_abs_F_normalised"], 2) for r in refine["added"])
+            final = refine.get("final_estimate")
+            if final:
+                estimates += f", {_fmt(final['mean_abs_F_normalised'], 2)}"
+            rows.append(("refinement target", f"mean |F| {_fmt(refine['target_mean_abs_F_normalised'])}: estimates "
+                                              f"{estimates}; stopped: {refine.get('stopped', '-')}"))
     if fit.get("zero_set_refinement"):
         zero_set = fit["zero_set_refinement"]
         added = ", ".join(str(r["centers"]) for r in zero_set["added"])

@@ -41,7 +41,7 @@ COARSE_CELLS = 128
 # ...over the centres' bounding box grown by this share of its longest side (plus 2 sigma).
 COARSE_PADDING = 0.25
 
-_KERNEL_CODES = {"quadratic": 0, "wendland-c2": 1}
+KERNEL_CODES = {"quadratic": 0, "wendland-c2": 1}
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -383,7 +383,7 @@ class DetailField:
                 grad_out = gradients[start:stop] if gradient else gradients
                 if self.index == "grid":
                     _grid_evaluate(chunk, self.centers, self.weights, *self._grid_args(), self.sigma,
-                                   _KERNEL_CODES[self.kernel], gradient, values[start:stop], grad_out)
+                                   KERNEL_CODES[self.kernel], gradient, values[start:stop], grad_out)
                 else:
                     self._kdtree_evaluate(chunk, gradient, values[start:stop], grad_out)
         return (values, gradients) if gradient else values
@@ -529,7 +529,7 @@ class DetailField:
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
                 _grid_gradient_bound(chunk, chunk_radii, self.centers, self.weights, self._abs_weights,
-                                     *self._grid_args(), self.sigma, _KERNEL_CODES[self.kernel],
+                                     *self._grid_args(), self.sigma, KERNEL_CODES[self.kernel],
                                      out[start:stop], nearest[start:stop], terms[start:stop])
             else:
                 out[start:stop], terms[start:stop] = self._kdtree_gradient_bound(chunk, chunk_radii)

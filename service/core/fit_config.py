@@ -33,6 +33,8 @@ class FitConfig:
     centers: int = 100_000  # RBF centres sampled on the surface (in all, refinement included)
     refine_rounds: int = 0  # rounds that add centres where |F| on fresh surface samples is largest (0 = off)
     refine_fraction: float = 0.2  # share of `centers` placed by those rounds rather than spread uniformly
+    refine_target: float = 0.0  # then more rounds of the same size while mean |F| on the surface exceeds this (normalised; 0 = off)
+    refine_cap: float = 1.5  # ...until the centres reach this x `centers`
     zero_set_rounds: int = 0  # then rounds that add centres where F's zero set strays from the mesh (0 = off)
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
@@ -83,6 +85,12 @@ class FitConfig:
             raise ValueError(f"zero_set_rounds must be a non-negative integer, got {self.zero_set_rounds!r}")
         if not (isinstance(self.refine_fraction, (int, float)) and 0.0 <= self.refine_fraction < 1.0):
             raise ValueError("refine_fraction must be in [0, 1)")
+        if not (isinstance(self.refine_target, (int, float)) and not isinstance(self.refine_target, bool)
+                and 0.0 <= self.refine_target < float("inf")):
+            raise ValueError(f"refine_target must be a non-negative finite number, got {self.refine_target!r}")
+        if not (isinstance(self.refine_cap, (int, float)) and not isinstance(self.refine_cap, bool)
+                and 1.0 <= self.refine_cap <= 10.0):
+            raise ValueError(f"refine_cap must be a number in [1, 10], got {self.refine_cap!r}")
         if not (isinstance(self.prune, (int, float)) and 0.0 <= self.prune < float("inf")):
             raise ValueError(f"prune must be a non-negative number, got {self.prune!r}")
         if not self.lambdas or any(not value > 0 for value in self.lambdas):
@@ -116,17 +124,22 @@ PAPER = FitConfig()
 # Detail field: between centres an RBF interpolant ripples by a share of the
 # residual that depends only on sigma / spacing and the kernel (reproducing
 # a constant: quadratic 10% at 3 spacings, 2.4% at 5; Wendland C2 0.8% at 5),
-# so the default takes Wendland C2 with sigma >= 5 spacings, and puts a quarter
-# of its centres where |F| is still largest after a first solve. Zero-set
-# refinement (fandisk's zero set p99 1.19e-3 -> 8.3e-4) stays opt-in: it added
-# 30-55 s, and on a slow run spot's default then took 307 s. Where the
-# distance rule makes sigma many spacings (an open mesh's outliers), Wendland's
-# matrix is too ill-conditioned for CG and the quadratic kernel ripples little:
-# "auto" switches to it.
+# so the default takes Wendland C2 with sigma >= 5 spacings. A quarter of its
+# 200k centres go where |F| is still largest after a first solve; then rounds
+# of the same size continue while mean |F| on fresh surface samples exceeds
+# 3e-5, up to 300k centres (a scan's fine detail, the bunny, needs them: the
+# error left is the mesh's detail between centres, 5.5e-5 in distance at 200k
+# whatever the network), and one zero-set round puts centres where F = 0
+# strays from the mesh (fandisk's sharp edges: zero set p99 1.19e-3 -> 8.3e-4).
+# Where the distance rule makes sigma many spacings (an open mesh's
+# outliers), Wendland's matrix is too ill-conditioned for CG and the
+# quadratic kernel ripples little: "auto" switches to it.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
-                        refine_fraction=0.25)
-FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000)
+                        refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1)
+# Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds.
+FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
+                       zero_set_rounds=0)
 
 PRESETS: dict[str, FitConfig] = {
     # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, batch 1000, Muon lr 1e-4,
@@ -148,6 +161,7 @@ def preset(name: str) -> FitConfig:
 USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
+    "refine_target": float, "refine_cap": float,
     "zero_set_rounds": int, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool,
 }
