@@ -191,7 +191,8 @@ class Client(BaseClient):
           so a retried upload never queues a second job.
         **options
           ``lipsdf fit`` options: preset, centers, epochs, kernel,
-          support_scale, prune, refine_rounds, zero_set_rounds, region_box, seed (validated by the server).
+          support_scale, prune, refine_rounds, refine_target, refine_cap, zero_set_rounds,
+          region_box, seed (validated by the server).
         """
         spec = self._fit_request(
             mesh, file_type=file_type, model_id=model_id, idempotency_key=idempotency_key, options=options

@@ -73,3 +73,28 @@ def test_normalisers_are_baked_into_constants():
     assert [i.name for i in graph.input] == ["points"]
     # no op computes t at run time: the only matmul-like ops are per-layer products
     assert not any(node.op_type in {"Exp", "Abs", "ReduceSum", "Reciprocal"} for node in graph.node)
+
+
+@pytest.mark.skipif(not hasattr(torch.optim, "Muon"), reason="torch.optim.Muon is the reference (torch >= 2.9)")
+def test_batched_muon_takes_the_same_steps_as_torch_muon():
+    from worker.muon import BatchedMuon
+
+    torch.manual_seed(3)
+    start = [torch.randn(32, 32) for _ in range(4)]
+    mine = [torch.nn.Parameter(w.clone()) for w in start]
+    reference = [torch.nn.Parameter(w.clone()) for w in start]
+    ours = BatchedMuon(mine, lr=0.02)
+    theirs = torch.optim.Muon(reference, lr=0.02, weight_decay=0.0)
+    for _ in range(5):
+        grads = [torch.randn(32, 32) for _ in range(4)]
+        for p, q, g in zip(mine, reference, grads):
+            p.grad, q.grad = g.clone(), g.clone()
+        ours.step()
+        theirs.step()
+    for p, q, w in zip(mine, reference, start):
+        moved = (q - w).norm()
+        assert moved > 0.05
+        # bf16 Newton-Schulz: batched and one-by-one kernels round differently
+        assert (p - q).norm() < 0.02 * moved
+    with pytest.raises(ValueError, match="one shape"):
+        BatchedMuon([torch.nn.Parameter(torch.zeros(3, 3)), torch.nn.Parameter(torch.zeros(3, 4))])
