@@ -31,7 +31,7 @@ def optimisers(model: LipschitzSDF, muon_class, lr: float, adam_lr: float):
         muon = torch.optim.Muon(matrices, lr=lr, weight_decay=0.0)
     else:
         muon = muon_class(matrices, lr=lr)
-    return muon, torch.optim.AdamW(others, lr=adam_lr, weight_decay=0.0)
+    return muon, torch.optim.AdamW(others, lr=adam_lr, weight_decay=0.0, fused=True)
 
 
 def time_steps(muon_class, steps: int, batch: int) -> tuple[float, float]:

@@ -139,8 +139,9 @@ def _phi(r, kernel_code):
 
 
 @numba.njit(parallel=True, cache=True)
-def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diagonal, fill, indptr, indices, data):
-    """Row i of A: the centres in the 27 cells around centre i's, those within sigma.
+def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diagonal, upper, fill, indptr,
+               indices, data):
+    """Row i of A: the centres in the 27 cells around centre i's, those within sigma (j >= i only if ``upper``).
 
     With ``fill`` False only counts them into ``indptr[i + 1]``.
     """
@@ -155,6 +156,8 @@ def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diag
                 row = (ix * dims[1] + iy) * dims[2]
                 for k in range(cell_start[row + max(cz - 1, 0)], cell_start[row + min(cz + 2, dims[2])]):
                     j = order[k]
+                    if upper and j < i:
+                        continue
                     dx = centers[i, 0] - centers[j, 0]
                     dy = centers[i, 1] - centers[j, 1]
                     dz = centers[i, 2] - centers[j, 2]
@@ -172,8 +175,8 @@ def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diag
 MAX_MATRIX_GRID_CELLS = 1 << 24
 
 
-def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str) -> scipy.sparse.csr_matrix:
-    """The sparse SPD interpolation matrix ``A_ij = phi(|x_i - x_j| / sigma)``.
+def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = False) -> scipy.sparse.csr_matrix:
+    """The sparse SPD interpolation matrix ``A_ij = phi(|x_i - x_j| / sigma)`` (or its upper triangle).
 
     Built on all cores from a uniform grid of cells of side sigma (or more
     when the box would need over MAX_MATRIX_GRID_CELLS cells): one pass
@@ -184,6 +187,8 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str) -> scipy.sparse.c
     Parameters
     ----------
     centers : (n, 3) float
+    upper : bool
+      Only the diagonal and above (what :func:`symmetric_operator` takes).
 
     Returns
     -------
@@ -203,13 +208,14 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str) -> scipy.sparse.c
     diagonal = float(phi(0.0, kernel))
     indptr = np.zeros(count + 1, dtype=np.int64)
     empty_i, empty_f = np.empty(0, dtype=np.int64), np.empty(0)
-    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, False, indptr, empty_i, empty_f)
+    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, upper, False, indptr, empty_i,
+               empty_f)
     np.cumsum(indptr, out=indptr)
     # 32-bit indices where they fit: the product streams a third less memory
     index_type = np.int32 if indptr[-1] < np.iinfo(np.int32).max else np.int64
     indices = np.empty(indptr[-1], dtype=index_type)
     data = np.empty(indptr[-1], dtype=np.float64)
-    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, True, indptr, indices, data)
+    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, upper, True, indptr, indices, data)
     return scipy.sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=(count, count))
 
 
@@ -238,6 +244,51 @@ def parallel_operator(matrix) -> scipy.sparse.linalg.LinearOperator:
         return out
 
     return scipy.sparse.linalg.LinearOperator(matrix.shape, matvec=apply, rmatvec=apply, dtype=np.float64)
+
+
+@numba.njit(parallel=True, cache=True)
+def _upper_matvec(indptr, indices, data, vector, bounds, parts):
+    for part in numba.prange(bounds.shape[0] - 1):
+        out = parts[part]
+        out[:] = 0.0
+        for i in range(bounds[part], bounds[part + 1]):
+            xi = vector[i]
+            total = 0.0
+            for k in range(indptr[i], indptr[i + 1]):
+                j = indices[k]
+                a = data[k]
+                total += a * vector[j]
+                if j != i:
+                    out[j] += a * xi
+            out[i] += total
+
+
+def symmetric_operator(upper) -> scipy.sparse.linalg.LinearOperator:
+    """``A @ x`` for a symmetric A given by its upper triangle, on all cores.
+
+    Each row of the triangle is read once and used twice (``y_i += a_ij x_j``
+    and ``y_j += a_ij x_i``), so the product streams half the memory of the
+    full matrix's (spot, 200k centres: 26 against 41 ms). Each thread adds
+    into its own output over a share of the non-zeros; the shares are summed.
+
+    Parameters
+    ----------
+    upper : (n, n) csr float64
+      Diagonal and above, e.g. ``rbf_matrix(..., upper=True)``.
+    """
+    upper = scipy.sparse.csr_matrix(upper)
+    count = upper.shape[0]
+    shares = max(1, min(numba.get_num_threads(), count))
+    bounds = np.searchsorted(upper.indptr, np.linspace(0, upper.nnz, shares + 1)).astype(np.int64)
+    bounds[0], bounds[-1] = 0, count
+    parts = np.empty((shares, count))
+    indptr, indices, data = upper.indptr, upper.indices, upper.data
+
+    def apply(vector):
+        _upper_matvec(indptr, indices, data, np.ascontiguousarray(vector, dtype=np.float64).ravel(), bounds, parts)
+        return parts.sum(axis=0)
+
+    return scipy.sparse.linalg.LinearOperator(upper.shape, matvec=apply, rmatvec=apply, dtype=np.float64)
 
 
 @numba.njit(parallel=True, cache=True)
@@ -368,6 +419,9 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
                   on_iteration: Progress | None = None) -> Solve:
     """Conjugate gradients on ``A w = rhs`` with an explicitly checked residual.
 
+    ``matrix`` is a sparse SPD matrix (multiplied on all cores) or a
+    LinearOperator such as :func:`symmetric_operator`.
+
     ``preconditioner`` (an SPD operator, e.g. :func:`block_jacobi`) and an
     ``initial`` guess (e.g. the previous solution padded with zeros) only change
     the iteration count, never the accepted residual.
@@ -390,7 +444,9 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
         if on_iteration is not None and iterations % 10 == 0:
             on_iteration(min(1.0, iterations / limit), f"CG iteration {iterations}")
 
-    weights, _ = scipy.sparse.linalg.cg(parallel_operator(matrix), rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
+    if scipy.sparse.issparse(matrix):
+        matrix = parallel_operator(matrix)
+    weights, _ = scipy.sparse.linalg.cg(matrix, rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
                                         M=preconditioner, callback=count)
     relative = float(np.linalg.norm(matrix @ weights - rhs) / norm)
     if not relative <= tolerance:
@@ -422,19 +478,21 @@ class RbfSystem:
         keys = (index[:, 0] * (index[:, 1].max() + 1) + index[:, 1]) * (index[:, 2].max() + 1) + index[:, 2]
         self.order = np.argsort(keys, kind="stable")
         ordered = centers[self.order]
-        self.matrix = rbf_matrix(ordered, sigma, kernel)
+        self.upper = rbf_matrix(ordered, sigma, kernel, upper=True)
+        self.operator = symmetric_operator(self.upper)
         self.preconditioner = block_jacobi(ordered, sigma, kernel)
 
     @property
     def mean_neighbours(self) -> float:
-        return mean_neighbours(self.matrix)
+        """Mean non-zeros per row of the full matrix."""
+        return (2.0 * self.upper.nnz - self.upper.shape[0]) / self.upper.shape[0]
 
     def solve(self, rhs: np.ndarray, *, tolerance: float, initial: np.ndarray | None = None,
               on_iteration: Progress | None = None) -> "Solve":
         """:func:`solve_weights` on this system; ``rhs`` and ``initial`` (n,) in the centres' order."""
         rhs = np.asarray(rhs, dtype=np.float64)
         start = None if initial is None else np.asarray(initial, dtype=np.float64)[self.order]
-        solve = solve_weights(self.matrix, rhs[self.order], tolerance=tolerance, initial=start,
+        solve = solve_weights(self.operator, rhs[self.order], tolerance=tolerance, initial=start,
                               preconditioner=self.preconditioner, on_iteration=on_iteration)
         weights = np.empty_like(solve.weights)
         weights[self.order] = solve.weights

@@ -1,6 +1,6 @@
 """Training of the 1-Lipschitz network with the hKR loss (paper section 3.1).
 
-One visible loop: Muon on the square SLL weight matrices, AdamW on biases, q
+One visible loop: Muon (:mod:`worker.muon`, batched) on the square SLL weight matrices, AdamW on biases, q
 and the output layer; the hinge weight lambda steps through
 ``config.lambdas`` over equal shares of the epochs.
 """
@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from service.core.fit_config import FitConfig
+from .muon import BatchedMuon
 from .network import LipschitzSDF
 
 
@@ -40,14 +41,11 @@ def resolve_device(name: str) -> torch.device:
 
 
 def make_optimizers(model: LipschitzSDF, config: FitConfig) -> list[torch.optim.Optimizer]:
+    """Muon (batched over the ten equal-shaped matrices) for the SLL weights, AdamW for everything else."""
     matrices = [layer.weight for layer in model.layers]
     others = [p for name, p in model.named_parameters() if not any(p is m for m in matrices)]
-    adam = torch.optim.AdamW(others, lr=config.adam_lr, weight_decay=0.0)
-    if hasattr(torch.optim, "Muon"):
-        muon = torch.optim.Muon(matrices, lr=config.muon_lr, weight_decay=0.0)
-    else:  # torch < 2.9: no Muon; fall back to AdamW for the matrices too
-        muon = torch.optim.AdamW(matrices, lr=config.adam_lr, weight_decay=0.0)
-    return [muon, adam]
+    adam = torch.optim.AdamW(others, lr=config.adam_lr, weight_decay=0.0, fused=True)
+    return [BatchedMuon(matrices, lr=config.muon_lr), adam]
 
 
 def lr_factor(progress: float, decay: float) -> float:
