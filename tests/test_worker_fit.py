@@ -354,6 +354,7 @@ def test_refinement_target_adds_rounds_until_met_or_the_cap(torus_fit):
     assert len(record["added"]) >= 3
     assert int(1.4 * TINY.centers) <= len(capped.centers) <= record["max_centers"]
     assert capped.solve.relative_residual <= TINY.solver_tolerance
+    assert capped.total_iterations > capped.solve.iterations + sum(r["iterations"] for r in record["added"])
     # each round's estimate (mean |F| on its fresh candidates) falls, and so does the true error
     estimates = [r["mean_abs_F_normalised"] for r in record["added"]]
     assert estimates[-1] < estimates[0]

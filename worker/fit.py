@@ -227,6 +227,7 @@ class DetailFit:
     thinned: dict | None  # centres dropped to respect the matrix memory cap, if any
     refinement: dict | None  # centres added where |F| was largest, per round, if any
     zero_set_refinement: dict | None  # centres added where F's zero set strayed from the mesh, if any
+    total_iterations: int = 0  # CG iterations of every solve (rounds, final, pruning)
 
 
 def _within_support_rule(network_field: detail_fit.FieldFunction, points: np.ndarray, max_distance: float,
@@ -379,12 +380,14 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     # iterations); the last system is then solved to solver_tolerance.
     round_tolerance = max(config.solver_tolerance, ROUND_TOLERANCE) if planned else config.solver_tolerance
     system = solve = None
+    total_iterations = 0
 
     def solve_for(tolerance: float, initial: np.ndarray | None, start: float, share: float) -> None:
-        nonlocal system, solve
+        nonlocal system, solve, total_iterations
         system = detail_fit.RbfSystem(centers, sigma, kernel)
         solve = system.solve(-network_at_centers, tolerance=tolerance, initial=initial,
                              on_iteration=lambda f, m: reporter.update("detail", start + share * f, m))
+        total_iterations += solve.iterations
 
     def progress(number: int) -> tuple[float, float]:
         return 0.3 + 0.55 * (number + 1) / (planned + 1), 0.55 / (planned + 1)
@@ -457,6 +460,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
         solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=solve.weights,
                              on_iteration=lambda f, m: reporter.update("detail", 0.85 + 0.05 * f, m))
+        total_iterations += solve.iterations
     weights = solve.weights
     pruning = None
     if config.prune > 0.0:
@@ -469,6 +473,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         resolve = pruned.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights[keep],
                                on_iteration=lambda f, m: reporter.update("detail", 0.9 + 0.05 * f, m))
         pruned_neighbours = pruned.mean_neighbours
+        total_iterations += resolve.iterations
         pruning = {"threshold": config.prune, "kept": int(keep.sum()), "dropped": int((~keep).sum()),
                    "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
                    "mean_neighbours": pruned_neighbours}
@@ -482,7 +487,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule, kernel=kernel,
                      kernel_rule=kernel_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
-                     pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set)
+                     pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set,
+                     total_iterations=total_iterations)
 
 
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
@@ -624,6 +630,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                 },
             },
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
+                       "total_iterations": detail_result.total_iterations,
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
             "pruning": detail_result.pruning,
             "thinned_for_memory": detail_result.thinned,

@@ -118,7 +118,9 @@ def summary_lines(manifest: dict) -> list[str]:
         ("sigma", f"{_fmt(detail['sigma_normalised'], 4)} normalised = {_fmt(detail['sigma_world'], 4)} world ({detail['sigma_rule']})"),
         ("kernel", f"{detail['kernel']} ({detail.get('kernel_rule', 'requested')})"),
         ("centres kept", f"{detail['count']} (placed {fit['centers_placed']}), {_fmt(detail['mean_neighbours'])} neighbours each"),
-        ("solver", f"{fit['solver']['iterations']} CG iterations, relative residual {_fmt(fit['solver']['relative_residual'])}"),
+        ("solver", f"final solve {fit['solver']['iterations']} CG iterations "
+                   f"({fit['solver'].get('total_iterations', fit['solver']['iterations'])} in all), "
+                   f"relative residual {_fmt(fit['solver']['relative_residual'])}"),
     ]
     if fit.get("thinned_for_memory"):
         thinned = fit["thinned_for_memory"]
