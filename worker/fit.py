@@ -350,14 +350,17 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     kernel, kernel_rule = _choose_kernel(spacing, sigma, config)
     max_distance = float(distances.max())
     thinned = None
-    entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
+    placed_entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
+    entries = placed_entries
     if refining:
-        # refinement roughly scales the entries by (centers / uniform_count)^2
-        entries *= (config.centers / max(len(centers), 1)) ** 2
+        # refinement roughly scales the entries by (final count / uniform_count)^2; a target may go to the cap
+        final_count = config.centers * (config.refine_cap if config.refine_target > 0.0 else 1.0)
+        entries *= (final_count / max(len(centers), 1)) ** 2
     if entries > config.max_matrix_entries:
         # A's non-zeros grow with the square of the centre count at fixed sigma:
-        # keep the share of centres that fits the memory cap instead of failing.
-        keep = max(2, int(len(centers) * np.sqrt(config.max_matrix_entries / entries)))
+        # keep the share of the placed centres that fits the memory cap (refinement
+        # is then skipped) instead of failing.
+        keep = max(2, int(len(centers) * np.sqrt(config.max_matrix_entries / placed_entries)))
         keep = min(keep, len(centers))
         chosen = np.sort(rng.choice(len(centers), size=keep, replace=False))
         thinned = {"placed": int(len(centers)), "kept": keep, "estimated_entries": entries,
