@@ -96,6 +96,11 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     from service.core.bundle import read_bundle
 
     bundle = read_bundle(out)
+    # the default preset's refinement target (3e-5) is out of reach of 800 centres: rounds to the cap, summarised
+    refinement = bundle.manifest["fit"]["refinement"]
+    assert refinement["stopped"] == "centre cap 1200 reached" and len(bundle.centers) <= 1200 + 40
+    assert "refinement target" in result.stdout and "centre cap 1200 reached" in result.stdout
+    assert bundle.manifest["fit"]["zero_set_refinement"]["rounds"] == 1
     assert bundle.kernel == "wendland-c2"
     assert bundle.manifest["fit"]["config"]["seed"] == 3
     assert np.isfinite(bundle.lipschitz_bound)
