@@ -227,8 +227,8 @@ def test_centres_are_thinned_to_respect_the_matrix_memory_cap(tmp_path):
     assert bundle.manifest["fit"]["solver"]["relative_residual"] <= TINY.solver_tolerance
 
 
-def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_parallel_product_is_the_matrix_product():
-    from worker.detail import RbfSystem, block_jacobi, parallel_operator, symmetric_operator
+def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_symmetric_product_is_the_matrix_product():
+    from worker.detail import RbfSystem, block_jacobi, symmetric_operator
     from worker.sampling import blue_noise_centers
 
     # well-spread centres keep A well-conditioned enough to compare inverses
@@ -238,7 +238,6 @@ def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_parallel_product_is_t
     vector = rng.normal(size=len(centers))
     for kernel in ("quadratic", "wendland-c2"):
         matrix = rbf_matrix(centers, 0.5, kernel)
-        np.testing.assert_allclose(parallel_operator(matrix) @ vector, matrix @ vector, rtol=1e-12, atol=1e-12)
         upper = rbf_matrix(centers, 0.5, kernel, upper=True)
         assert upper.nnz == (matrix.nnz + len(centers)) // 2
         np.testing.assert_allclose(symmetric_operator(upper) @ vector, matrix @ vector, rtol=1e-12, atol=1e-12)
@@ -246,7 +245,7 @@ def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_parallel_product_is_t
         system = RbfSystem(centers, 0.5, kernel)
         solve = system.solve(vector, tolerance=1e-9)
         assert np.linalg.norm(matrix @ solve.weights - vector) <= 1e-9 * np.linalg.norm(vector)
-        assert system.mean_neighbours == pytest.approx(matrix.nnz / len(centers))
+        assert system.mean_neighbours == pytest.approx(matrix.nnz / len(centers) - 1.0)
         # one cell holding every centre: the preconditioner is the exact inverse
         whole = block_jacobi(centers, 0.5, kernel, cell=100.0, max_block=len(centers))
         np.testing.assert_allclose(whole @ (matrix @ vector), vector, rtol=1e-6, atol=1e-6)

@@ -24,8 +24,10 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
-from service.core.detail import KERNEL_CODES, DetailField
+from service.core.detail import KERNEL_CODES, DetailField, kernel_terms
 from service.core.kernels import MAX_ABS_DPHI, check_kernel, phi
+
+from .sampling import cell_keys
 
 # A field evaluator: points (n, 3) float32 -> (values (n,), gradients (n, 3)).
 FieldFunction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -129,13 +131,8 @@ def project_to_zero_set(
 
 @numba.njit(cache=True, inline="always")
 def _phi(r, kernel_code):
-    s = 1.0 - r
-    if s <= 0.0:
-        return 0.0
-    if kernel_code == 0:
-        return s * s
-    s2 = s * s
-    return s2 * s2 * (4.0 * r + 1.0)
+    """phi(r), zero from r = 1 on."""
+    return kernel_terms(r, kernel_code)[0] if r < 1.0 else 0.0
 
 
 @numba.njit(parallel=True, cache=True)
@@ -217,33 +214,6 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = 
     data = np.empty(indptr[-1], dtype=np.float64)
     _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, upper, True, indptr, indices, data)
     return scipy.sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=(count, count))
-
-
-@numba.njit(parallel=True, cache=True)
-def _csr_matvec(indptr, indices, data, vector, out):
-    for row in numba.prange(out.shape[0]):
-        total = 0.0
-        for k in range(indptr[row], indptr[row + 1]):
-            total += data[k] * vector[indices[k]]
-        out[row] = total
-
-
-def parallel_operator(matrix) -> scipy.sparse.linalg.LinearOperator:
-    """``matrix @ x`` on all cores (scipy's CSR product runs on one), for conjugate gradients.
-
-    Parameters
-    ----------
-    matrix : (n, n) csr float64, symmetric
-    """
-    matrix = scipy.sparse.csr_matrix(matrix)
-    indptr, indices, data = matrix.indptr, matrix.indices, matrix.data
-
-    def apply(vector):
-        out = np.empty(matrix.shape[0])
-        _csr_matvec(indptr, indices, data, np.ascontiguousarray(vector, dtype=np.float64).ravel(), out)
-        return out
-
-    return scipy.sparse.linalg.LinearOperator(matrix.shape, matvec=apply, rmatvec=apply, dtype=np.float64)
 
 
 @numba.njit(parallel=True, cache=True)
@@ -374,9 +344,7 @@ def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float 
     """
     centers = np.ascontiguousarray(centers, dtype=np.float64)
     count = len(centers)
-    index = np.floor(centers / (cell or sigma)).astype(np.int64)
-    index -= index.min(axis=0)
-    keys = (index[:, 0] * (index[:, 1].max() + 1) + index[:, 1]) * (index[:, 2].max() + 1) + index[:, 2]
+    keys = cell_keys(centers, cell or sigma)
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
     starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
@@ -419,8 +387,8 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
                   on_iteration: Progress | None = None) -> Solve:
     """Conjugate gradients on ``A w = rhs`` with an explicitly checked residual.
 
-    ``matrix`` is a sparse SPD matrix (multiplied on all cores) or a
-    LinearOperator such as :func:`symmetric_operator`.
+    ``matrix`` is a sparse SPD matrix or a LinearOperator such as
+    :func:`symmetric_operator` (what :class:`RbfSystem` passes).
 
     ``preconditioner`` (an SPD operator, e.g. :func:`block_jacobi`) and an
     ``initial`` guess (e.g. the previous solution padded with zeros) only change
@@ -444,8 +412,6 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
         if on_iteration is not None and iterations % 10 == 0:
             on_iteration(min(1.0, iterations / limit), f"CG iteration {iterations}")
 
-    if scipy.sparse.issparse(matrix):
-        matrix = parallel_operator(matrix)
     weights, _ = scipy.sparse.linalg.cg(matrix, rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
                                         M=preconditioner, callback=count)
     relative = float(np.linalg.norm(matrix @ weights - rhs) / norm)
@@ -473,10 +439,7 @@ class RbfSystem:
 
     def __init__(self, centers: np.ndarray, sigma: float, kernel: str) -> None:
         centers = np.asarray(centers, dtype=np.float64)
-        index = np.floor(centers / sigma).astype(np.int64)
-        index -= index.min(axis=0)
-        keys = (index[:, 0] * (index[:, 1].max() + 1) + index[:, 1]) * (index[:, 2].max() + 1) + index[:, 2]
-        self.order = np.argsort(keys, kind="stable")
+        self.order = np.argsort(cell_keys(centers, sigma), kind="stable")
         ordered = centers[self.order]
         self.upper = rbf_matrix(ordered, sigma, kernel, upper=True)
         self.operator = symmetric_operator(self.upper)
@@ -484,8 +447,9 @@ class RbfSystem:
 
     @property
     def mean_neighbours(self) -> float:
-        """Mean non-zeros per row of the full matrix."""
-        return (2.0 * self.upper.nnz - self.upper.shape[0]) / self.upper.shape[0]
+        """Average number of other centres within sigma of a centre (off-diagonal non-zeros per row)."""
+        count = self.upper.shape[0]
+        return 2.0 * (self.upper.nnz - count) / count if count else 0.0
 
     def solve(self, rhs: np.ndarray, *, tolerance: float, initial: np.ndarray | None = None,
               on_iteration: Progress | None = None) -> "Solve":
@@ -536,11 +500,6 @@ def select_refinement(candidates: np.ndarray, errors: np.ndarray, centers: np.nd
     # index is sorted by decreasing error: of each close pair drop the later (smaller) one
     keep[np.unique(pairs.max(axis=1))] = False
     return index[keep][:count]
-
-
-def mean_neighbours(matrix) -> float:
-    """Average number of other centres within sigma of a centre."""
-    return float(matrix.nnz / matrix.shape[0] - 1.0) if matrix.shape[0] else 0.0
 
 
 def prune_mask(centers: np.ndarray, weights: np.ndarray, sigma: float, threshold: float) -> np.ndarray:

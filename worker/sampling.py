@@ -98,7 +98,11 @@ def balance_classes(
     return np.concatenate([points, extra[keep]]), np.concatenate([inside, extra_inside[keep]])
 
 
-def _cell_keys(points: np.ndarray, cell: float) -> np.ndarray:
+def cell_keys(points: np.ndarray, cell: float) -> np.ndarray:
+    """One int64 key per point for its cell of a uniform grid of side ``cell``; keys sort x, then y, then z.
+
+    points : (n, 3) float, within 2^20 cells of the origin on every axis.
+    """
     index = np.floor(points / cell).astype(np.int64) + (1 << 20)
     return (index[:, 0] << 42) | (index[:, 1] << 21) | index[:, 2]
 
@@ -145,14 +149,14 @@ def blue_noise_centers(
     low, high = 1e-6, 2.0
     for _ in range(40):
         cell = np.sqrt(low * high)
-        occupied = np.unique(_cell_keys(candidates, cell)).size
+        occupied = np.unique(cell_keys(candidates, cell)).size
         if occupied > count:
             low = cell
         else:
             high = cell
         if abs(occupied - count) <= 0.01 * count:
             break
-    keys = _cell_keys(candidates, cell)
+    keys = cell_keys(candidates, cell)
     offset = candidates / cell - np.floor(candidates / cell) - 0.5
     distance = np.einsum("ij,ij->i", offset, offset)
     order = np.lexsort((distance, keys))

@@ -45,7 +45,7 @@ KERNEL_CODES = {"quadratic": 0, "wendland-c2": 1}
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _kernel_terms(r, kernel_code):
+def kernel_terms(r, kernel_code):
     """phi(r) and phi'(r) / r for one scaled radius r in [0, 1)."""
     s = 1.0 - r
     if kernel_code == 0:
@@ -97,7 +97,7 @@ def _grid_evaluate(points, centers, weights, cell_start, origin, cell_size, dims
                     d2 = dx * dx + dy * dy + dz * dz
                     if d2 < sigma2:
                         r = math.sqrt(d2) * inv_sigma
-                        term, factor = _kernel_terms(r, kernel_code)
+                        term, factor = kernel_terms(r, kernel_code)
                         value += weights[k] * term
                         if want_gradient:
                             scale = weights[k] * factor * inv_sigma2
@@ -205,7 +205,7 @@ def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_star
                             slope_total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code)
                             hessian_total += abs_weights[k] * _max_hessian_between(r_lo, r_hi, kernel_code)
                             if d2 < sigma2:
-                                _, factor = _kernel_terms(distance * inv_sigma, kernel_code)
+                                _, factor = kernel_terms(distance * inv_sigma, kernel_code)
                                 scale = weights[k] * factor * inv_sigma2
                                 gx += scale * dx
                                 gy += scale * dy
