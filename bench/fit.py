@@ -23,8 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.core.fit_config import preset  # noqa: E402
-from worker.fit import Reporter, fit_file  # noqa: E402
+from lipsdf.service.core.fit_config import preset  # noqa: E402
+from lipsdf.worker.fit import Reporter, fit_file  # noqa: E402
 
 MESHES = ("stanford-bunny", "spot", "fandisk", "suzanne")
 GOALS = {"surface_mean": 3e-5, "surface_p99": 3e-4, "zero_set_p99": 1e-3}

@@ -38,9 +38,9 @@ def child(bundle: str, resolution: int, dense: bool, threads: int) -> None:
     """Measure one extraction; print one JSON line."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from service.core.bundle import read_bundle
-    from service.core.engine import SdfModel
-    from service.core.extract import extract_mesh
+    from lipsdf.service.core.bundle import read_bundle
+    from lipsdf.service.core.engine import SdfModel
+    from lipsdf.service.core.extract import extract_mesh
 
     with ThreadPoolExecutor(threads) as executor:
         model = SdfModel(read_bundle(bundle), executor)
@@ -111,7 +111,7 @@ def proxy_bundle(directory: Path, layers: int, width: int) -> str:
     """The bumpy sphere (2000 centres) with the costly proxy network."""
     import json as _json
 
-    from service.core.bundle import read_bundle, write_bundle
+    from lipsdf.service.core.bundle import read_bundle, write_bundle
 
     cheap = read_bundle(sphere_bundle(directory))
     manifest = _json.loads(_json.dumps(cheap.manifest))

@@ -5,7 +5,7 @@
 Measures, on the same points in the same run:
 
 - in-process throughput of value, gradient, closest point, raycast and
-  clearance (service.core.engine, all query threads), and of the detail field
+  clearance (lipsdf.service.core.engine, all query threads), and of the detail field
   alone with the numba grid and the cKDTree baseline (results compared);
 - the same queries over HTTP with the binary transport (.npy in, .npz out)
   against a uvicorn server started here on a free localhost port;
@@ -38,9 +38,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.core.bundle import read_bundle  # noqa: E402
-from service.core.detail import DetailField  # noqa: E402
-from service.core.engine import EngineConfig, SdfModel, build_value_only_network  # noqa: E402
+from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.detail import DetailField  # noqa: E402
+from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network  # noqa: E402
 
 
 def timed(function, *args, repeat: int = 1, **kwargs):
@@ -127,8 +127,8 @@ class HttpBench:
     def __init__(self, bundle_dir: Path, threads: int, chunk_points: int):
         import uvicorn
 
-        from service.api import create_app
-        from service.config import Settings
+        from lipsdf.service.api import create_app
+        from lipsdf.service.config import Settings
 
         self.store = Path(tempfile.mkdtemp(prefix="lipsdf-bench-"))
         shutil.copytree(bundle_dir, self.store / "model")

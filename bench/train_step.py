@@ -1,4 +1,4 @@
-"""Training-step cost: torch.optim.Muon (baseline) against worker.muon.BatchedMuon, same process.
+"""Training-step cost: torch.optim.Muon (baseline) against lipsdf.worker.muon.BatchedMuon, same process.
 
     python bench/train_step.py [--threads 2] [--steps 200]
 
@@ -18,10 +18,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.core.fit_config import preset  # noqa: E402
-from worker.muon import BatchedMuon  # noqa: E402
-from worker.network import LipschitzSDF  # noqa: E402
-from worker.train import hkr_loss  # noqa: E402
+from lipsdf.service.core.fit_config import preset  # noqa: E402
+from lipsdf.worker.muon import BatchedMuon  # noqa: E402
+from lipsdf.worker.network import LipschitzSDF  # noqa: E402
+from lipsdf.worker.train import hkr_loss  # noqa: E402
 
 
 def optimisers(model: LipschitzSDF, muon_class, lr: float, adam_lr: float):
@@ -79,7 +79,7 @@ def main() -> None:
     print("| optimiser for the SLL matrices | Muon step ms | training step ms |")
     print("|---|---|---|")
     print(f"| torch.optim.Muon (baseline) | {baseline[0]:.2f} | {baseline[1]:.2f} |")
-    print(f"| worker.muon.BatchedMuon | {batched[0]:.2f} | {batched[1]:.2f} |")
+    print(f"| lipsdf.worker.muon.BatchedMuon | {batched[0]:.2f} | {batched[1]:.2f} |")
     print(f"| ratio baseline / batched | {baseline[0] / batched[0]:.2f}x | {baseline[1] / batched[1]:.2f}x |")
 
 

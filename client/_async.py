@@ -1,7 +1,7 @@
 """The asyncio client: :class:`AsyncClient`, :class:`AsyncModel` and :class:`AsyncJob`.
 
-Same methods and results as :mod:`client._sync`, awaited; both build their
-requests with :class:`client._base.BaseClient`.
+Same methods and results as :mod:`lipsdf._sync`, awaited; both build their
+requests with :class:`lipsdf._base.BaseClient`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ _sleep = asyncio.sleep
 
 
 class AsyncClient(BaseClient):
-    """Asyncio client of a lipsdf service; same arguments and methods as :class:`~client.Client`.
+    """Asyncio client of a lipsdf service; same arguments and methods as :class:`~lipsdf.Client`.
 
     Safe to share between tasks of one event loop.
 
@@ -338,7 +338,7 @@ class AsyncModel(_ModelBase):
 
 
 class AsyncJob(_JobBase):
-    """A fit job. Fields mirror the last :class:`~client.models.JobStatus` seen (``job.status``)."""
+    """A fit job. Fields mirror the last :class:`~lipsdf.models.JobStatus` seen (``job.status``)."""
 
     _client: AsyncClient
 
@@ -362,7 +362,7 @@ class AsyncJob(_JobBase):
         Parameters
         ----------
         timeout : float, optional
-          Seconds; raises :class:`~client.errors.TimeoutError` when reached
+          Seconds; raises :class:`~lipsdf.errors.TimeoutError` when reached
           (the job keeps running on the server).
         progress : bool
           Show a progress bar with the stage and the fraction done on stderr.

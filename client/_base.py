@@ -1,8 +1,8 @@
 """What the sync and async clients share: configuration, the request builder,
 response decoding, error mapping and the retry policy.
 
-Nothing here performs I/O on the network; :mod:`client._sync` and
-:mod:`client._async` only send the :class:`RequestSpec` objects built here and
+Nothing here performs I/O on the network; :mod:`lipsdf._sync` and
+:mod:`lipsdf._async` only send the :class:`RequestSpec` objects built here and
 hand the responses back, so both clients build byte-identical requests and
 decode answers the same way.
 """
@@ -293,7 +293,7 @@ def parse_retry_after(value: str | None, now: float | None = None) -> float | No
 
 
 def error_from_response(response: httpx.Response) -> errors.APIError:
-    """The :class:`~client.errors.APIError` for an error response, with the server's message."""
+    """The :class:`~lipsdf.errors.APIError` for an error response, with the server's message."""
     code, message = "", ""
     try:
         body = response.json()

@@ -330,7 +330,7 @@ class Model(_ModelBase):
 
 
 class Job(_JobBase):
-    """A fit job. Fields mirror the last :class:`~client.models.JobStatus` seen (``job.status``)."""
+    """A fit job. Fields mirror the last :class:`~lipsdf.models.JobStatus` seen (``job.status``)."""
 
     _client: Client
 
@@ -354,7 +354,7 @@ class Job(_JobBase):
         Parameters
         ----------
         timeout : float, optional
-          Seconds; raises :class:`~client.errors.TimeoutError` when reached
+          Seconds; raises :class:`~lipsdf.errors.TimeoutError` when reached
           (the job keeps running on the server).
         progress : bool
           Show a progress bar with the stage and the fraction done on stderr.

@@ -15,10 +15,13 @@ All spheres of the whole trajectory go to the server as one batch (the client
 splits it into chunks and reassembles it), so this is one clearance query and
 one gradient query however long the trajectory is.
 
-Needs only the client (``pip install 'lipsdf[client]'``). Usage::
+Needs only the client (``pip install 'lipsdf[client]'``). Usage, after the README walkthrough has
+fitted the model ``torus`` from ``examples/meshes/rippled-torus.obj``::
 
-    lipsdf serve --store STORE &
-    python examples/collision_check.py http://127.0.0.1:8000 bunny [--steps 40] [--json]
+    lipsdf serve --store store &
+    python examples/collision_check.py [--url http://127.0.0.1:8000] [--model torus] [--steps 40] [--json]
+
+Any client error (no server, unknown model, bad key) ends the script with one line on stderr and exit code 1.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import sys
 
 import numpy as np
 
-from client import Client
+from lipsdf import Client, LipsdfError
 
 
 def model_frame(info: dict) -> tuple[np.ndarray, float]:
@@ -134,16 +137,21 @@ def summarize(result: dict[str, np.ndarray]) -> dict[str, list]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("base_url", help="the lipsdf service, e.g. http://127.0.0.1:8000")
-    parser.add_argument("model_id", help="model to check against")
+    parser.add_argument("--url", default="http://127.0.0.1:8000", help="the lipsdf service (default: %(default)s)")
+    parser.add_argument("--model", default="torus", help="model to check against (default: %(default)s, the "
+                        "README walkthrough's)")
     parser.add_argument("--steps", type=int, default=40, help="time steps along the trajectory")
     parser.add_argument("--spheres-per-link", type=int, default=6)
     parser.add_argument("--transport", choices=["binary", "json"], default="binary")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
     args = parser.parse_args(argv)
 
-    with Client(args.base_url, transport=args.transport) as lipsdf:
-        report = summarize(check(lipsdf.model(args.model_id), args.steps, args.spheres_per_link))
+    try:
+        with Client(args.url, transport=args.transport) as lipsdf:
+            report = summarize(check(lipsdf.model(args.model), args.steps, args.spheres_per_link))
+    except LipsdfError as exc:
+        print(f"collision_check: error: {exc}", file=sys.stderr)
+        return 1
 
     if args.json:
         json.dump(report, sys.stdout)

@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
 def serve_main(argv: list[str]) -> int:
     """Entry point of ``lipsdf serve``; returns the exit status."""
     args = build_parser().parse_args(argv)
-    from service.config import Settings  # noqa: PLC0415 - keep --help fast
+    from lipsdf.service.config import Settings  # noqa: PLC0415 - keep --help fast
 
     overrides = {name: value for name, value in vars(args).items() if value is not None}
     try:
@@ -42,8 +42,8 @@ def serve_main(argv: list[str]) -> int:
         return 2
     import uvicorn  # noqa: PLC0415
 
-    from service.api import create_app  # noqa: PLC0415
-    from service.api.observability import logging_config  # noqa: PLC0415
+    from lipsdf.service.api import create_app  # noqa: PLC0415
+    from lipsdf.service.api.observability import logging_config  # noqa: PLC0415
 
     # The app logs one line per request itself (with its request id), so uvicorn's access log is off.
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,

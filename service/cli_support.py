@@ -7,6 +7,7 @@ import sys
 
 EXIT_FAILED = 1  # the input could not be processed (bad mesh or bundle, failed fit, unwritable output)
 EXIT_USAGE = 2  # bad command-line options
+EXIT_INSTALLATION = 3  # this installation lacks a module the command needs (the operator must install it)
 
 
 class OneLineParser(argparse.ArgumentParser):

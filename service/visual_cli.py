@@ -15,7 +15,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from service.cli_support import EXIT_FAILED, OneLineParser
+from lipsdf.service.cli_support import EXIT_FAILED, OneLineParser
 
 
 def _default_threads() -> int:
@@ -46,7 +46,7 @@ def _finite_float(text: str) -> float:
 
 
 def build_mesh_parser() -> argparse.ArgumentParser:
-    from service.core.extract import MESH_FORMATS  # noqa: PLC0415
+    from lipsdf.service.core.extract import MESH_FORMATS  # noqa: PLC0415
 
     parser = OneLineParser(prog="lipsdf mesh",
                      description="Extract a level set of a model's field F as a triangle mesh (marching cubes, "
@@ -70,7 +70,7 @@ def build_mesh_parser() -> argparse.ArgumentParser:
 
 
 def build_plot_parser() -> argparse.ArgumentParser:
-    from service.core.preview import DEFAULT_HEIGHT, DEFAULT_RENDER_RESOLUTION, DEFAULT_WIDTH  # noqa: PLC0415
+    from lipsdf.service.core.preview import DEFAULT_HEIGHT, DEFAULT_RENDER_RESOLUTION, DEFAULT_WIDTH  # noqa: PLC0415
 
     parser = OneLineParser(prog="lipsdf plot",
                      description="Draw F on a cutting plane (iso-contours, zero contour, detail support), |grad F| "
@@ -94,8 +94,8 @@ def build_plot_parser() -> argparse.ArgumentParser:
 
 def _load_model(bundle_path: Path, executor):
     """The loaded model, or the exception saying why the bundle cannot be read."""
-    from service.core.bundle import BundleError, read_bundle  # noqa: PLC0415
-    from service.core.engine import SdfModel  # noqa: PLC0415
+    from lipsdf.service.core.bundle import BundleError, read_bundle  # noqa: PLC0415
+    from lipsdf.service.core.engine import SdfModel  # noqa: PLC0415
 
     try:
         return SdfModel(read_bundle(bundle_path), executor)
@@ -107,8 +107,8 @@ def mesh_main(argv: list[str]) -> int:
     """Entry point of ``lipsdf mesh``; returns the exit status."""
     parser = build_mesh_parser()
     args = parser.parse_args(argv)
-    from service.core.errors import FeatureUnavailable, InvalidInput  # noqa: PLC0415
-    from service.core.extract import extract_mesh, format_from_path, mesh_bytes, write_atomically  # noqa: PLC0415
+    from lipsdf.service.core.errors import FeatureUnavailable, InvalidInput  # noqa: PLC0415
+    from lipsdf.service.core.extract import extract_mesh, format_from_path, mesh_bytes, write_atomically  # noqa: PLC0415
 
     try:
         mesh_format = args.format or format_from_path(args.out)
@@ -153,9 +153,9 @@ def plot_main(argv: list[str]) -> int:
     """Entry point of ``lipsdf plot``; returns the exit status."""
     parser = build_plot_parser()
     args = parser.parse_args(argv)
-    from service.core.errors import FeatureUnavailable, InvalidInput  # noqa: PLC0415
-    from service.core.extract import write_atomically  # noqa: PLC0415
-    from service.core.preview import render_preview_png  # noqa: PLC0415
+    from lipsdf.service.core.errors import FeatureUnavailable, InvalidInput  # noqa: PLC0415
+    from lipsdf.service.core.extract import write_atomically  # noqa: PLC0415
+    from lipsdf.service.core.preview import render_preview_png  # noqa: PLC0415
 
     started = time.perf_counter()
     with ThreadPoolExecutor(args.threads or _default_threads(), thread_name_prefix="lipsdf-plot") as executor:

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from service.jobs.model import JobSpec
+from lipsdf.service.jobs.model import JobSpec
 
 if TYPE_CHECKING:
     import httpx
@@ -70,7 +70,7 @@ def job(client: httpx.Client, job_id: str) -> dict:
 @contextlib.contextmanager
 def worker_process(store: Path, log: Path, *, lease_s: float = 10.0, poll_s: float = 0.1, worker_id: str | None = None):
     """Run ``lipsdf worker`` on ``store`` in a child process (stderr to ``log``); yield the Popen."""
-    command = [sys.executable, "-m", "worker.cli", "worker", "--store", str(store), "--lease-seconds", str(lease_s),
+    command = [sys.executable, "-m", "lipsdf.worker.cli", "worker", "--store", str(store), "--lease-seconds", str(lease_s),
                "--poll-seconds", str(poll_s)]
     if worker_id:
         command += ["--worker-id", worker_id]

@@ -18,8 +18,8 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 from scipy.spatial.distance import cdist
 
-from service.core.bundle import write_bundle
-from service.core.kernels import MAX_ABS_DPHI, phi
+from lipsdf.service.core.bundle import write_bundle
+from lipsdf.service.core.kernels import MAX_ABS_DPHI, phi
 
 SPHERE_RADIUS = 0.5  # normalised units
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api import create_app
-from service.config import Settings
-from service.core.bundle import bundle_to_zip
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
+from lipsdf.service.core.bundle import bundle_to_zip
 from tests.service_fixtures import bumpy_detail, make_sphere_bundle, npy_bytes, read_npz
 
 CENTER = np.array([1.0, -2.0, 0.5])
@@ -83,6 +83,22 @@ def test_health_and_docs(api):
     assert api.get("/docs").status_code == 200
     paths = api.get("/openapi.json").json()["paths"]
     assert "/v1/models/{model_id}/closest-point" in paths and "/v1/models" in paths
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_documentation_pages_work_offline(api, page):
+    """Every asset of the documentation pages comes from this server: no CDN, so no blank page offline."""
+    import re
+
+    html = api.get(page).text
+    referenced = re.findall(r"""(?:src|href|url)\s*[=:]\s*['"]([^'"]+)['"]""", html)
+    assert any(url.endswith(".js") for url in referenced), referenced
+    assert not re.search(r"https?://", html), re.findall(r"https?://[^\s'\"]+", html)
+    for url in referenced:
+        asset = api.get(url)
+        assert asset.status_code == 200, url
+        if url.endswith(".js"):
+            assert len(asset.content) > 100_000, f"{url} is not the real bundle"
 
 
 def test_listing_and_manifest(api, store):

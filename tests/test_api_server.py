@@ -11,9 +11,9 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api import create_app
-from service.config import Settings
-from service.core.bundle import bundle_to_zip
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
+from lipsdf.service.core.bundle import bundle_to_zip
 from tests.service_fixtures import bumpy_detail, make_sphere_bundle, npy_bytes, read_npz, running_server
 
 CENTER = np.array([0.5, 0.0, -1.0])

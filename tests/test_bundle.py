@@ -7,7 +7,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from service.core.bundle import (
+from lipsdf.service.core.bundle import (
     BundleError,
     bundle_from_zip,
     bundle_to_zip,

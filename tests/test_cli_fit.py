@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from worker.cli import main
+from lipsdf.worker.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_ARGS = ["--samples", "8000", "--epochs", "2", "--layers", "3", "--width", "16", "--centers", "800", "--quiet",
@@ -85,7 +85,7 @@ def test_refuses_to_replace_a_directory_that_is_not_a_bundle(tmp_path, capsys, s
 def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     out = tmp_path / "store" / "ball"
     result = subprocess.run(
-        [sys.executable, "-m", "worker.cli", "fit", str(sphere_file), "--out", str(out), *TINY_ARGS,
+        [sys.executable, "-m", "lipsdf.worker.cli", "fit", str(sphere_file), "--out", str(out), *TINY_ARGS,
          "--kernel", "wendland-c2", "--seed", "3", "--preview"],
         cwd=REPO, capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)},
     )
@@ -93,7 +93,7 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     for key in ("sigma", "centres kept", "solver", "Lipschitz bound K", "|F| on surface", "zero set to mesh", "watertight"):
         assert key in result.stdout
     assert "wendland-c2 (requested)" in result.stdout
-    from service.core.bundle import read_bundle
+    from lipsdf.service.core.bundle import read_bundle
 
     bundle = read_bundle(out)
     # the default preset's refinement target (3e-5) is out of reach of 800 centres: rounds to the cap, summarised

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from client import BadRequestError, Client, JobCancelledError, JobFailedError
-from service.api import create_app
-from service.config import Settings
+from lipsdf import BadRequestError, Client, JobCancelledError, JobFailedError
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
 
 from tests.jobs_fixtures import SLOW_OPTIONS, TINY_OPTIONS, wait_for
 from tests.service_fixtures import running_server

@@ -16,8 +16,8 @@ import httpx
 import numpy as np
 import pytest
 
-import client
-from client import _async, _base, _sync, errors
+import lipsdf as lipsdf_client
+from lipsdf import _async, _base, _sync, errors
 from tests.client_fixtures import MODEL_ID, NPY, NPZ, SPHERE_RADIUS, FakeService, error, job_json, sphere_outputs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,11 +42,11 @@ def fake():
 
 
 def make_client(fake, **kwargs):
-    return client.Client("http://lipsdf.test", http_client=httpx.Client(transport=fake.transport()), **kwargs)
+    return lipsdf_client.Client("http://lipsdf.test", http_client=httpx.Client(transport=fake.transport()), **kwargs)
 
 
 def make_async_client(fake, **kwargs):
-    return client.AsyncClient(
+    return lipsdf_client.AsyncClient(
         "http://lipsdf.test", http_client=httpx.AsyncClient(transport=fake.transport()), **kwargs
     )
 
@@ -123,7 +123,7 @@ def test_httpx_exceptions_never_escape(fake, sleeps):
 
 
 def test_bad_base_url_is_an_input_error():
-    with client.Client("ftp://nowhere") as lipsdf, pytest.raises(errors.InvalidInputError):
+    with lipsdf_client.Client("ftp://nowhere") as lipsdf, pytest.raises(errors.InvalidInputError):
         lipsdf.models()
 
 
@@ -422,21 +422,21 @@ def test_model_listing_and_api_key(fake):
 
 def test_injected_http_client_is_not_closed_but_own_one_is(fake):
     http = httpx.Client(transport=fake.transport())
-    with client.Client("http://lipsdf.test", http_client=http) as lipsdf:
+    with lipsdf_client.Client("http://lipsdf.test", http_client=http) as lipsdf:
         lipsdf.models()
     assert not http.is_closed
-    own = client.Client("http://lipsdf.test")
+    own = lipsdf_client.Client("http://lipsdf.test")
     own.close()
     assert own._http.is_closed
 
 
 def test_constructor_arguments_are_keyword_only_and_checked():
     with pytest.raises(TypeError):
-        client.Client("http://x", "key")
+        lipsdf_client.Client("http://x", "key")
     with pytest.raises(errors.InvalidInputError):
-        client.Client("http://x", transport="xml")
+        lipsdf_client.Client("http://x", transport="xml")
     with pytest.raises(errors.InvalidInputError):
-        client.Client("http://x", chunk_size=0)
+        lipsdf_client.Client("http://x", chunk_size=0)
 
 
 # ---------------------------------------------------------------- bundles
@@ -580,7 +580,7 @@ async def test_async_fit_and_wait(fake, sleeps):
     async with make_async_client(fake) as lipsdf:
         job = await lipsdf.fit(ExportableMesh(), preset="fast")
         model = await job.wait(progress=False, poll_interval=0)
-        assert isinstance(model, client.AsyncModel)
+        assert isinstance(model, lipsdf_client.AsyncModel)
         np.testing.assert_allclose(await model.value([[0.0, 2.0, 0.0]]), [1.5])
         await (await lipsdf.fit(b"v", file_type="obj")).cancel()
     assert fake.paths()[-1] == "DELETE /v1/jobs/job-1"
@@ -595,20 +595,23 @@ def test_client_imports_without_server_or_worker_packages():
         """
         import sys
         BLOCKED = {"torch", "fastapi", "onnxruntime", "onnx", "scipy", "numba", "uvicorn",
-                   "pydantic", "trimesh", "service", "worker"}
+                   "pydantic", "trimesh", "lipsdf.service", "lipsdf.worker"}
+
+        def blocked(name):
+            return any(name == b or name.startswith(b + ".") for b in BLOCKED)
 
         class Blocker:
             def find_spec(self, name, path=None, target=None):
-                if name.split(".")[0] in BLOCKED:
+                if blocked(name):
                     raise ImportError(f"{name} is blocked")
                 return None
 
         sys.meta_path.insert(0, Blocker())
-        import client
-        from client import AsyncClient, Client, RayHits, errors
+        import lipsdf
+        from lipsdf import AsyncClient, Client, RayHits, errors
         with Client("http://127.0.0.1:9") as lipsdf:
             pass
-        loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
+        loaded = sorted(m for m in sys.modules if blocked(m))
         assert not loaded, loaded
         print("ok")
         """

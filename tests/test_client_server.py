@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("service.api", reason="the query service (issue 3) is not installed")
+pytest.importorskip("lipsdf.service.api", reason="the query service (issue 3) is not installed")
 uvicorn = pytest.importorskip("uvicorn")
 
-import client  # noqa: E402
-from client import errors  # noqa: E402
-from service.api import create_app  # noqa: E402
-from service.config import Settings  # noqa: E402
+import lipsdf as lipsdf_client  # noqa: E402
+from lipsdf import errors  # noqa: E402
+from lipsdf.service.api import create_app  # noqa: E402
+from lipsdf.service.config import Settings  # noqa: E402
 from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -118,12 +118,12 @@ def assert_same(left: dict, right: dict) -> None:
 @pytest.fixture(scope="module")
 def reference(server, inputs):
     """Every query on 'bumpy' in one binary request each."""
-    with client.Client(server) as lipsdf:
+    with lipsdf_client.Client(server) as lipsdf:
         return run_all(lipsdf.model("bumpy"), *inputs)
 
 
 def test_listing_and_manifest(server):
-    with client.Client(server) as lipsdf:
+    with lipsdf_client.Client(server) as lipsdf:
         assert {m.id for m in lipsdf.models()} >= {"sphere", "bumpy"}
         model = lipsdf.model("sphere")
         assert model.info["name"] == "sphere"
@@ -138,7 +138,7 @@ def test_exact_answers_on_the_analytic_sphere(server, inputs):
     points, spheres, origins, directions = inputs
     normalised = (points - CENTER) / SCALE
     norm = np.linalg.norm(normalised, axis=1)
-    with client.Client(server) as lipsdf:
+    with lipsdf_client.Client(server) as lipsdf:
         out = run_all(lipsdf.model("sphere"), *inputs)
     tolerance = 1e-5 * SCALE  # float32 network
     np.testing.assert_allclose(out["value"], SCALE * (norm - SPHERE_RADIUS), atol=tolerance)
@@ -161,20 +161,20 @@ def test_exact_answers_on_the_analytic_sphere(server, inputs):
 
 
 def test_json_and_binary_agree(server, inputs, reference):
-    with client.Client(server, transport="json") as lipsdf:
+    with lipsdf_client.Client(server, transport="json") as lipsdf:
         from_json = run_all(lipsdf.model("bumpy"), *inputs)
     assert_same(reference, from_json)
 
 
 @pytest.mark.parametrize("transport", ["binary", "json"])
 def test_chunked_equals_single(server, inputs, reference, transport):
-    with client.Client(server, transport=transport, chunk_size=37, concurrency=3) as lipsdf:
+    with lipsdf_client.Client(server, transport=transport, chunk_size=37, concurrency=3) as lipsdf:
         assert_same(reference, run_all(lipsdf.model("bumpy"), *inputs))
 
 
 def test_async_equals_sync(server, inputs, reference):
     async def main():
-        async with client.AsyncClient(server, chunk_size=64, concurrency=4) as lipsdf:
+        async with lipsdf_client.AsyncClient(server, chunk_size=64, concurrency=4) as lipsdf:
             return await run_all_async(await lipsdf.model("bumpy"), *inputs)
 
     assert_same(reference, asyncio.run(main()))
@@ -183,7 +183,7 @@ def test_async_equals_sync(server, inputs, reference):
 def test_one_client_shared_by_threads(server, inputs, reference):
     points = inputs[0]
     results, failures = [None] * 6, []
-    with client.Client(server, chunk_size=50, concurrency=2) as lipsdf:
+    with lipsdf_client.Client(server, chunk_size=50, concurrency=2) as lipsdf:
         model = lipsdf.model("bumpy")
 
         def work(index):
@@ -204,14 +204,14 @@ def test_one_client_shared_by_threads(server, inputs, reference):
 
 def test_float32_input(server, inputs):
     points = inputs[0].astype(np.float32)
-    with client.Client(server) as binary, client.Client(server, transport="json") as plain:
+    with lipsdf_client.Client(server) as binary, lipsdf_client.Client(server, transport="json") as plain:
         value = binary.model("bumpy").value(points)
         assert value.dtype == np.float64 and value.shape == (len(points),)
         np.testing.assert_allclose(value, plain.model("bumpy").value(points), atol=1e-6)
 
 
 def test_empty_batches(server):
-    with client.Client(server) as lipsdf:
+    with lipsdf_client.Client(server) as lipsdf:
         model = lipsdf.model("sphere")
         assert model.value(np.zeros((0, 3))).shape == (0,)
         hits = model.raycast([], [])
@@ -222,7 +222,7 @@ def test_empty_batches(server):
 
 @pytest.mark.parametrize("transport", ["binary", "json"])
 def test_server_refusals_map_to_errors_with_the_servers_message(server, transport):
-    with client.Client(server, transport=transport) as lipsdf:
+    with lipsdf_client.Client(server, transport=transport) as lipsdf:
         model = lipsdf.model("sphere")
         if transport == "binary":
             with pytest.raises(errors.BadRequestError) as caught:
@@ -238,22 +238,22 @@ def test_server_refusals_map_to_errors_with_the_servers_message(server, transpor
         with pytest.raises(errors.BadRequestError):
             model.closest_point([[0.0, 0.0, 5.0]], max_iterations=-3)
         with pytest.raises(errors.NotFoundError):
-            client.Model(lipsdf, "gone", {}).value([[0.0, 0.0, 0.0]])
+            lipsdf_client.Model(lipsdf, "gone", {}).value([[0.0, 0.0, 0.0]])
 
 
 def test_too_many_points_is_payload_too_large_and_chunking_avoids_it(server):
     points = world(np.random.default_rng(3).uniform(-1, 1, size=(MAX_POINTS + 1, 3)))
-    with client.Client(server, chunk_size=MAX_POINTS + 1) as lipsdf:
+    with lipsdf_client.Client(server, chunk_size=MAX_POINTS + 1) as lipsdf:
         with pytest.raises(errors.PayloadTooLargeError) as caught:
             lipsdf.model("sphere").value(points)
         assert caught.value.status_code == 413
-    with client.Client(server, chunk_size=MAX_POINTS) as lipsdf:
+    with lipsdf_client.Client(server, chunk_size=MAX_POINTS) as lipsdf:
         assert lipsdf.model("sphere").value(points).shape == (MAX_POINTS + 1,)
 
 
 def test_bundle_round_trip(server, tmp_path, inputs):
     points = inputs[0]
-    with client.Client(server) as lipsdf:
+    with lipsdf_client.Client(server) as lipsdf:
         original = lipsdf.model("bumpy")
         archive = original.download_bundle(tmp_path / "bumpy.zip")
         directory = original.download_bundle(tmp_path / "bumpy")
@@ -276,14 +276,15 @@ def test_bundle_round_trip(server, tmp_path, inputs):
 
 
 def test_unreachable_server_is_a_connection_error():
-    with client.Client(f"http://127.0.0.1:{free_port()}", max_retries=1, retry_backoff=0.01) as lipsdf:
+    with lipsdf_client.Client(f"http://127.0.0.1:{free_port()}", max_retries=1, retry_backoff=0.01) as lipsdf:
         with pytest.raises(errors.ConnectionError):
             lipsdf.models()
 
 
 def test_collision_check_example(server):
     result = subprocess.run(
-        [sys.executable, str(REPO / "examples" / "collision_check.py"), server, "sphere", "--steps", "12", "--json"],
+        [sys.executable, str(REPO / "examples" / "collision_check.py"), "--url", server, "--model", "sphere",
+         "--steps", "12", "--json"],
         capture_output=True, text=True, timeout=60, cwd=REPO,
     )
     assert result.returncode == 0, result.stderr
@@ -293,7 +294,24 @@ def test_collision_check_example(server):
     assert free.any() and not free.all(), "the arm passes through the model part of the way"
     assert (np.array(report["max_push"])[~free] > 0).all()
     table = subprocess.run(
-        [sys.executable, str(REPO / "examples" / "collision_check.py"), server, "sphere", "--steps", "5"],
+        [sys.executable, str(REPO / "examples" / "collision_check.py"), "--url", server, "--model", "sphere",
+         "--steps", "5"],
         capture_output=True, text=True, timeout=60, cwd=REPO,
     )
     assert table.returncode == 0 and "certified collision-free" in table.stdout
+
+
+
+def _run_collision_example(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "examples" / "collision_check.py"), *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("case", ["unknown model", "no server"])
+def test_collision_example_prints_one_line_on_a_client_error(server, case):
+    url = server if case == "unknown model" else f"http://127.0.0.1:{free_port()}"
+    result = _run_collision_example("--url", url, "--model", "nope")
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("collision_check: error:"), result.stderr
+    assert ("nope" in lines[0]) if case == "unknown model" else True

@@ -50,7 +50,8 @@ def test_hadolint_passes():
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-@pytest.mark.parametrize("pin_file, extras", [("service.txt", ["service"]), ("worker.txt", ["worker", "service"])])
+@pytest.mark.parametrize("pin_file, extras", [("service.txt", ["service"]), ("worker.txt", ["worker", "service"]),
+                                              ("test.txt", ["test", "worker", "service", "client"])])
 def test_pins_cover_the_extras_and_satisfy_their_ranges(pin_file, extras):
     pinned = pins(REPO / "requirements" / pin_file)
     for extra in extras:
@@ -65,9 +66,11 @@ def test_pins_cover_the_extras_and_satisfy_their_ranges(pin_file, extras):
         assert "torch" not in pinned and "trimesh" not in pinned
 
 
-def test_service_pins_agree_with_worker_pins():
+def test_service_pins_agree_with_worker_pins_and_the_tests_test_them():
     service, worker = pins(REPO / "requirements" / "service.txt"), pins(REPO / "requirements" / "worker.txt")
+    tested = pins(REPO / "requirements" / "test.txt")
     assert {name: worker.get(name) for name in service} == service
+    assert {name: tested.get(name) for name in worker} == worker
 
 
 def test_dockerfile_and_readme_install_the_same_pins():
@@ -78,6 +81,8 @@ def test_dockerfile_and_readme_install_the_same_pins():
     assert "torch==2.13.0" in dockerfile
     assert "pip install -c requirements/worker.txt torch==2.13.0" in readme
     assert "pip install -c requirements/worker.txt -e '.[worker,service,client]'" in readme
+    test_command = "pip install -c requirements/test.txt torch==2.13.0 && pip install -c requirements/test.txt -e '.[test]'"
+    assert test_command in readme and test_command in (REPO / ".ci" / "run").read_text()
     assert re.search(r"^FROM \$\{PYTHON_IMAGE\} AS base$", dockerfile, re.M)
     assert 'ARG PYTHON_IMAGE=python:3.11-slim' in dockerfile
 

@@ -8,11 +8,11 @@ import numpy as np
 import onnx
 import pytest
 
-from service.core.bundle import read_bundle
-from service.core.detail import DetailField
-from service.core.engine import EngineConfig, SdfModel, build_value_only_network
-from service.core.errors import InvalidInput
-from service.core.kernels import MAX_ABS_DPHI
+from lipsdf.service.core.bundle import read_bundle
+from lipsdf.service.core.detail import DetailField
+from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network
+from lipsdf.service.core.errors import InvalidInput
+from lipsdf.service.core.kernels import MAX_ABS_DPHI
 from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle, oracle_field, sphere_network
 
 CENTER = np.array([1.0, -2.0, 0.5])

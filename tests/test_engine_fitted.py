@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from service.core.bundle import read_bundle
-from service.core.detail import DetailField
-from service.core.engine import SdfModel
-from worker.fit import fit_mesh
-from worker.quality import mesh_distance
+from lipsdf.service.core.bundle import read_bundle
+from lipsdf.service.core.detail import DetailField
+from lipsdf.service.core.engine import SdfModel
+from lipsdf.worker.fit import fit_mesh
+from lipsdf.worker.quality import mesh_distance
 
 from tests.worker_fixtures import TINY, procedural_mesh, random_surface_points
 

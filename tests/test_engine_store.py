@@ -8,9 +8,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from service.core.bundle import bundle_to_zip
-from service.core.errors import InvalidBundle, InvalidModelId, ModelNotFound, ModelUnavailable
-from service.core.store import ModelStore, check_model_id
+from lipsdf.service.core.bundle import bundle_to_zip
+from lipsdf.service.core.errors import InvalidBundle, InvalidModelId, ModelNotFound, ModelUnavailable
+from lipsdf.service.core.store import ModelStore, check_model_id
 from tests.service_fixtures import make_sphere_bundle
 
 

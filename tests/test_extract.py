@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.core.engine import SdfModel
-from service.core.errors import InvalidInput
-from service.core.extract import (MESH_FORMATS, check_format, extract_mesh, format_from_path, mesh_bytes,
+from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.errors import InvalidInput
+from lipsdf.service.core.extract import (MESH_FORMATS, check_format, extract_mesh, format_from_path, mesh_bytes,
                                   write_atomically)
 from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle, oracle_field
 from tests.visual_fixtures import make_torus_bundle, torus_sdf
@@ -152,7 +152,7 @@ def test_atomic_write_leaves_no_temporary(tmp_path):
 
 
 def test_mesh_cli_writes_the_mesh(tmp_path, capsys):
-    from worker.cli import main
+    from lipsdf.worker.cli import main
 
     make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
     out = tmp_path / "out" / "surface.obj"
@@ -175,7 +175,7 @@ def test_mesh_cli_writes_the_mesh(tmp_path, capsys):
     (["{bundle}"], 2, "--out"),
 ])
 def test_mesh_cli_refuses_bad_input(tmp_path, capsys, arguments, status, message):
-    from worker.cli import main
+    from lipsdf.worker.cli import main
 
     make_sphere_bundle(tmp_path / "sphere")
     filled = [a.format(tmp=tmp_path, bundle=tmp_path / "sphere") for a in arguments]

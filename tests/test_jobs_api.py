@@ -7,8 +7,8 @@ import sys
 import httpx
 import pytest
 
-from service.api import create_app
-from service.config import Settings
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
 
 from tests.jobs_fixtures import TINY_OPTIONS, job, sphere_ply, submit
 from tests.service_fixtures import running_server
@@ -163,7 +163,7 @@ def test_queued_jobs_survive_a_server_restart(tmp_path, mesh):
 
 def test_submissions_answer_503_without_trimesh(server, mesh, monkeypatch):
     client, _ = server
-    monkeypatch.delitem(sys.modules, "service.core.mesh_input", raising=False)
+    monkeypatch.delitem(sys.modules, "lipsdf.service.core.mesh_input", raising=False)
     monkeypatch.setitem(sys.modules, "trimesh", None)
     response = submit(client, mesh, TINY_OPTIONS)
     assert response.status_code == 503, response.text
@@ -176,14 +176,14 @@ def test_the_service_process_never_imports_torch_or_the_worker(tmp_path):
     script = f"""
 import sys
 import httpx
-from service.api import create_app
-from service.config import Settings
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
 from tests.jobs_fixtures import TINY_OPTIONS, sphere_ply, submit
 from tests.service_fixtures import running_server
 with running_server(create_app(Settings(store={str(tmp_path / 'store')!r}, workers=1))) as url:
     with httpx.Client(base_url=url) as client:
         assert submit(client, sphere_ply(), TINY_OPTIONS).status_code == 202
-loaded = [name for name in sys.modules if name == "torch" or name.split(".")[0] == "worker"]
+loaded = [name for name in sys.modules if name == "torch" or name.startswith("lipsdf.worker")]
 assert not loaded, loaded
 """
     import subprocess

@@ -6,9 +6,9 @@ import multiprocessing
 
 import pytest
 
-from service.core.errors import JobConflict, JobNotFound, QueueFull
-from service.jobs import SQLiteJobQueue
-from service.jobs.model import ERROR_WORKER_LOST
+from lipsdf.service.core.errors import JobConflict, JobNotFound, QueueFull
+from lipsdf.service.jobs import SQLiteJobQueue
+from lipsdf.service.jobs.model import ERROR_WORKER_LOST
 
 from tests.jobs_fixtures import spec
 

@@ -10,10 +10,10 @@ import time
 import httpx
 import pytest
 
-from service.api import create_app
-from service.config import Settings
-from service.jobs import open_queue
-from worker.fit import STAGES
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
+from lipsdf.service.jobs import open_queue
+from lipsdf.worker.fit import STAGES
 
 from tests.jobs_fixtures import SLOW_OPTIONS, TINY_OPTIONS, job, sphere_ply, submit, wait_for, worker_process
 from tests.service_fixtures import running_server

@@ -11,9 +11,9 @@ import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
-from service.api import create_app
-from service.api.observability import JSONFormatter, RequestIdFilter, logging_config
-from service.config import Settings
+from lipsdf.service.api import create_app
+from lipsdf.service.api.observability import JSONFormatter, RequestIdFilter, logging_config
+from lipsdf.service.config import Settings
 from tests.jobs_fixtures import spec
 from tests.service_fixtures import make_sphere_bundle
 

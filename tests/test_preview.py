@@ -10,10 +10,10 @@ import pytest
 from PIL import Image
 from scipy.spatial.distance import cdist
 
-from service.core.bundle import PREVIEW_FILE, read_bundle
-from service.core.engine import SdfModel
-from service.core.errors import InvalidInput
-from service.core.preview import (build_preview_figure, figure_png, quality_summary, render_preview_png,
+from lipsdf.service.core.bundle import PREVIEW_FILE, read_bundle
+from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.errors import InvalidInput
+from lipsdf.service.core.preview import (build_preview_figure, figure_png, quality_summary, render_preview_png,
                                   sample_slice, write_preview)
 from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle
 
@@ -119,7 +119,7 @@ def test_quality_summary():
 
 
 def test_plot_cli(tmp_path, capsys):
-    from worker.cli import main
+    from lipsdf.worker.cli import main
 
     make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
     out = tmp_path / "slices.png"
@@ -138,7 +138,7 @@ def test_plot_cli(tmp_path, capsys):
 
 def test_preview_of_an_unwritten_bundle_goes_into_write_bundle(tmp_path):
     """The fit-time path: render from the parts in memory, install it with the bundle in one step."""
-    from service.core.bundle import Bundle, write_bundle
+    from lipsdf.service.core.bundle import Bundle, write_bundle
 
     written = make_sphere_bundle(tmp_path / "first", center=CENTER, scale=SCALE)
     in_memory = Bundle(path=None, manifest=written.manifest, network=written.network, centers=written.centers,

@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.core.bundle import bundle_to_zip
+from lipsdf.service.core.bundle import bundle_to_zip
 from tests.service_fixtures import bumpy_detail, free_port, make_sphere_bundle, npy_bytes, read_npz
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +28,7 @@ def serve_process(store: Path, log: Path):
     env = {**os.environ, "LIPSDF_STORE": str(store), "LIPSDF_PORT": str(port), "LIPSDF_WORKERS": "0",
            "LIPSDF_QUERY_THREADS": "1", "LIPSDF_API_KEYS": API_KEY, "LIPSDF_LOG_LEVEL": "warning"}
     with log.open("wb") as stderr:
-        process = subprocess.Popen([sys.executable, "-m", "worker.cli", "serve"], cwd=REPO, env=env,
+        process = subprocess.Popen([sys.executable, "-m", "lipsdf.worker.cli", "serve"], cwd=REPO, env=env,
                                    stdout=subprocess.DEVNULL, stderr=stderr)
     url = f"http://127.0.0.1:{port}"
     try:

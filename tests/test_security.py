@@ -7,9 +7,9 @@ import logging
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api import create_app
-from service.api.security import key_matches, parse_api_keys
-from service.config import Settings
+from lipsdf.service.api import create_app
+from lipsdf.service.api.security import key_matches, parse_api_keys
+from lipsdf.service.config import Settings
 from tests.service_fixtures import make_sphere_bundle
 
 KEYS = ("first-key-0123456789", "second-key-abcdef")

@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.core.bundle import read_bundle
-from service.core.engine import SdfModel
-from service.core.fit_config import preset
-from worker.fit import fit_file
-from worker.quality import signed_mesh_distance
+from lipsdf.service.core.bundle import read_bundle
+from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.fit_config import preset
+from lipsdf.worker.fit import fit_file
+from lipsdf.worker.quality import signed_mesh_distance
 
 SPOT = Path(__file__).resolve().parents[2] / "shared" / "meshes" / "spot.obj"
 
@@ -27,7 +27,7 @@ def test_fast_preset_on_spot_gives_an_accurate_queryable_model(tmp_path):
     assert manifest["fit"]["training"]["surface_grad_norm"]["mean"] > 0.5
 
     # world-unit queries against the exact signed distance of the input mesh
-    from service.core.mesh_input import load_mesh
+    from lipsdf.service.core.mesh_input import load_mesh
 
     mesh = load_mesh(SPOT)
     rng = np.random.default_rng(0)

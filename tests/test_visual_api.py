@@ -11,10 +11,10 @@ import trimesh
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from service.api import create_app
-from service.config import Settings
-from service.core.bundle import PREVIEW_FILE
-from service.core.extract import MEDIA_TYPES
+from lipsdf.service.api import create_app
+from lipsdf.service.config import Settings
+from lipsdf.service.core.bundle import PREVIEW_FILE
+from lipsdf.service.core.extract import MEDIA_TYPES
 from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle
 
 CENTER = np.array([1.0, -2.0, 0.5])

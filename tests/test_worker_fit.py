@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from service.core.bundle import read_bundle
-from service.core.detail import DetailField
-from worker.detail import lipschitz_bound, project_to_zero_set, prune_mask, rbf_matrix, solve_weights
-from worker.export import onnx_session
-from worker.fit import FitCancelled, Reporter, fit_mesh
-from worker.quality import mesh_distance
+from lipsdf.service.core.bundle import read_bundle
+from lipsdf.service.core.detail import DetailField
+from lipsdf.worker.detail import lipschitz_bound, project_to_zero_set, prune_mask, rbf_matrix, solve_weights
+from lipsdf.worker.export import onnx_session
+from lipsdf.worker.fit import FitCancelled, Reporter, fit_mesh
+from lipsdf.worker.quality import mesh_distance
 
 from tests.worker_fixtures import TINY, procedural_mesh, random_surface_points
 
@@ -168,7 +168,7 @@ def test_safe_projection_lands_on_the_nearest_part_of_the_zero_set():
 def test_rbf_matrix_matches_dense_definition_and_solve_interpolates():
     from scipy.spatial.distance import cdist
 
-    from service.core.kernels import phi
+    from lipsdf.service.core.kernels import phi
 
     rng = np.random.default_rng(1)
     centers = rng.uniform(-1, 1, size=(400, 3))
@@ -228,8 +228,8 @@ def test_centres_are_thinned_to_respect_the_matrix_memory_cap(tmp_path):
 
 
 def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_symmetric_product_is_the_matrix_product():
-    from worker.detail import RbfSystem, block_jacobi, symmetric_operator
-    from worker.sampling import blue_noise_centers
+    from lipsdf.worker.detail import RbfSystem, block_jacobi, symmetric_operator
+    from lipsdf.worker.sampling import blue_noise_centers
 
     # well-spread centres keep A well-conditioned enough to compare inverses
     # (shifted into the positive octant: a cell of side 100 then holds them all)
@@ -263,7 +263,7 @@ def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_symmetric_product_is_
 def test_block_jacobi_preconditioner_gives_the_same_weights_in_fewer_iterations():
     from scipy.spatial import cKDTree
 
-    from worker.detail import block_jacobi
+    from lipsdf.worker.detail import block_jacobi
 
     mesh = procedural_mesh("sphere")
     rng = np.random.default_rng(5)
@@ -286,7 +286,7 @@ def test_block_jacobi_preconditioner_gives_the_same_weights_in_fewer_iterations(
 def test_select_refinement_takes_the_worst_candidates_and_keeps_them_apart():
     from scipy.spatial import cKDTree
 
-    from worker.detail import select_refinement
+    from lipsdf.worker.detail import select_refinement
 
     rng = np.random.default_rng(6)
     centers = rng.uniform(-1, 1, size=(500, 3))
@@ -306,7 +306,7 @@ def test_select_refinement_takes_the_worst_candidates_and_keeps_them_apart():
 
 
 def test_refinement_places_centres_where_F_was_worst(torus_fit):
-    from worker.fit import _onnx_field, fit_detail_field
+    from lipsdf.worker.fit import _onnx_field, fit_detail_field
 
     mesh, bundle, _ = torus_fit
     network = _onnx_field(onnx_session(bundle.network, threads=2))
@@ -333,7 +333,7 @@ def test_refinement_places_centres_where_F_was_worst(torus_fit):
 
 
 def test_refinement_target_adds_rounds_until_met_or_the_cap(torus_fit):
-    from worker.fit import _onnx_field, fit_detail_field
+    from lipsdf.worker.fit import _onnx_field, fit_detail_field
 
     mesh, bundle, _ = torus_fit
     network = _onnx_field(onnx_session(bundle.network, threads=2))
@@ -376,7 +376,7 @@ def test_refinement_target_options_are_validated(changes):
 def test_auto_kernel_takes_wendland_for_a_few_spacings_and_quadratic_beyond():
     from scipy.spatial import cKDTree
 
-    from worker.fit import AUTO_WENDLAND_MAX_SPACINGS, _choose_kernel
+    from lipsdf.worker.fit import AUTO_WENDLAND_MAX_SPACINGS, _choose_kernel
 
     centers = random_surface_points(procedural_mesh("sphere"), 3000, seed=30).astype(np.float64)
     spacing = float(np.median(cKDTree(centers).query(centers, k=2)[0][:, 1]))
@@ -398,8 +398,8 @@ def test_auto_kernel_is_resolved_in_the_bundle(tmp_path):
 
 
 def test_zero_set_refinement_adds_centres_where_F_strays_from_the_mesh(torus_fit):
-    from worker.fit import ZERO_SET_DEVIATION, _onnx_field, fit_detail_field
-    from worker.quality import mesh_distance
+    from lipsdf.worker.fit import ZERO_SET_DEVIATION, _onnx_field, fit_detail_field
+    from lipsdf.worker.quality import mesh_distance
 
     mesh, bundle, _ = torus_fit
     network = _onnx_field(onnx_session(bundle.network, threads=2))
@@ -420,8 +420,8 @@ def test_zero_set_refinement_adds_centres_where_F_strays_from_the_mesh(torus_fit
 
 
 def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
-    from worker.fit import _full_field, _onnx_field, _step_bound, fit_detail_field
-    from worker.quality import mesh_distance
+    from lipsdf.worker.fit import _full_field, _onnx_field, _step_bound, fit_detail_field
+    from lipsdf.worker.quality import mesh_distance
 
     mesh, bundle, _ = torus_fit
     network = _onnx_field(onnx_session(bundle.network, threads=2))

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from worker.export import ExportError, build_onnx, onnx_session, verify_export
-from worker.network import LipschitzSDF
+from lipsdf.worker.export import ExportError, build_onnx, onnx_session, verify_export
+from lipsdf.worker.network import LipschitzSDF
 
 
 def _random_network(groupsort: bool, seed: int = 0) -> LipschitzSDF:
@@ -77,7 +77,7 @@ def test_normalisers_are_baked_into_constants():
 
 @pytest.mark.skipif(not hasattr(torch.optim, "Muon"), reason="torch.optim.Muon is the reference (torch >= 2.9)")
 def test_batched_muon_takes_the_same_steps_as_torch_muon():
-    from worker.muon import BatchedMuon
+    from lipsdf.worker.muon import BatchedMuon
 
     torch.manual_seed(3)
     start = [torch.randn(32, 32) for _ in range(4)]

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from onnx import helper, numpy_helper
 
-from service.core.bundle import write_bundle
+from lipsdf.service.core.bundle import write_bundle
 from tests.service_fixtures import sdf_network
 
 TORUS_MAJOR = 0.6  # normalised units

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from service.core.fit_config import FitConfig
-from service.core.mesh_input import NormalisedMesh, load_mesh_bytes
+from lipsdf.service.core.fit_config import FitConfig
+from lipsdf.service.core.mesh_input import NormalisedMesh, load_mesh_bytes
 
 # Small enough for seconds on 2 cores, large enough that the detail field
 # visibly corrects the network.

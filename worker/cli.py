@@ -27,23 +27,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
     if command == "fit":
-        from worker.fit_cli import fit_main
+        from lipsdf.worker.fit_cli import fit_main
 
         return fit_main(rest)
     if command == "serve":
-        from service.cli import serve_main
+        from lipsdf.service.cli import serve_main
 
         return serve_main(rest)
     if command == "worker":
-        from worker.jobs import worker_main
+        from lipsdf.worker.jobs import worker_main
 
         return worker_main(rest)
     if command == "mesh":
-        from service.visual_cli import mesh_main
+        from lipsdf.service.visual_cli import mesh_main
 
         return mesh_main(rest)
     if command == "plot":
-        from service.visual_cli import plot_main
+        from lipsdf.service.visual_cli import plot_main
 
         return plot_main(rest)
     print(f"lipsdf: unknown command {command!r}\n{USAGE}", file=sys.stderr)

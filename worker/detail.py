@@ -24,8 +24,8 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
-from service.core.detail import KERNEL_CODES, DetailField, kernel_terms
-from service.core.kernels import MAX_ABS_DPHI, check_kernel, phi
+from lipsdf.service.core.detail import KERNEL_CODES, DetailField, kernel_terms
+from lipsdf.service.core.kernels import MAX_ABS_DPHI, check_kernel, phi
 
 from .sampling import cell_keys
 

@@ -22,7 +22,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE
+from lipsdf.service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE
 
 OPSET = 17
 IR_VERSION = 8  # readable by onnxruntime >= 1.10

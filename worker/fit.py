@@ -21,14 +21,14 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
-from service.core.detail import DetailField
-from service.core.engine import build_value_only_network
+from lipsdf.service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
+from lipsdf.service.core.detail import DetailField
+from lipsdf.service.core.engine import build_value_only_network
 
 from . import detail as detail_fit
-from service.core.fit_config import FitConfig
+from lipsdf.service.core.fit_config import FitConfig
 from .export import build_onnx, onnx_session, verify_export
-from service.core.mesh_input import NormalisedMesh, load_mesh
+from lipsdf.service.core.mesh_input import NormalisedMesh, load_mesh
 from .quality import mesh_closest_points, quality_report
 from .sampling import (BOX_PADDING, balance_classes, blue_noise_centers, draw_training_points, sample_surface,
                        winding_inside)
@@ -138,7 +138,7 @@ def _onnx_field(session, value_session=None) -> detail_fit.FieldFunction:
 
     The returned function also has ``.values(points) -> (n,)``, f alone, from
     ``value_session`` (the network without its gradient sweep, about half the
-    work: :func:`service.core.engine.build_value_only_network`) when given.
+    work: :func:`lipsdf.service.core.engine.build_value_only_network`) when given.
     """
     def run(session, outputs, points):
         points = np.ascontiguousarray(points, dtype=np.float32)
@@ -502,7 +502,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     Parameters
     ----------
     mesh : NormalisedMesh
-      From :func:`service.core.mesh_input.load_mesh`.
+      From :func:`lipsdf.service.core.mesh_input.load_mesh`.
     destination : path
       Bundle directory; created or replaced as a whole at the end.
     config : FitConfig
@@ -648,8 +648,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     extra_files = {}
     if config.preview:
         reporter.update("writing", 0.2, "preview picture")
-        from service.core.bundle import PREVIEW_FILE
-        from service.core.preview import render_preview_png
+        from lipsdf.service.core.bundle import PREVIEW_FILE
+        from lipsdf.service.core.preview import render_preview_png
 
         in_memory = Bundle(None, json.loads(json.dumps(manifest)), network, centers32, weights32)
         extra_files[PREVIEW_FILE] = render_preview_png(in_memory, model_id=manifest["name"])

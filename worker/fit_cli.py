@@ -11,12 +11,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from service.core.bundle import MANIFEST_FILE
-from service.core.kernels import FIT_KERNELS
+from lipsdf.service.core.bundle import MANIFEST_FILE
+from lipsdf.service.core.kernels import FIT_KERNELS
 
-from service.core.fit_config import DEVICES, PRESETS, USER_OPTIONS, config_from_options
+from lipsdf.service.core.fit_config import DEVICES, PRESETS, USER_OPTIONS, config_from_options
 
-from service.cli_support import EXIT_FAILED, OneLineParser
+from lipsdf.service.cli_support import EXIT_FAILED, EXIT_INSTALLATION, OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -176,7 +176,8 @@ def fit_main(argv: list[str]) -> int:
         parser.error(str(exc))
     out = Path(args.out)
     from .fit import FitError, Reporter, fit_file
-    from service.core.mesh_input import MeshError
+    from lipsdf.service.core.errors import FeatureUnavailable
+    from lipsdf.service.core.mesh_input import MeshError
 
     bars = _Bars(enabled=not args.quiet)
     try:
@@ -186,6 +187,10 @@ def fit_main(argv: list[str]) -> int:
         bars.close()
         print(f"lipsdf fit: error: {exc}", file=sys.stderr)
         return EXIT_FAILED
+    except FeatureUnavailable as exc:
+        bars.close()
+        print(f"lipsdf fit: error: {exc}", file=sys.stderr)
+        return EXIT_INSTALLATION
     except KeyboardInterrupt:
         bars.close()
         print("lipsdf fit: error: interrupted; nothing written", file=sys.stderr)

@@ -12,7 +12,7 @@ the fit's next progress poll and leaves nothing in the store.
 SIGTERM or SIGINT stops the worker cleanly: running fits stop and their jobs
 go back to the queue without using up an attempt. A worker killed outright
 leaves its job running until the lease expires; the next claim (or API read)
-requeues it, up to the job's attempt cap (see service.jobs.queue).
+requeues it, up to the job's attempt cap (see lipsdf.service.jobs.queue).
 
 Torch and the fitting stack are imported once the first job is waiting, so
 an idle worker starts in a fraction of a second.
@@ -33,10 +33,10 @@ import time
 import uuid
 from pathlib import Path
 
-from service.core.bundle import install_directory
-from service.core.fit_config import config_from_options
-from service.jobs import JobFiles, JobQueue, open_queue
-from service.jobs.model import ERROR_FIT_FAILED, ERROR_INTERNAL, Job, Lease
+from lipsdf.service.core.bundle import install_directory
+from lipsdf.service.core.fit_config import config_from_options
+from lipsdf.service.jobs import JobFiles, JobQueue, open_queue
+from lipsdf.service.jobs.model import ERROR_FIT_FAILED, ERROR_INTERNAL, Job, Lease
 
 logger = logging.getLogger("lipsdf.worker")
 
@@ -168,8 +168,8 @@ class JobWorker:
             return
         with self._stack_lock:
             if not self._stack_loaded.is_set():
-                import worker.fit  # noqa: F401, PLC0415
-                import service.core.mesh_input  # noqa: F401, PLC0415
+                import lipsdf.worker.fit  # noqa: F401, PLC0415
+                import lipsdf.service.core.mesh_input  # noqa: F401, PLC0415
 
                 self._stack_loaded.set()
 
@@ -209,11 +209,11 @@ class JobWorker:
     def _fit(self, job: Job, lease: Lease, attempt: _Attempt, staging: Path) -> str:
         started = time.perf_counter()
         attempt.on_update("loading", 0.0, 0.0, f"reading {job.file_name}")
-        from service.core.mesh_input import MeshError, load_mesh_bytes  # noqa: PLC0415 - the fitting stack
-        from worker.detail import SolverError  # noqa: PLC0415
-        from worker.export import ExportError  # noqa: PLC0415
-        from worker.fit import FitCancelled, FitError, Reporter, fit_mesh  # noqa: PLC0415
-        from worker.train import resolve_device  # noqa: PLC0415
+        from lipsdf.service.core.mesh_input import MeshError, load_mesh_bytes  # noqa: PLC0415 - the fitting stack
+        from lipsdf.worker.detail import SolverError  # noqa: PLC0415
+        from lipsdf.worker.export import ExportError  # noqa: PLC0415
+        from lipsdf.worker.fit import FitCancelled, FitError, Reporter, fit_mesh  # noqa: PLC0415
+        from lipsdf.worker.train import resolve_device  # noqa: PLC0415
 
         try:
             config = config_from_options(job.options)
@@ -276,7 +276,7 @@ def worker_main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from pydantic import ValidationError  # noqa: PLC0415
 
-    from service.config import Settings  # noqa: PLC0415
+    from lipsdf.service.config import Settings  # noqa: PLC0415
 
     overrides = {"store": args.store, "worker_concurrency": args.concurrency, "job_lease_s": args.lease_seconds,
                  "job_poll_s": args.poll_seconds}

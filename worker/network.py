@@ -5,7 +5,7 @@ Each SLL layer (Araujo et al. 2023, used by Coiffier & Bethune 2024) maps
 which is 1-Lipschitz for any W, b and q > 0. Its Jacobian
 ``J = I - 2 W^T diag(t * 1[Wz + b > 0]) W`` is symmetric, so the gradient of
 the output is an explicit backward sweep of the same matrices; that sweep is
-what :mod:`worker.export` writes into ONNX, and :meth:`LipschitzSDF.value_and_gradient`
+what :mod:`lipsdf.worker.export` writes into ONNX, and :meth:`LipschitzSDF.value_and_gradient`
 computes the same thing in torch.
 
 Input points (n, 3) are zero-padded to the width H, passed through L layers

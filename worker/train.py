@@ -1,6 +1,6 @@
 """Training of the 1-Lipschitz network with the hKR loss (paper section 3.1).
 
-One visible loop: Muon (:mod:`worker.muon`, batched) on the square SLL weight matrices, AdamW on biases, q
+One visible loop: Muon (:mod:`lipsdf.worker.muon`, batched) on the square SLL weight matrices, AdamW on biases, q
 and the output layer; the hinge weight lambda steps through
 ``config.lambdas`` over equal shares of the epochs.
 """
@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from service.core.fit_config import FitConfig
+from lipsdf.service.core.fit_config import FitConfig
 from .muon import BatchedMuon
 from .network import LipschitzSDF
 

@@ -6,14 +6,15 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
-from service.config import Settings
-from service.core.engine import EngineConfig
-from service.core.store import ModelStore
-from service.jobs import JobFiles, open_queue
-from service.jobs.service import JobLimits, JobService
-from service.jobs.supervisor import WorkerSupervisor
+from lipsdf.service.config import Settings
+from lipsdf.service.core.engine import EngineConfig
+from lipsdf.service.core.store import ModelStore
+from lipsdf.service.jobs import JobFiles, open_queue
+from lipsdf.service.jobs.service import JobLimits, JobService
+from lipsdf.service.jobs.supervisor import WorkerSupervisor
 
 from .errors import install_error_handlers
 from .jobs import router as jobs_router
@@ -63,7 +64,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await run_in_threadpool(supervisor.stop)
         executor.shutdown(wait=False, cancel_futures=True)
 
-    app = FastAPI(title="lipsdf", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    # the Swagger UI and ReDoc assets come from an installed package: /docs works on an offline network
+    app = FastAPIOffline(title="lipsdf", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.store = store
     app.state.jobs = jobs

@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.core.errors import (FeatureUnavailable, InvalidBundle, InvalidInput, InvalidModelId, JobConflict,
+from lipsdf.service.core.errors import (FeatureUnavailable, InvalidBundle, InvalidInput, InvalidModelId, JobConflict,
                                  JobNotFound, LipsdfError, ModelNotFound, ModelUnavailable, PayloadTooLarge,
                                  QueueFull, UnsupportedMediaType)
 

@@ -1,4 +1,4 @@
-"""HTTP routes of fit jobs: thin adapters to :class:`service.jobs.service.JobService`."""
+"""HTTP routes of fit jobs: thin adapters to :class:`lipsdf.service.jobs.service.JobService`."""
 
 from __future__ import annotations
 

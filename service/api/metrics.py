@@ -18,7 +18,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, H
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
 from starlette.concurrency import run_in_threadpool
 
-from service.jobs.model import FAILED, STATES, SUCCEEDED
+from lipsdf.service.jobs.model import FAILED, STATES, SUCCEEDED
 
 REGISTRY = CollectorRegistry()
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.core.engine import SdfModel
-from service.core.errors import InvalidInput
+from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.errors import InvalidInput
 
 Vector3 = list[float]
 

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from lipsdf.service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
 
 from .metrics import record_points
 from .queries import QUERIES, QuerySpec

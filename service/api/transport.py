@@ -20,7 +20,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 
-from service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from lipsdf.service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
 
 JSON_TYPE = "application/json"
 NPY_TYPE = "application/x-npy"

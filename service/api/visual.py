@@ -2,7 +2,7 @@
 
 ``GET /v1/models/{id}/mesh`` streams a marching cubes mesh (PLY, OBJ, STL or
 GLB) in world units; ``GET /v1/models/{id}/preview.png`` returns the picture
-of a cutting plane (see ``service.core.preview``). Both are CPU-heavy: they
+of a cutting plane (see ``lipsdf.service.core.preview``). Both are CPU-heavy: they
 run off the event loop, at most ``visual_concurrency`` at a time per app so
 that large extractions cannot pile up in memory (about 5 bytes a grid node:
 0.7 GB at 512^3).
@@ -23,10 +23,10 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 from starlette.concurrency import run_in_threadpool
 
-from service.core.bundle import PREVIEW_FILE
-from service.core.errors import InvalidInput
-from service.core.extract import MEDIA_TYPES, MESH_FORMATS, check_format, extract_mesh, mesh_bytes, stream_chunks
-from service.core.preview import DEFAULT_HEIGHT, DEFAULT_WIDTH, render_preview_png
+from lipsdf.service.core.bundle import PREVIEW_FILE
+from lipsdf.service.core.errors import InvalidInput
+from lipsdf.service.core.extract import MEDIA_TYPES, MESH_FORMATS, check_format, extract_mesh, mesh_bytes, stream_chunks
+from lipsdf.service.core.preview import DEFAULT_HEIGHT, DEFAULT_WIDTH, render_preview_png
 
 router = APIRouter()
 

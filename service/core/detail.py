@@ -267,7 +267,7 @@ class DetailField:
     sigma : float
       Support radius, normalised units, > 0.
     kernel : str
-      One of ``service.core.kernels.KERNELS``.
+      One of ``lipsdf.service.core.kernels.KERNELS``.
     index : str
       ``"grid"`` (numba uniform grid, default) or ``"kdtree"`` (cKDTree
       baseline); both give the same results.

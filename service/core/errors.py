@@ -1,7 +1,7 @@
 """Domain errors of the query service.
 
 The core raises these; the HTTP layer maps each ``code`` to a status in one
-place (``service.api.errors``). Messages are meant for the client: they say
+place (``lipsdf.service.api.errors``). Messages are meant for the client: they say
 what was wrong with the request, never dump internals.
 """
 

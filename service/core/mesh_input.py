@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .errors import FeatureUnavailable
+
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 
 
@@ -50,8 +52,22 @@ class NormalisedMesh:
         return self.center + self.scale * np.asarray(points)
 
 
+_NON_ASCII_TO_QUESTION_MARK = bytes(range(128)) + b"?" * 128
+
+
+def _ascii_ply_header(data: bytes) -> bytes:
+    """PLY with its header made ASCII: trimesh decodes the header as UTF-8, and only comments may hold other text."""
+    end = data.find(b"end_header")
+    if end < 0:
+        return data
+    return data[:end].translate(_NON_ASCII_TO_QUESTION_MARK) + data[end:]
+
+
 def _load_any(data: bytes, file_type: str) -> trimesh.Trimesh:
     import io
+
+    if file_type == "ply":
+        data = _ascii_ply_header(data)
 
     # process=False first: processing silently drops NaN vertices and the
     # faces using them, and a mesh with NaNs must be refused, not repaired.
@@ -83,6 +99,8 @@ def load_mesh_bytes(data: bytes, file_name: str) -> NormalisedMesh:
     MeshError
       Unknown format, unreadable file, no faces, non-finite vertices or a
       degenerate (flat) bounding box.
+    FeatureUnavailable
+      A module the loaders need is missing from this installation (a server-side fault).
     """
     suffix = Path(file_name).suffix.lower()
     if suffix not in MESH_SUFFIXES:
@@ -93,12 +111,17 @@ def load_mesh_bytes(data: bytes, file_name: str) -> NormalisedMesh:
         mesh = _load_any(data, suffix[1:])
     except MeshError:
         raise
+    except ImportError as exc:
+        # the server's installation is incomplete: the operator's problem, not the upload's
+        raise FeatureUnavailable(
+            f"this installation cannot read {suffix} meshes: the Python module {exc.name!r} is missing "
+            "(install lipsdf[worker] with requirements/worker.txt)") from exc
     except Exception as exc:
         raise MeshError(f"cannot read mesh: {exc.__class__.__name__}: {exc}") from None
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or len(vertices) == 0:
-        raise MeshError("mesh has no faces")
+        raise MeshError(f"mesh has no faces: the file is not a readable {suffix} mesh, or it holds no triangles")
     if not np.isfinite(vertices).all():
         raise MeshError("mesh has NaN or infinite vertex coordinates")
     used = vertices[np.unique(faces)]

@@ -1,9 +1,9 @@
 """Fit jobs: the persistent queue, the files of jobs, submissions and the embedded workers.
 
-The API (``service.api.jobs``) and the worker loop (``worker.jobs``) share
-the queue through the :class:`~service.jobs.queue.JobQueue` interface;
+The API (``lipsdf.service.api.jobs``) and the worker loop (``lipsdf.worker.jobs``) share
+the queue through the :class:`~lipsdf.service.jobs.queue.JobQueue` interface;
 :func:`open_queue` picks the backend: the embedded SQLite queue in the store,
-or the Redis queue (``service.jobs.redis_queue``) when a ``redis://`` URL is given.
+or the Redis queue (``lipsdf.service.jobs.redis_queue``) when a ``redis://`` URL is given.
 """
 
 from __future__ import annotations

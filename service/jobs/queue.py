@@ -1,11 +1,11 @@
 """The job queue interface: what the API and the workers need from a backend.
 
-:class:`~service.jobs.sqlite_queue.SQLiteJobQueue` (the default, a file in
+:class:`~lipsdf.service.jobs.sqlite_queue.SQLiteJobQueue` (the default, a file in
 the store) implements it; a distributed backend (Redis) implements the same
 methods with the same guarantees:
 
 * **Runs once.** :meth:`JobQueue.claim` hands a queued job to exactly one
-  worker (atomically) and returns a :class:`~service.jobs.model.Lease`.
+  worker (atomically) and returns a :class:`~lipsdf.service.jobs.model.Lease`.
   Every later worker call passes that lease and is a no-op returning False
   once the job is no longer running under it (cancelled, requeued after the
   lease expired, finished), so a stale worker cannot clobber the job.

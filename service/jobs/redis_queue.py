@@ -1,4 +1,4 @@
-"""The distributed job queue: the same :class:`~service.jobs.queue.JobQueue` on a Redis server.
+"""The distributed job queue: the same :class:`~lipsdf.service.jobs.queue.JobQueue` on a Redis server.
 
 Selected with ``LIPSDF_QUEUE_URL=redis://host:6379/0``; the API replicas and
 every worker, on any machine, point at the same Redis. The uploaded meshes
@@ -38,7 +38,7 @@ import uuid
 
 import redis
 
-from service.core.errors import JobConflict, JobNotFound, QueueFull
+from lipsdf.service.core.errors import JobConflict, JobNotFound, QueueFull
 
 from .model import ERROR_WORKER_LOST, STATES, SUCCEEDED, Job, JobSpec, Lease
 from .queue import JobQueue
@@ -237,7 +237,7 @@ def _job(fields: dict, details: dict) -> Job:
 
 
 class RedisJobQueue(JobQueue):
-    """The :class:`~service.jobs.queue.JobQueue` on a Redis server.
+    """The :class:`~lipsdf.service.jobs.queue.JobQueue` on a Redis server.
 
     Parameters
     ----------

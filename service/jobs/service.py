@@ -2,7 +2,7 @@
 
 Framework-free: the HTTP routes only parse the request and call these
 methods. Nothing here imports the worker or torch; the mesh is checked with
-``service.core.mesh_input`` (trimesh), imported on first use so that an
+``lipsdf.service.core.mesh_input`` (trimesh), imported on first use so that an
 image without trimesh still serves queries and answers job submissions with
 a clear 503.
 """
@@ -16,9 +16,9 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.core.errors import FeatureUnavailable, InvalidInput
-from service.core.fit_config import config_from_options
-from service.core.store import check_model_id
+from lipsdf.service.core.errors import FeatureUnavailable, InvalidInput
+from lipsdf.service.core.fit_config import config_from_options
+from lipsdf.service.core.store import check_model_id
 
 from .files import JobFiles
 from .model import STATES, Job, JobSpec
@@ -35,7 +35,7 @@ class JobLimits:
 
 def _load_mesh_checker():
     try:
-        from service.core.mesh_input import MeshError, load_mesh_bytes  # noqa: PLC0415 - needs trimesh
+        from lipsdf.service.core.mesh_input import MeshError, load_mesh_bytes  # noqa: PLC0415 - needs trimesh
     except ImportError as exc:
         raise FeatureUnavailable(
             f"fit jobs are not available in this installation ({exc.name or 'trimesh'} is missing: "

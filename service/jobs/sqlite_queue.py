@@ -22,7 +22,7 @@ import time
 import uuid
 from pathlib import Path
 
-from service.core.errors import JobConflict, JobNotFound, QueueFull
+from lipsdf.service.core.errors import JobConflict, JobNotFound, QueueFull
 
 from .model import CANCELLED, ERROR_WORKER_LOST, FAILED, QUEUED, STATES, SUCCEEDED, Job, JobSpec, Lease
 from .queue import JobQueue
@@ -87,7 +87,7 @@ def _job(row: sqlite3.Row) -> Job:
 
 
 class SQLiteJobQueue(JobQueue):
-    """The :class:`~service.jobs.queue.JobQueue` in one SQLite file.
+    """The :class:`~lipsdf.service.jobs.queue.JobQueue` in one SQLite file.
 
     Parameters
     ----------

@@ -65,7 +65,7 @@ class WorkerSupervisor:
         self._tag = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
 
     def command(self, index: int) -> list[str]:
-        return [sys.executable, "-m", "worker.cli", "worker", "--store", str(self.store),
+        return [sys.executable, "-m", "lipsdf.worker.cli", "worker", "--store", str(self.store),
                 "--concurrency", str(self.concurrency), "--lease-seconds", str(self.lease_s),
                 "--poll-seconds", str(self.poll_s), "--parent-pid", str(os.getpid()),
                 "--worker-id", f"{self._tag}-w{index}"]
