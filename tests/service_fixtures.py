@@ -80,11 +80,20 @@ def make_sphere_bundle(
     sigma: float = 0.1,
     kernel: str = "quadratic",
     with_bounds: bool = True,
+    levels=None,
 ):
-    """Write a sphere bundle (world = center + scale * x) and return it as read back."""
+    """Write a sphere bundle (world = center + scale * x) and return it as read back.
+
+    ``levels``: optional [(sigma, kernel, count), ...] of a detail field in levels (coarse first; the
+    counts split ``centers``); otherwise one level of ``sigma`` and ``kernel``.
+    """
     centers = np.zeros((0, 3), np.float32) if centers is None else np.asarray(centers, np.float32)
     weights = np.zeros(0, np.float32) if weights is None else np.asarray(weights, np.float32)
-    bound = 1.0 + MAX_ABS_DPHI[kernel] / sigma * float(np.abs(weights).sum())
+    levels = [(sigma, kernel, len(weights))] if levels is None else list(levels)
+    starts = np.cumsum([0] + [count for _, _, count in levels])
+    bound = 1.0 + sum(MAX_ABS_DPHI[k] / s * float(np.abs(weights[a:b]).sum())
+                      for (s, k, _), a, b in zip(levels, starts[:-1], starts[1:]))
+    sigma, kernel = max(s for s, _, _ in levels), levels[-1][1]
     center = [float(c) for c in center]
     manifest = {
         "name": name,
@@ -92,7 +101,8 @@ def make_sphere_bundle(
         "source": {"file_name": "sphere.obj"},
         "normalisation": {"center": center, "scale": float(scale)},
         "network": {"input": "points", "outputs": ["value", "gradient"]},
-        "detail": {"kernel": kernel, "sigma_normalised": float(sigma), "sigma_world": float(sigma * scale)},
+        "detail": {"kernel": kernel, "sigma_normalised": float(sigma), "sigma_world": float(sigma * scale),
+                   "levels": [{"sigma_normalised": float(s), "kernel": k, "count": int(c)} for s, k, c in levels]},
         "lipschitz_bound": bound,
         "quality": {"note": "analytic test bundle"},
     }
@@ -102,14 +112,34 @@ def make_sphere_bundle(
     return write_bundle(destination, manifest, sphere_network(), centers, weights)
 
 
-def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str = "quadratic"):
-    """F at normalised points by brute force over all centres (float64)."""
+def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str = "quadratic", levels=None):
+    """F at normalised points by brute force over all centres (float64); ``levels`` as in make_sphere_bundle."""
     x = np.asarray(x, dtype=np.float64)
     value = np.linalg.norm(x, axis=1) - SPHERE_RADIUS
-    if centers is not None and len(centers):
-        r = cdist(x, np.asarray(centers, np.float64)) / sigma
-        value = value + phi(r, kernel) @ np.asarray(weights, np.float64)
+    if centers is None or not len(centers):
+        return value
+    levels = [(sigma, kernel, len(centers))] if levels is None else list(levels)
+    start = 0
+    for level_sigma, level_kernel, count in levels:
+        r = cdist(x, np.asarray(centers[start:start + count], np.float64)) / level_sigma
+        value = value + phi(r, level_kernel) @ np.asarray(weights[start:start + count], np.float64)
+        start += count
     return value
+
+
+def two_level_detail(seed: int = 0):
+    """A coarse level (40 centres, sigma 0.5) on a patch of the sphere under the bumpy fine level.
+
+    Returns centers, weights (coarse first) and levels [(sigma, kernel, count), ...].
+    """
+    rng = np.random.default_rng(seed + 100)
+    coarse = rng.normal(size=(40, 3)) + np.array([3.0, 0.0, 0.0])
+    coarse *= SPHERE_RADIUS / np.linalg.norm(coarse, axis=1, keepdims=True)
+    coarse_weights = rng.uniform(-0.06, 0.06, size=40)
+    fine, fine_weights, fine_sigma = bumpy_detail()
+    centers = np.concatenate([coarse, fine]).astype(np.float32)
+    weights = np.concatenate([coarse_weights, fine_weights]).astype(np.float32)
+    return centers, weights, [(0.5, "wendland-c2", 40), (fine_sigma, "wendland-c2", len(fine))]
 
 
 def free_port() -> int:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from lipsdf.service.core.bundle import (
+    FORMAT_VERSION,
     BundleError,
     bundle_from_zip,
     bundle_to_zip,
@@ -43,8 +44,9 @@ def test_round_trip(bundle_dir):
     assert bundle.scale == 2.5 and np.allclose(bundle.center, [1, 2, 3])
     assert bundle.centers.shape == (50, 3) and bundle.centers.dtype == np.float32
     assert bundle.weights.shape == (50,) and bundle.weights.dtype == np.float32
-    assert bundle.manifest["format_version"] == 1
+    assert bundle.manifest["format_version"] == FORMAT_VERSION == 2
     assert bundle.manifest["detail"]["count"] == 50
+    assert [(level.sigma, level.kernel, level.count) for level in bundle.levels] == [(0.1, "quadratic", 50)]
     files = bundle_from_zip(bundle_to_zip(bundle_dir))
     again = write_bundle_files(bundle_dir.parent / "copy", files)
     assert np.array_equal(again.weights, bundle.weights)
@@ -132,3 +134,42 @@ def test_zip_refuses_traversal_unknown_members_and_bombs(bundle_dir):
         bundle_from_zip(_zip(files), max_bytes=1000)
     with pytest.raises(BundleError, match="not a zip"):
         bundle_from_zip(b"PK\x03\x04garbage")
+
+
+def _levels_manifest(levels):
+    manifest = _manifest()
+    manifest["detail"]["levels"] = levels
+    manifest["detail"]["sigma_normalised"] = max(level["sigma_normalised"] for level in levels)
+    return manifest
+
+
+def test_levels_round_trip(tmp_path):
+    levels = [{"sigma_normalised": 0.4, "kernel": "wendland-c2", "count": 10},
+              {"sigma_normalised": 0.1, "kernel": "quadratic", "count": 40}]
+    rng = np.random.default_rng(1)
+    bundle = write_bundle(tmp_path / "b", _levels_manifest(levels), sphere_network(), rng.normal(size=(50, 3)),
+                          rng.normal(size=50))
+    again = read_bundle(tmp_path / "b")
+    assert [(level.sigma, level.kernel, level.count) for level in again.levels] == [
+        (0.4, "wendland-c2", 10), (0.1, "quadratic", 40)]
+    assert again.sigma == 0.4 and bundle.manifest["detail"]["levels"] == levels
+
+
+@pytest.mark.parametrize("levels, sigma, reason", [
+    ([], None, "non-empty list"),
+    ([{"sigma_normalised": 0.4, "kernel": "wendland-c2", "count": 10}], None, "hold 10 centres"),
+    ([{"sigma_normalised": 0.4, "kernel": "gauss", "count": 50}], None, "kernel"),
+    ([{"sigma_normalised": -1.0, "kernel": "quadratic", "count": 50}], 0.1, "sigma_normalised"),
+    ([{"sigma_normalised": 0.4, "kernel": "quadratic", "count": 50}], 0.1, "largest level"),
+    ([{"sigma_normalised": 0.4, "kernel": "quadratic", "count": True}], None, "count"),
+    (["level"], 0.1, "must be an object"),
+])
+def test_bad_levels_are_refused(tmp_path, levels, sigma, reason):
+    manifest = _manifest()
+    manifest["detail"]["levels"] = levels
+    if sigma is None and levels and isinstance(levels[0], dict) and levels[0].get("sigma_normalised", 0) > 0:
+        manifest["detail"]["sigma_normalised"] = levels[0]["sigma_normalised"]
+    rng = np.random.default_rng(2)
+    with pytest.raises(BundleError, match=reason):
+        write_bundle(tmp_path / "b", manifest, sphere_network(), rng.normal(size=(50, 3)), rng.normal(size=50))
+    assert not (tmp_path / "b").exists()

@@ -13,7 +13,8 @@ from lipsdf.service.core.detail import DetailField
 from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.kernels import MAX_ABS_DPHI
-from tests.service_fixtures import SPHERE_RADIUS, bumpy_detail, make_sphere_bundle, oracle_field, sphere_network
+from tests.service_fixtures import (SPHERE_RADIUS, bumpy_detail, make_sphere_bundle, oracle_field, sphere_network,
+                                    two_level_detail)
 
 CENTER = np.array([1.0, -2.0, 0.5])
 SCALE = 2.0
@@ -33,17 +34,21 @@ def plain(tmp_path_factory, executor):
     return SdfModel(bundle, executor, EngineConfig(chunk_points=64))
 
 
-@pytest.fixture(scope="module", params=["quadratic", "wendland-c2"])
+@pytest.fixture(scope="module", params=["quadratic", "wendland-c2", "two levels"])
 def bumpy(request, tmp_path_factory, executor):
-    """Sphere with a random signed detail field: (model, oracle in world units)."""
-    centers, weights, sigma = bumpy_detail()
+    """Sphere with a random signed detail field (one level of each kernel, or two levels): (model, oracle)."""
+    if request.param == "two levels":
+        centers, weights, levels = two_level_detail()
+    else:
+        centers, weights, sigma = bumpy_detail()
+        levels = [(sigma, request.param, len(weights))]
     bundle = make_sphere_bundle(tmp_path_factory.mktemp("bumpy") / "bumpy", center=CENTER, scale=SCALE,
-                                centers=centers, weights=weights, sigma=sigma, kernel=request.param)
+                                centers=centers, weights=weights, levels=levels)
     model = SdfModel(bundle, executor, EngineConfig(chunk_points=128))
 
     def oracle(points_world):
         x = (np.asarray(points_world) - CENTER) / SCALE
-        return SCALE * oracle_field(x, centers, weights, sigma, request.param)
+        return SCALE * oracle_field(x, centers, weights, levels=levels)
 
     return model, oracle
 
@@ -426,3 +431,67 @@ def test_far_field_radius_certifies_empty_balls_without_the_network(bumpy):
     for point, r, s in zip(x[certified][:300], radius[certified][:300], sign[certified][:300]):
         samples = point + directions * r * rng.uniform(0, 1, size=(300, 1)) ** (1 / 3)
         assert (np.sign(oracle(CENTER + SCALE * samples)) == s).all()
+
+
+# ------------------------------------------------------------------ detail field in levels
+
+
+def test_levels_add_up_and_their_bounds_hold_on_every_ball():
+    from lipsdf.service.core.bundle import Level
+    from lipsdf.service.core.multilevel import MultilevelDetail
+
+    centers, weights, levels = two_level_detail()
+    field = MultilevelDetail(centers, weights, [Level(*level) for level in levels])
+    assert field.count == len(weights) and field.sigma == 0.5 and field.finest_sigma == levels[-1][0]
+    rng = np.random.default_rng(17)
+    points = rng.uniform(-0.9, 0.9, size=(3000, 3))
+    base = np.linalg.norm(points, axis=1) - SPHERE_RADIUS
+    np.testing.assert_allclose(field.evaluate(points), oracle_field(points, centers, weights, levels=levels) - base,
+                               atol=1e-12)
+    to_centres = [np.linalg.norm(points[:, None] - centers[None, a:a + n], axis=2).min(axis=1) - s
+                  for (s, _, n), a in zip(levels, np.cumsum([0] + [n for _, _, n in levels]))]
+    exact_free = np.maximum(np.minimum(*to_centres), 0.0)
+    np.testing.assert_allclose(field.support_distance(points), exact_free, atol=1e-6)
+    assert (field.support_distance_lower_bound(points) <= exact_free + 1e-6).all()
+    np.testing.assert_array_equal(field.support_mask(points), exact_free == 0.0)
+    balls, radii = points[:60], rng.uniform(0.0, 0.2, size=60)
+    bounds, support_free, _ = field.step_terms(balls, radii)
+    reaches = np.isfinite(support_free)
+    np.testing.assert_allclose(support_free[reaches], exact_free[:60][reaches], atol=1e-6)
+    assert (exact_free[:60][~reaches] >= radii[~reaches] - 1e-9).all()
+    for centre, radius, bound in zip(balls, radii, bounds):
+        directions = rng.normal(size=(500, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        samples = centre + directions * radius * rng.uniform(0, 1, size=(500, 1)) ** (1 / 3)
+        _, gradients = field.evaluate(samples, gradient=True)
+        assert np.linalg.norm(gradients, axis=1).max() <= bound + 1e-12
+
+
+def test_a_format_1_bundle_is_one_level_and_answers_as_before(tmp_path, executor):
+    """A bundle written before levels (format 1: no detail.levels) loads as one level with the same answers."""
+    import json
+
+    centers, weights, sigma = bumpy_detail()
+    bundle = make_sphere_bundle(tmp_path / "new", center=CENTER, scale=SCALE, centers=centers, weights=weights,
+                                sigma=sigma, kernel="wendland-c2")
+    old = tmp_path / "old"
+    old.mkdir()
+    for part in bundle.path.iterdir():
+        (old / part.name).write_bytes(part.read_bytes())
+    manifest = json.loads((old / "manifest.json").read_text())
+    manifest["format_version"] = 1
+    del manifest["detail"]["levels"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    legacy = read_bundle(old)
+    assert [(level.sigma, level.kernel, level.count) for level in legacy.levels] == [(sigma, "wendland-c2", 200)]
+    new_model, old_model = (SdfModel(b, executor) for b in (bundle, legacy))
+    rng = np.random.default_rng(18)
+    points = random_points(rng, 500, spread=1.2)
+    np.testing.assert_array_equal(new_model.value(points), old_model.value(points))
+    origins = CENTER + np.array([3.0, 0.3, -0.2]) + rng.normal(scale=0.2, size=(64, 3))
+    directions = CENTER - origins + rng.normal(scale=0.4, size=(64, 3))
+    for a, b in zip(new_model.raycast(origins, directions), old_model.raycast(origins, directions)):
+        np.testing.assert_array_equal(a, b)
+    spheres = np.hstack([points[:200], rng.uniform(0.01, 0.3, size=(200, 1))])
+    for a, b in zip(new_model.clearance(spheres), old_model.clearance(spheres)):
+        np.testing.assert_array_equal(a, b)

@@ -2,13 +2,15 @@
 
 A bundle is a directory::
 
-    manifest.json   format version, normalisation, architecture, kernel, sigma,
-                    Lipschitz bound, fit record and quality report
+    manifest.json   format version, normalisation, architecture, the detail
+                    field's levels (sigma, kernel, count of each), Lipschitz
+                    bound, fit record and quality report
     network.onnx    the 1-Lipschitz network f: input ``points`` (n, 3) float32 in
                     normalised coordinates; outputs ``value`` (n, 1) and
                     ``gradient`` (n, 3)
     detail.npz      the detail field d: ``centers`` (N, 3) float32 and
-                    ``weights`` (N,) float32, normalised coordinates
+                    ``weights`` (N,) float32, normalised coordinates, level
+                    after level in the order of ``detail.levels`` (coarse first)
     preview.png     optional picture of the field
 
 Conventions: the field is ``F(x) = f(x) + d(x)``, negative inside. Normalised
@@ -40,7 +42,9 @@ import numpy as np
 
 from .kernels import KERNELS
 
-FORMAT_VERSION = 1
+# 2: the detail field in levels (``detail.levels``); 1: one level, read as such.
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 MANIFEST_FILE = "manifest.json"
 NETWORK_FILE = "network.onnx"
 DETAIL_FILE = "detail.npz"
@@ -56,6 +60,15 @@ DETAIL_WEIGHTS = "weights"
 
 # Refuse bundles whose parts are larger than this (bytes, uncompressed).
 DEFAULT_MAX_BUNDLE_BYTES = 512 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class Level:
+    """One level of the detail field as the bundle records it."""
+
+    sigma: float  # support radius, normalised units
+    kernel: str  # one of KERNELS
+    count: int  # its centres: the next ``count`` rows of ``centers`` and ``weights``
 
 
 class BundleError(ValueError):
@@ -106,8 +119,17 @@ class Bundle:
 
     @property
     def sigma(self) -> float:
-        """Support radius of every RBF, normalised units."""
+        """The largest support radius of any RBF, normalised units."""
         return float(self.manifest["detail"]["sigma_normalised"])
+
+    @property
+    def levels(self) -> list[Level]:
+        """The detail field's levels, coarse first; a format-1 bundle is one level."""
+        detail = self.manifest["detail"]
+        if "levels" not in detail:
+            return [Level(self.sigma, self.kernel, int(detail["count"]))]
+        return [Level(float(level["sigma_normalised"]), str(level["kernel"]), int(level["count"]))
+                for level in detail["levels"]]
 
     @property
     def lipschitz_bound(self) -> float:
@@ -151,8 +173,9 @@ def validate_manifest(manifest: Any) -> dict:
     if not isinstance(manifest, dict):
         _fail("manifest: must be a JSON object")
     version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        _fail(f"manifest: unsupported format_version {version!r} (this build reads {FORMAT_VERSION})")
+    if isinstance(version, bool) or version not in READABLE_FORMAT_VERSIONS:
+        _fail(f"manifest: unsupported format_version {version!r} (this build reads "
+              f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))})")
     for key in ("name", "normalisation", "network", "detail", "lipschitz_bound"):
         if key not in manifest:
             _fail(f"manifest: missing key {key!r}")
@@ -177,6 +200,8 @@ def validate_manifest(manifest: Any) -> dict:
     count = detail.get("count")
     if isinstance(count, bool) or not isinstance(count, int) or count < 0:
         _fail("manifest: detail.count must be a non-negative integer")
+    if version >= 2:
+        _validate_levels(detail, count)
     bound = _finite_number(manifest["lipschitz_bound"], "lipschitz_bound")
     if bound < 1.0:
         _fail("manifest: lipschitz_bound must be >= 1")
@@ -185,6 +210,29 @@ def validate_manifest(manifest: Any) -> dict:
         if not isinstance(digest, str) or len(digest) != 64:
             _fail(f"manifest: missing sha256 for {key}")
     return manifest
+
+
+def _validate_levels(detail: dict, count: int) -> None:
+    levels = detail.get("levels")
+    if not isinstance(levels, list) or not levels:
+        _fail("manifest: detail.levels must be a non-empty list")
+    total = 0
+    largest = 0.0
+    for number, level in enumerate(levels):
+        if not isinstance(level, dict):
+            _fail(f"manifest: detail.levels[{number}] must be an object")
+        if level.get("kernel") not in KERNELS:
+            _fail(f"manifest: detail.levels[{number}].kernel must be one of {list(KERNELS)}")
+        largest = max(largest, _finite_number(level.get("sigma_normalised"),
+                                              f"detail.levels[{number}].sigma_normalised", positive=True))
+        level_count = level.get("count")
+        if isinstance(level_count, bool) or not isinstance(level_count, int) or level_count < 0:
+            _fail(f"manifest: detail.levels[{number}].count must be a non-negative integer")
+        total += level_count
+    if total != count:
+        _fail(f"manifest: detail.levels hold {total} centres, detail.count says {count}")
+    if not np.isclose(largest, float(detail["sigma_normalised"]), rtol=1e-12, atol=0.0):
+        _fail("manifest: detail.sigma_normalised must be the largest level's sigma")
 
 
 def _validate_network(data: bytes) -> None:
@@ -352,7 +400,9 @@ def write_bundle(
     network : bytes
       Serialized ONNX model.
     centers : (N, 3) float
-      RBF centres, normalised coordinates.
+      RBF centres, normalised coordinates, level after level in the order of
+      ``manifest["detail"]["levels"]`` (absent: one level with the manifest's
+      sigma and kernel, recorded as such).
     weights : (N,) float
       RBF weights.
     extra_files : dict, optional
@@ -368,6 +418,11 @@ def write_bundle(
     manifest["detail"]["file"] = DETAIL_FILE
     manifest["detail"]["bytes"] = len(detail)
     manifest["detail"]["count"] = int(np.asarray(weights).shape[0])
+    if "levels" not in manifest["detail"]:
+        # one level: the whole field shares the manifest's sigma and kernel
+        manifest["detail"]["levels"] = [{"sigma_normalised": manifest["detail"]["sigma_normalised"],
+                                         "kernel": manifest["detail"]["kernel"],
+                                         "count": manifest["detail"]["count"]}]
     files = {
         MANIFEST_FILE: json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False).encode("utf-8"),
         NETWORK_FILE: network,

@@ -8,9 +8,10 @@ own ("world") coordinates: points are normalised on the way in
 The field is ``F = f + d``, negative inside: ``f`` is the 1-Lipschitz
 network (onnxruntime), ``d`` the compactly supported detail field. The
 geometric queries step only as far as a rigorous bound allows: the open ball
-of radius ``a = nearest-centre distance - sigma`` around a point misses the
-detail support, so ``F = f`` is 1-Lipschitz there, and beyond it
-``|grad F| <= Lambda = min(K, 1 + DetailField.gradient_bound)`` on the ball
+of radius ``a`` = the distance to the detail support (the nearest centre of
+each level minus that level's sigma, the least over levels) misses it, so
+``F = f`` is 1-Lipschitz there, and beyond it
+``|grad F| <= Lambda = min(K, 1 + MultilevelDetail.gradient_bound)`` on the ball
 the step stays in. The guarantees hold up to the float32 rounding of the
 network.
 
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
-from .detail import DetailField
+from .multilevel import MultilevelDetail
 from .errors import InvalidInput
 
 # Closest point: default iteration cap and tolerance on |F| (normalised units,
@@ -205,8 +206,7 @@ class SdfModel:
         self.scale = bundle.scale
         self.sigma = bundle.sigma
         self.lipschitz_bound = bundle.lipschitz_bound
-        self.detail = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel,
-                                  index=config.detail_index)
+        self.detail = MultilevelDetail(bundle.centers, bundle.weights, bundle.levels, index=config.detail_index)
         self._executor = executor
         self._chunk_points = max(1, int(config.chunk_points))
         self._march_chunk_points = max(1, int(config.march_chunk_points))
@@ -295,14 +295,14 @@ class SdfModel:
         if self.detail.count == 0 or x.shape[0] == 0:
             return radius
         # a lower bound on the support-free radius settles far points without a lookup
-        free_lower = np.maximum(self.detail.nearest_center_lower_bound(x) - self.sigma, 0.0)
+        free_lower = self.detail.support_distance_lower_bound(x)
         near = radius > free_lower
         if near.any():
             value = radius[near]
-            rho = np.minimum(value, free_lower[near] + BOUND_REACH_SIGMAS * self.sigma)
-            _, nearest, terms = self.detail.step_terms(x[near], rho)
-            # no centre within sigma + rho: the ball B(x, rho) misses the support
-            free = np.where(np.isfinite(nearest), np.maximum(nearest - self.sigma, 0.0), rho)
+            rho = np.minimum(value, free_lower[near] + BOUND_REACH_SIGMAS * self.detail.finest_sigma)
+            _, support_free, terms = self.detail.step_terms(x[near], rho)
+            # inf: the ball B(x, rho) misses the support
+            free = np.where(np.isfinite(support_free), support_free, rho)
             excess = np.maximum(value - free, 0.0)
             slope, gradient_norm, hessian = terms.T
             by_slope = np.minimum(free + excess / np.minimum(1.0 + slope, self.lipschitz_bound), rho)
@@ -435,7 +435,8 @@ class SdfModel:
             abs_f = np.abs(fa)
             safe = self.zero_free_radius(xa, abs_f)
             newton = np.minimum(abs_f / norm, NEWTON_MAX_STEP_FACTOR * abs_f)
-            use_newton = newton_allowed[idx] & (abs_f <= NEWTON_ZONE_SIGMAS * self.sigma) & (newton > safe)
+            use_newton = (newton_allowed[idx] & (abs_f <= NEWTON_ZONE_SIGMAS * self.detail.finest_sigma)
+                          & (newton > safe))
             step = np.where(use_newton, newton, safe)
             x_new = xa - (np.sign(fa) * step / norm)[:, None] * ga
             f_new, g_new = self.field(x_new, gradient=True)
@@ -560,7 +561,7 @@ class SdfModel:
         at_node = values[index[:, 0], index[:, 1], index[:, 2]]
         bound = np.abs(at_node) - np.linalg.norm(x - (lo + (index + 0.5) * cell), axis=1)
         if self.detail.count:
-            bound = np.minimum(bound, self.detail.nearest_center_lower_bound(x) - self.sigma)
+            bound = np.minimum(bound, self.detail.support_distance_lower_bound(x))
         radius = np.where(inside & (bound > 0.0), bound, 0.0)
         return radius, np.sign(at_node)
 
@@ -688,7 +689,7 @@ class SdfModel:
         idx = np.flatnonzero(free)
         if idx.size == 0 or self.detail.count == 0:
             return free
-        support_free = np.maximum(self.detail.nearest_center_distance(c[idx]) - self.sigma, 0.0)
+        support_free = self.detail.support_distance(c[idx])
         reaches_support = radius[idx] > support_free
         if reaches_support.any():
             near = idx[reaches_support]
