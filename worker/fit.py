@@ -14,7 +14,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +23,12 @@ from scipy.spatial import cKDTree
 
 from lipsdf.service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
 from lipsdf.service.core.detail import DetailField
+from lipsdf.service.core.multilevel import MultilevelDetail
 from lipsdf.service.core.engine import build_value_only_network
 
 from . import detail as detail_fit
 from lipsdf.service.core.fit_config import FitConfig
+from .coarse_levels import fit_coarse_levels, levels_detail
 from .export import build_onnx, onnx_session, verify_export
 from lipsdf.service.core.mesh_input import NormalisedMesh, load_mesh
 from .quality import mesh_closest_points, quality_report
@@ -167,8 +169,17 @@ def _full_field(network_field, detail: DetailField) -> detail_fit.FieldFunction:
     return field
 
 
-def _step_bound(detail: DetailField, lipschitz_bound: float):
-    """Lambda(points, radii): the service's rigorous bound on |grad F| over each ball (at most K)."""
+def _step_bound(detail, lipschitz_bound: float, under=None):
+    """Lambda(points, radii): the service's rigorous bound on |grad F| over each ball (at most K).
+
+    ``under``: the field ``detail`` is added to, when it is not the 1-Lipschitz
+    network (f + coarse levels, with its own ``.step_bound``); K then counts
+    only ``detail``'s part, so the cap is dropped.
+    """
+    inner = getattr(under, "step_bound", None)
+    if inner is not None:
+        return lambda points, radii: inner(points, radii) + detail.gradient_bound(points, radii)
+
     def bound(points: np.ndarray, radii: np.ndarray) -> np.ndarray:
         return np.minimum(1.0 + detail.gradient_bound(points, radii), lipschitz_bound)
 
@@ -205,6 +216,12 @@ def _choose_kernel(spacing: float, sigma: float, config: FitConfig) -> tuple[str
     return "quadratic", f"auto: sigma = {ratio:.1f} median spacings > {AUTO_WENDLAND_MAX_SPACINGS:g}"
 
 
+def _distance_summary(distances: np.ndarray) -> dict:
+    return {"mean": float(distances.mean()), "p50": float(np.median(distances)),
+            "p99": float(np.quantile(distances, 0.99)), "p999": float(np.quantile(distances, 0.999)),
+            "max": float(distances.max())}
+
+
 def _threads(config: FitConfig) -> int:
     return config.threads or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
@@ -228,6 +245,16 @@ class DetailFit:
     refinement: dict | None  # centres added where |F| was largest, per round, if any
     zero_set_refinement: dict | None  # centres added where F's zero set strayed from the mesh, if any
     total_iterations: int = 0  # CG iterations of every solve (rounds, final, pruning)
+    coarse_levels: list = field(default_factory=list)  # CoarseLevel, coarse first, under the finest level
+    fine_distances: np.ndarray | None = None  # the placed centres' distances to the zero set of f + coarse levels
+
+    @property
+    def lipschitz_bound_fine(self) -> float:
+        return self.lipschitz_bound - sum(level.record["lipschitz_term"] for level in self.coarse_levels)
+
+    def detail(self) -> MultilevelDetail:
+        """Every level as the service evaluates it (float32 arrays), coarse first."""
+        return levels_detail(self.coarse_levels, (self.centers, self.weights, self.sigma, self.kernel))
 
 
 def _within_support_rule(network_field: detail_fit.FieldFunction, points: np.ndarray, max_distance: float,
@@ -238,7 +265,8 @@ def _within_support_rule(network_field: detail_fit.FieldFunction, points: np.nda
     farther than that would need a larger support, so it is left out.
     """
     moved = detail_fit.project_to_zero_set(network_field, points, tolerance=config.solver_tolerance,
-                                           max_steps=config.projection_steps)
+                                           max_steps=config.projection_steps,
+                                           step_bound=getattr(network_field, "step_bound", None))
     return moved.converged & (moved.distances <= max_distance)
 
 
@@ -298,7 +326,7 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
         rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(ZERO_SET_STARTS - half, 3))])
     landed = detail_fit.project_to_zero_set(_full_field(network_field, detail), starts,
                                             tolerance=config.solver_tolerance, max_steps=120,
-                                            step_bound=_step_bound(detail, bound))
+                                            step_bound=_step_bound(detail, bound, under=network_field))
     deviation, closest = mesh_closest_points(mesh.trimesh, landed.points[landed.converged])
     if region is not None:
         inside = np.all((closest >= region[0]) & (closest <= region[1]), axis=1)
@@ -344,8 +372,13 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     projection = detail_fit.project_to_zero_set(
         network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
         on_step=lambda fraction, message: reporter.update("detail", 0.2 * fraction, f"projection: {message}"))
-    distances = projection.distances
     spacing = _median_spacing(centers)
+    # centres too far from f's zero set for the finest support get coarse levels first; the finest
+    # level is then fitted on the residual field they leave, f + d_coarse
+    coarse = fit_coarse_levels(network_field, centers, projection.distances, spacing, config, _choose_kernel,
+                               progress=lambda message: reporter.update("detail", 0.2, message))
+    network_field = coarse.field
+    distances = coarse.distances
     sigma, sigma_rule = _support_radius(spacing, distances, config)
     kernel, kernel_rule = _choose_kernel(spacing, sigma, config)
     max_distance = float(distances.max())
@@ -486,12 +519,14 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     centers32 = centers.astype(np.float32)
     weights32 = weights.astype(np.float32)
     bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel)
+    bound += sum(level.record["lipschitz_term"] for level in coarse.levels)
 
     return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule, kernel=kernel,
                      kernel_rule=kernel_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
                      pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set,
-                     total_iterations=total_iterations)
+                     total_iterations=total_iterations, coarse_levels=coarse.levels,
+                     fine_distances=distances)
 
 
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
@@ -571,16 +606,26 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
 
     timer.start("quality")
     reporter.update("quality", 0.0, "against the input mesh")
-    detail = DetailField(centers32, weights32, sigma, detail_result.kernel)
+    detail = detail_result.detail()
     full_field = _full_field(network_field, detail)
     step_bound = _step_bound(detail, detail_result.lipschitz_bound)
-    quality = quality_report(tm, full_field, network_field, detail.support_mask, step_bound, rng,
+    quality = quality_report(tm, full_field, network_field, detail, step_bound, rng,
                              samples=config.quality_samples, tolerance=config.solver_tolerance)
     residual_at_centers = np.abs(full_field(centers32)[0])
+    # every level's centres and weights, coarse first, in the bundle's order
+    all_centers = np.concatenate([level.centers for level in detail_result.coarse_levels] + [centers32])
+    all_weights = np.concatenate([level.weights for level in detail_result.coarse_levels] + [weights32])
+    levels = [{key: level.record[key] for key in ("sigma_normalised", "kernel", "count", "mean_neighbours",
+                                                   "lipschitz_term")} | {"role": "coarse"}
+              for level in detail_result.coarse_levels]
+    levels.append({"sigma_normalised": sigma, "kernel": detail_result.kernel, "count": int(len(weights32)),
+                   "mean_neighbours": detail_result.mean_neighbours,
+                   "lipschitz_term": detail_result.lipschitz_bound_fine - 1.0, "role": "fine"})
+    largest_sigma = max(level["sigma_normalised"] for level in levels)
 
-    reporter.update("writing", 0.0, str(destination))
+    reporter.update("writing", 0.0, "bundle")
     timer.stop()
-    bundle_bytes = len(network) + len(encode_detail(centers32, weights32))
+    bundle_bytes = len(network) + len(encode_detail(all_centers, all_weights))
     quality["bundle_bytes"] = bundle_bytes
     quality["mesh_bytes"] = mesh.source["bytes"]
     quality["compression_ratio"] = mesh.source["bytes"] / bundle_bytes
@@ -602,8 +647,10 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
         "detail": {
             "kernel": detail_result.kernel,
             "kernel_rule": detail_result.kernel_rule,
-            "sigma_normalised": sigma,
-            "sigma_world": sigma * mesh.scale,
+            "sigma_normalised": largest_sigma,
+            "sigma_world": largest_sigma * mesh.scale,
+            "fine_sigma_normalised": sigma,
+            "levels": levels,
             "support_scale": config.support_scale,
             "sigma_rule": detail_result.sigma_rule,
             "region_box_world": None if config.region_box is None else list(config.region_box),
@@ -626,12 +673,10 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                 "steps": projection.steps,
                 "converged_fraction": float(projection.converged.mean()),
                 "max_residual_normalised": float(projection.residual.max()),
-                "distance_normalised": {
-                    "mean": float(distances.mean()), "p50": float(np.median(distances)),
-                    "p99": float(np.quantile(distances, 0.99)), "p999": float(np.quantile(distances, 0.999)),
-                    "max": float(distances.max()),
-                },
+                "distance_normalised": _distance_summary(distances),
+                "distance_after_coarse_levels_normalised": _distance_summary(detail_result.fine_distances),
             },
+            "coarse_levels": [level.record for level in detail_result.coarse_levels],
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
                        "total_iterations": detail_result.total_iterations,
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
@@ -651,9 +696,9 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
         from lipsdf.service.core.bundle import PREVIEW_FILE
         from lipsdf.service.core.preview import render_preview_png
 
-        in_memory = Bundle(None, json.loads(json.dumps(manifest)), network, centers32, weights32)
+        in_memory = Bundle(None, json.loads(json.dumps(manifest)), network, all_centers, all_weights)
         extra_files[PREVIEW_FILE] = render_preview_png(in_memory, model_id=manifest["name"])
-    bundle = write_bundle(destination, manifest, network, centers32, weights32, extra_files=extra_files)
+    bundle = write_bundle(destination, manifest, network, all_centers, all_weights, extra_files=extra_files)
     timer.stop()
     reporter.update("writing", 1.0, "done")
     return FitResult(bundle=bundle, summary={"timings_s": {k: round(v, 3) for k, v in timer.seconds.items()}},

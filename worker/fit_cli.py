@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="those extra rounds stop when the centres reach this x --centers (1.5)")
     parser.add_argument("--zero-set-rounds", type=int,
                         help="rounds that add centres where F's zero set strays from the mesh (0 = off)")
+    parser.add_argument("--coarse-levels", type=int,
+                        help="up to this many coarser detail levels where centres are too far from f = 0 for the "
+                             "finest support (default preset 3; 0 = the paper's single sigma)")
     parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                         help="partial detail field: centres only in this box (mesh units)")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast in training")
@@ -115,13 +118,24 @@ def summary_lines(manifest: dict) -> list[str]:
         ("projection", f"{fit['projection']['steps']} steps, {100 * fit['projection']['converged_fraction']:.2f}% converged, "
                        f"max |f| {_fmt(fit['projection']['max_residual_normalised'])}"),
         ("centre distance to f=0", ", ".join(f"{k} {_fmt(v)}" for k, v in fit["projection"]["distance_normalised"].items())),
-        ("sigma", f"{_fmt(detail['sigma_normalised'], 4)} normalised = {_fmt(detail['sigma_world'], 4)} world ({detail['sigma_rule']})"),
+        ("sigma", f"{_fmt(detail.get('fine_sigma_normalised', detail['sigma_normalised']), 4)} normalised, finest level "
+                  f"({detail['sigma_rule']}); largest {_fmt(detail['sigma_normalised'], 4)} normalised = "
+                  f"{_fmt(detail['sigma_world'], 4)} world"),
         ("kernel", f"{detail['kernel']} ({detail.get('kernel_rule', 'requested')})"),
         ("centres kept", f"{detail['count']} (placed {fit['centers_placed']}), {_fmt(detail['mean_neighbours'])} neighbours each"),
         ("solver", f"final solve {fit['solver']['iterations']} CG iterations "
                    f"({fit['solver'].get('total_iterations', fit['solver']['iterations'])} in all), "
                    f"relative residual {_fmt(fit['solver']['relative_residual'])}"),
     ]
+    for number, level in enumerate(fit.get("coarse_levels") or []):
+        rows.append((f"coarse level {number + 1}",
+                     f"sigma {_fmt(level['sigma_normalised'], 4)}, {level['count']} centres ({_fmt(level['mean_neighbours'])} "
+                     f"neighbours each) for {level['far_centers']} centres farther than {_fmt(level['reach_normalised'])} "
+                     f"from the zero set; max distance {_fmt(level['max_distance_before_normalised'])} -> "
+                     f"{_fmt(level['max_distance_after_normalised'])}, {level['iterations']} CG iterations"))
+    if "distance_after_coarse_levels_normalised" in fit["projection"] and fit.get("coarse_levels"):
+        rows.append(("distance under the finest", ", ".join(
+            f"{k} {_fmt(v)}" for k, v in fit["projection"]["distance_after_coarse_levels_normalised"].items())))
     if fit.get("thinned_for_memory"):
         thinned = fit["thinned_for_memory"]
         rows.append(("centres thinned", f"{thinned['placed']} -> {thinned['kept']}: {thinned['reason']}"))
@@ -156,6 +170,10 @@ def summary_lines(manifest: dict) -> list[str]:
         ("sign agreement", f"{100 * quality['sign_agreement']:.2f}%"),
         ("far-field rel. error", ", ".join(f"{k} {_fmt(quality['far_field_relative_error'][k])}" for k in ("mean", "p99", "max"))),
         ("max |grad F| off support", _fmt(quality["max_grad_outside_support"], 5)),
+        *([("overestimation", f"{100 * quality['overestimation']['fraction']:.3f}% of box points with |F| > |SDF| + "
+                              f"{_fmt(quality['overestimation']['slack_normalised'])}")] if "overestimation" in quality else []),
+        *([("neighbours near surface", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["neighbours_near_surface"].items()))]
+          if "neighbours_near_surface" in quality else []),
         ("units", "lengths normalised (longest bbox side = 2) unless marked world"),
     ]
     width = max(len(key) for key, _ in rows)

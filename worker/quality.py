@@ -52,11 +52,15 @@ def _stats(values: np.ndarray) -> dict:
     return {"mean": float(values.mean()), "p99": float(np.quantile(values, 0.99)), "max": float(values.max())}
 
 
+# |F| may exceed the exact distance by this much before a point counts as overestimated (normalised units)
+OVERESTIMATION_SLACK = 1e-3
+
+
 def quality_report(
     mesh: trimesh.Trimesh,
     full_field: FieldFunction,
     network_field: FieldFunction,
-    support_mask,
+    detail,
     step_bound,
     rng: np.random.Generator,
     *,
@@ -69,8 +73,8 @@ def quality_report(
     ----------
     full_field, network_field : callable
       (n, 3) float32 -> (values, gradients) of F and of f.
-    support_mask : callable
-      (n, 3) -> (n,) bool, True where d may be non-zero.
+    detail : MultilevelDetail
+      The detail field (its support and neighbour counts).
     step_bound : callable
       (points, radii) -> (n,) local bound on |grad F| in those balls.
 
@@ -80,8 +84,11 @@ def quality_report(
       ``surface_abs_F`` (|F| on fresh surface samples), ``zero_set_to_mesh``
       (distance of projected zero-set points to the mesh; catches spurious
       bubbles), ``sign_agreement``, ``far_field_relative_error``,
-      ``max_grad_outside_support`` and ``network_surface_abs_f`` for
-      comparison, all in normalised units.
+      ``max_grad_outside_support``, ``overestimation`` (share of uniform
+      points where |F| > |SDF| + OVERESTIMATION_SLACK), ``neighbours_near_surface``
+      (centres whose support holds a fresh surface point, all levels: the
+      cost of a query there) and ``network_surface_abs_f`` for comparison, all
+      in normalised units.
     """
     surface = sample_surface(mesh, samples, rng)
     surface_values, surface_gradients = full_field(surface.astype(np.float32))
@@ -105,7 +112,7 @@ def quality_report(
     diagonal = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
     far = np.abs(reference) > 0.05 * diagonal
     relative = np.abs(values[far] - reference[far]) / np.abs(reference[far])
-    outside = ~support_mask(uniform)
+    outside = ~detail.support_mask(uniform)
     grad_norm = np.linalg.norm(gradients[outside], axis=1)
     return {
         "units": "normalised (longest bbox side = 2)",
@@ -124,4 +131,7 @@ def quality_report(
         "sign_agreement": sign_agreement,
         "far_field_relative_error": {**_stats(relative), "threshold": 0.05 * diagonal},
         "max_grad_outside_support": float(grad_norm.max()) if grad_norm.size else None,
+        "overestimation": {"fraction": float(np.mean(np.abs(values) > np.abs(reference) + OVERESTIMATION_SLACK)),
+                           "slack_normalised": OVERESTIMATION_SLACK},
+        "neighbours_near_surface": _stats(detail.neighbour_count(surface[: min(len(surface), 20_000)])),
     }

@@ -156,10 +156,18 @@ def blue_noise_centers(
             high = cell
         if abs(occupied - count) <= 0.01 * count:
             break
-    keys = cell_keys(candidates, cell)
-    offset = candidates / cell - np.floor(candidates / cell) - 0.5
+    return candidates[thin_to_cells(candidates, cell)]
+
+
+def thin_to_cells(points: np.ndarray, cell: float) -> np.ndarray:
+    """Indices (sorted) of one point per occupied cell of a grid of side ``cell``: the one nearest the cell's centre.
+
+    points : (n, 3) float
+    """
+    keys = cell_keys(points, cell)
+    offset = points / cell - np.floor(points / cell) - 0.5
     distance = np.einsum("ij,ij->i", offset, offset)
     order = np.lexsort((distance, keys))
     first = np.ones(len(order), dtype=bool)
     first[1:] = keys[order[1:]] != keys[order[:-1]]
-    return candidates[np.sort(order[first])]
+    return np.sort(order[first])

@@ -458,6 +458,14 @@ class DetailField:
         distances, _ = self._tree.query(np.asarray(points, dtype=np.float64), k=1)
         return distances
 
+    def neighbour_count(self, points) -> np.ndarray:
+        """(n,) int64: centres within sigma of each point (the terms a query there sums)."""
+        points = self._check_points(points)
+        if not self.count:
+            return np.zeros(points.shape[0], dtype=np.int64)
+        return np.asarray(self._tree.query_ball_point(np.asarray(points, np.float64), self.sigma,
+                                                      return_length=True), dtype=np.int64)
+
     def gradient_bound(self, points, radius) -> np.ndarray:
         """Rigorous upper bound of ``|grad d|`` on each closed ball ``B(x, radius)``.
 

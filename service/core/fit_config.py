@@ -40,6 +40,7 @@ class FitConfig:
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
     min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
+    coarse_levels: int = 0  # up to this many coarser levels under the finest, only where centres are too far from f = 0 for it (0 = the paper's one sigma)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
@@ -80,6 +81,9 @@ class FitConfig:
             raise ValueError("min_support_spacing must be in [0, 100)")
         if isinstance(self.refine_rounds, bool) or not isinstance(self.refine_rounds, int) or self.refine_rounds < 0:
             raise ValueError(f"refine_rounds must be a non-negative integer, got {self.refine_rounds!r}")
+        if isinstance(self.coarse_levels, bool) or not isinstance(self.coarse_levels, int) \
+                or not 0 <= self.coarse_levels <= 8:
+            raise ValueError(f"coarse_levels must be an integer in [0, 8], got {self.coarse_levels!r}")
         if isinstance(self.zero_set_rounds, bool) or not isinstance(self.zero_set_rounds, int) \
                 or self.zero_set_rounds < 0:
             raise ValueError(f"zero_set_rounds must be a non-negative integer, got {self.zero_set_rounds!r}")
@@ -136,7 +140,8 @@ PAPER = FitConfig()
 # quadratic kernel ripples little: "auto" switches to it.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
-                        refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1)
+                        refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
+                        coarse_levels=3)
 # Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds.
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
                        zero_set_rounds=0)
@@ -162,7 +167,7 @@ USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "coarse_levels": int, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool,
 }
 

@@ -130,6 +130,14 @@ class MultilevelDetail:
             lower = np.minimum(lower, field.nearest_center_lower_bound(points) - field.sigma)
         return np.maximum(lower, 0.0)
 
+    def neighbour_count(self, points) -> np.ndarray:
+        """(n,) int64: centres, over all levels, whose support holds each point."""
+        points = DetailField._check_points(points)
+        counts = np.zeros(points.shape[0], dtype=np.int64)
+        for field in self._used:
+            counts += field.neighbour_count(points)
+        return counts
+
     def gradient_bound(self, points, radius) -> np.ndarray:
         """Rigorous upper bound of ``|grad d|`` on each ball ``B(x, radius)``: the sum of the levels' bounds."""
         return self.step_terms(points, radius)[0]

@@ -1,0 +1,144 @@
+"""Supports that follow local need: a sphere with one thin spike, under an exact sphere network.
+
+The network (|x| - 0.5, exact and 1-Lipschitz) misses the spike entirely, so the spike's centres lie up to
+its length from f's zero set while every other centre lies on it. With coarse levels the large support is
+confined to the spike and the rest of the surface keeps the finest level's small one; with the paper's single
+sigma, the spike sets the support of every centre.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+import trimesh
+
+from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.fit_config import preset
+from lipsdf.service.core.mesh_input import NormalisedMesh
+from lipsdf.worker.coarse_levels import REGION_SPACINGS
+from lipsdf.worker.export import onnx_session
+from lipsdf.worker.fit import Reporter, _onnx_field, fit_detail_field
+from lipsdf.worker.sampling import sample_surface
+from tests.service_fixtures import SPHERE_RADIUS, make_sphere_bundle, oracle_field, sphere_network
+
+SPIKE_HALF_ANGLE = 0.22  # radians around +z
+SPIKE_LENGTH = 0.42  # normalised units beyond the sphere
+CONFIG = preset("fast").replace(centers=6000, refine_rounds=0, zero_set_rounds=0, quality_samples=2000,
+                                preview=False, threads=1)
+
+
+def _spiked_sphere(spike_length: float = SPIKE_LENGTH) -> NormalisedMesh:
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=SPHERE_RADIUS)
+    vertices = sphere.vertices.copy()
+    angle = np.arccos(np.clip(vertices[:, 2] / SPHERE_RADIUS, -1.0, 1.0))
+    lift = spike_length * np.clip(1.0 - angle / SPIKE_HALF_ANGLE, 0.0, None) ** 1.5
+    vertices *= ((SPHERE_RADIUS + lift) / SPHERE_RADIUS)[:, None]
+    return NormalisedMesh(vertices=vertices, faces=np.asarray(sphere.faces), center=np.zeros(3), scale=1.0,
+                          source={"file_name": "spiked.obj", "faces": len(sphere.faces)})
+
+
+def _on_spike(points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    return np.arccos(np.clip(points[:, 2] / np.linalg.norm(points, axis=1), -1, 1)) < SPIKE_HALF_ANGLE + margin
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return _spiked_sphere()
+
+
+@pytest.fixture(scope="module")
+def network_field():
+    network = sphere_network()
+    return _onnx_field(onnx_session(network, threads=1), onnx_session(network, threads=1))
+
+
+@pytest.fixture(scope="module")
+def fits(mesh, network_field):
+    adaptive = fit_detail_field(mesh, network_field, CONFIG, np.random.default_rng(0), Reporter())
+    single = fit_detail_field(mesh, network_field, CONFIG.replace(coarse_levels=0), np.random.default_rng(0),
+                              Reporter())
+    return adaptive, single
+
+
+@pytest.fixture(scope="module")
+def plain_fit(network_field):
+    """The same fit of the sphere without its spike."""
+    return fit_detail_field(_spiked_sphere(spike_length=0.0), network_field, CONFIG, np.random.default_rng(0),
+                            Reporter())
+
+
+def test_the_large_support_is_confined_to_the_spike(fits, mesh):
+    adaptive, single = fits
+    assert adaptive.coarse_levels, "the spike's centres are far from f = 0: a coarse level is needed"
+    spike = sample_surface(mesh.trimesh, 50_000, np.random.default_rng(3))
+    spike = spike[_on_spike(spike)]
+    for level in adaptive.coarse_levels:
+        # every centre of a large support lies on the spike or within the level's margin of it
+        distance_to_spike = np.linalg.norm(level.centers[:, None] - spike[None, ::5], axis=2).min(axis=1)
+        assert distance_to_spike.max() <= REGION_SPACINGS * level.sigma / CONFIG.min_support_spacing + 0.01
+        assert level.sigma > 3 * adaptive.sigma
+    # the finest level keeps the support the centre spacing asks for, not the spike's
+    assert "spacing" in adaptive.sigma_rule and "distance" in single.sigma_rule
+    assert adaptive.sigma < 0.25 * single.sigma
+    assert adaptive.mean_neighbours < 0.2 * single.mean_neighbours
+    assert max(level.sigma for level in adaptive.coarse_levels) <= single.sigma * 1.0001
+    assert adaptive.fine_distances.max() * CONFIG.support_scale <= adaptive.sigma * 1.0001
+
+
+def test_accuracy_on_the_thick_part_matches_a_fit_without_the_spike(fits, plain_fit, mesh, network_field):
+    adaptive, _ = fits
+    assert not plain_fit.coarse_levels
+    surface = sample_surface(mesh.trimesh, 20_000, np.random.default_rng(1))
+    # the two meshes share every vertex away from the spike
+    thick = surface[~_on_spike(surface, margin=0.6)]
+    spike = surface[_on_spike(surface)]
+
+    def abs_field(fit, points):
+        points = points.astype(np.float32)
+        return np.abs(network_field.values(points) + fit.detail().evaluate(points))
+
+    assert abs_field(adaptive, thick).mean() <= 1.25 * abs_field(plain_fit, thick).mean() + 1e-6
+    assert abs_field(adaptive, thick).max() <= 2.0 * abs_field(plain_fit, thick).max() + 1e-6
+    # the spike is restored too: f is 0.1-0.4 off there
+    assert abs_field(adaptive, spike).mean() < 0.01 * SPIKE_LENGTH
+
+
+def test_every_bound_holds_under_dense_sampling(fits, tmp_path):
+    adaptive, _ = fits
+    detail = adaptive.detail()
+    centers = np.concatenate([level.centers for level in adaptive.coarse_levels] + [adaptive.centers])
+    weights = np.concatenate([level.weights for level in adaptive.coarse_levels] + [adaptive.weights])
+    levels = [(level.sigma, level.kernel, len(level.weights)) for level in adaptive.coarse_levels]
+    levels.append((adaptive.sigma, adaptive.kernel, len(adaptive.weights)))
+    rng = np.random.default_rng(2)
+    # |grad F| below the stored K on random points of the support, and below the local bounds on random balls
+    points = np.concatenate([centers[rng.integers(len(centers), size=4000)] + rng.normal(scale=0.02, size=(4000, 3)),
+                             rng.uniform(-1, 1, size=(4000, 3))])
+    inside = detail.support_mask(points)
+    assert inside.sum() > 3000
+    _, grad_d = detail.evaluate(points, gradient=True)
+    grad_f = points / np.linalg.norm(points, axis=1, keepdims=True)
+    assert np.linalg.norm(grad_f + grad_d, axis=1).max() <= adaptive.lipschitz_bound
+    balls, radii = points[inside][:80], rng.uniform(0.0, 0.05, size=80)
+    bounds = detail.gradient_bound(balls, radii)
+    for centre, radius, bound in zip(balls, radii, bounds):
+        directions = rng.normal(size=(400, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        samples = centre + directions * radius * rng.uniform(0, 1, size=(400, 1)) ** (1 / 3)
+        assert np.linalg.norm(detail.evaluate(samples, gradient=True)[1], axis=1).max() <= bound + 1e-9
+    # no sign change of F inside any ball the engine certifies zero-free
+    bundle = make_sphere_bundle(tmp_path / "spiked", centers=centers, weights=weights, levels=levels)
+    with ThreadPoolExecutor(1) as pool:
+        model = SdfModel(bundle, pool)
+        x = np.concatenate([centers[rng.integers(len(centers), size=150)] + rng.normal(scale=0.05, size=(150, 3)),
+                            rng.uniform(-1, 1, size=(150, 3))])
+        value = oracle_field(x, centers, weights, levels=levels)
+        radius = model.zero_free_radius(x, np.abs(value))
+    assert (radius > 0).mean() > 0.9
+    for point, v, r in zip(x, value, radius):
+        directions = rng.normal(size=(300, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        samples = point + directions * (r * rng.uniform(0, 1, size=(300, 1)) ** (1 / 3))
+        assert (np.sign(oracle_field(samples, centers, weights, levels=levels)) == np.sign(v)).all()

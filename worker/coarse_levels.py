@@ -1,0 +1,183 @@
+"""Coarse levels of the detail field: large supports only where the network's zero set is far from the surface.
+
+The paper sets one support radius for every centre, sigma = 1.1 x the largest
+distance from a centre to f's zero set, so the single worst region of a model
+sets the size of the matrix, the solve, K and the cost of every query. Here
+the finest level keeps the small support the centre spacing asks for
+(``min_support_spacing`` spacings), and the centres it cannot reach, those
+farther than ``min_support_spacing x spacing / support_scale`` from the zero
+set, get coarse levels first:
+
+1. sigma_l = ``support_scale`` x the largest distance among those far centres
+   (the paper's rule, applied to them only);
+2. the level's centres are the fine centres within REGION_SPACINGS of its
+   spacing of a far one, thinned to one per cell of that spacing,
+   sigma_l / ``min_support_spacing``, so a coarse level has about as many
+   neighbours per centre as the finest one and its centres stay where the
+   need is (its tail beyond them is what step 4 measures);
+3. its weights solve the usual SPD system on the residual of the field so far,
+   ``A_l w_l = -(f + d_0 + ... + d_{l-1})(x_i)``;
+4. the fine centres whose projection can meet the new support are projected
+   again onto the zero set of the corrected field (safe steps with the levels'
+   rigorous gradient bounds), and the loop goes on while some are still far,
+   up to ``coarse_levels`` levels.
+
+The finest level is then fitted (by :func:`lipsdf.worker.fit.fit_detail_field`)
+on the residual field these levels leave, exactly as the single level was.
+
+Everything is in normalised coordinates.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from lipsdf.service.core.bundle import Level
+from lipsdf.service.core.fit_config import FitConfig
+from lipsdf.service.core.multilevel import MultilevelDetail
+
+from . import detail as detail_fit
+from .sampling import thin_to_cells
+
+# Fewer far centres than this: not worth a level (their region is a few centres wide).
+MIN_FAR_CENTERS = 1
+# A coarse level's centres reach this many of its spacings beyond the far centres, so that its
+# correction tapers off over the surface around them rather than at their edge.
+REGION_SPACINGS = 2.0
+
+
+@dataclass(frozen=True)
+class CoarseLevel:
+    """One fitted coarse level and the record of how it was fitted."""
+
+    centers: np.ndarray  # (n, 3) float32, normalised
+    weights: np.ndarray  # (n,) float32
+    sigma: float  # normalised
+    kernel: str
+    record: dict
+
+
+@dataclass(frozen=True)
+class CoarseLevels:
+    """The coarse levels, the field they leave for the finest level, and the fine centres' distances to it."""
+
+    levels: list[CoarseLevel]
+    field: detail_fit.FieldFunction  # f + the levels (with .values; .step_bound and .detail when levels exist)
+    distances: np.ndarray  # (N,) the fine centres' distances to that field's zero set
+    reach: float  # the distance the finest level covers at its smallest support
+
+    @property
+    def detail(self) -> MultilevelDetail | None:
+        return getattr(self.field, "detail", None)
+
+
+def residual_field(network_field: detail_fit.FieldFunction, levels: list[CoarseLevel]) -> detail_fit.FieldFunction:
+    """``f + d_0 + ... `` as a field function, with ``.values``, ``.step_bound`` and ``.detail``.
+
+    ``.step_bound(points, radii)`` bounds ``|grad|`` on each ball (1 for f plus
+    the levels' rigorous bounds), for safe projection steps. Without levels it
+    is the network's field itself.
+    """
+    if not levels:
+        return network_field
+    detail = levels_detail(levels)
+
+    def field(points: np.ndarray):
+        value, gradient = network_field(points)
+        level_value, level_gradient = detail.evaluate(points, gradient=True)
+        return value + level_value, gradient + level_gradient
+
+    field.values = lambda points: network_field.values(points) + detail.evaluate(points)
+    field.step_bound = lambda points, radii: 1.0 + detail.gradient_bound(points, radii)
+    field.detail = detail
+    return field
+
+
+def levels_detail(levels: list[CoarseLevel], finest: tuple[np.ndarray, np.ndarray, float, str] | None = None
+                  ) -> MultilevelDetail:
+    """The levels (and optionally the finest: centers, weights, sigma, kernel) as one MultilevelDetail."""
+    parts = [(level.centers, level.weights, level.sigma, level.kernel) for level in levels]
+    if finest is not None:
+        parts.append(finest)
+    return MultilevelDetail(np.concatenate([np.asarray(c, np.float32).reshape(-1, 3) for c, _, _, _ in parts]),
+                            np.concatenate([np.asarray(w, np.float32).reshape(-1) for _, w, _, _ in parts]),
+                            [Level(sigma, kernel, len(w)) for _, w, sigma, kernel in parts])
+
+
+def fit_coarse_levels(network_field: detail_fit.FieldFunction, centers: np.ndarray, distances: np.ndarray,
+                      spacing: float, config: FitConfig,
+                      choose_kernel: Callable[[float, float, FitConfig], tuple[str, str]],
+                      progress: Callable[[str], None] | None = None) -> CoarseLevels:
+    """Coarse levels for the fine centres that are too far from f's zero set for the finest support.
+
+    Parameters
+    ----------
+    network_field : callable
+      f and grad f, with ``.values``.
+    centers : (N, 3) float
+      The finest level's centres, on the surface.
+    distances : (N,) float
+      Their distances to f's zero set (projection).
+    spacing : float
+      Their median spacing.
+    choose_kernel : callable
+      (spacing, sigma, config) -> (kernel, why).
+
+    Returns
+    -------
+    CoarseLevels
+      No level when ``config.coarse_levels`` is 0, there is no spacing floor,
+      or every centre is within reach.
+    """
+    centers = np.asarray(centers, dtype=np.float64)
+    distances = np.asarray(distances, dtype=np.float64).copy()
+    reach = config.min_support_spacing * spacing / config.support_scale
+    levels: list[CoarseLevel] = []
+    field = network_field
+    if config.min_support_spacing <= 0.0:
+        return CoarseLevels(levels, field, distances, reach)
+    for number in range(config.coarse_levels):
+        far = distances > reach
+        if far.sum() < MIN_FAR_CENTERS:
+            break
+        sigma = config.support_scale * float(distances[far].max())
+        cell = sigma / config.min_support_spacing
+        near_far = np.isfinite(cKDTree(centers[far]).query(centers, distance_upper_bound=REGION_SPACINGS * cell)[0])
+        candidates = centers[near_far]
+        level_centers = candidates[thin_to_cells(candidates, cell)]
+        if len(level_centers) < 2:
+            break
+        level_spacing = float(np.median(cKDTree(level_centers).query(level_centers, k=2)[0][:, 1]))
+        kernel, kernel_rule = choose_kernel(level_spacing, sigma, config)
+        if progress is not None:
+            progress(f"coarse level {number + 1}: {len(level_centers)} centres, sigma {sigma:.4g}")
+        system = detail_fit.RbfSystem(level_centers, sigma, kernel)
+        solve = system.solve(-field.values(level_centers), tolerance=config.solver_tolerance)
+        weights32 = solve.weights.astype(np.float32)
+        centers32 = level_centers.astype(np.float32)
+        record = {
+            "sigma_normalised": sigma, "kernel": kernel, "kernel_rule": kernel_rule, "count": int(len(level_centers)),
+            "spacing_normalised": level_spacing, "far_centers": int(far.sum()),
+            "region_centers": int(near_far.sum()), "reach_normalised": reach,
+            "max_distance_before_normalised": float(distances.max()),
+            "mean_neighbours": system.mean_neighbours, "iterations": solve.iterations,
+            "relative_residual": solve.relative_residual,
+            "lipschitz_term": detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel) - 1.0,
+        }
+        levels.append(CoarseLevel(centers32, weights32, sigma, kernel, record))
+        field = residual_field(network_field, levels)
+        # a projection path of length D from x stays in B(x, D): it can only change
+        # where that ball meets the new level's support
+        to_level = cKDTree(centers32).query(centers, k=1)[0]
+        affected = np.flatnonzero(to_level < sigma + distances)
+        moved = detail_fit.project_to_zero_set(field, centers[affected], tolerance=config.solver_tolerance,
+                                               max_steps=config.projection_steps, step_bound=field.step_bound)
+        distances[affected] = moved.distances
+        record["reprojected"] = int(len(affected))
+        record["max_distance_after_normalised"] = float(distances.max())
+        record["far_after"] = int((distances > reach).sum())
+    return CoarseLevels(levels, field, distances, reach)
