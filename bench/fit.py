@@ -1,6 +1,6 @@
 """Fit the shared meshes with the presets and write bench/results/fit.md.
 
-    python bench/fit.py                                   # fast + default on the four shared meshes
+    python bench/fit.py                                   # fast + default on every mesh in ../shared/meshes
     python bench/fit.py --presets default --meshes spot   # a subset
     python bench/fit.py --variant bf16=1 --variant blue_noise=0 --meshes stanford-bunny --presets default
 
@@ -24,10 +24,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lipsdf.service.core.fit_config import preset  # noqa: E402
+from lipsdf.service.core.mesh_input import MeshError  # noqa: E402
 from lipsdf.worker.fit import Reporter, fit_file  # noqa: E402
 
-MESHES = ("stanford-bunny", "spot", "fandisk", "suzanne")
-GOALS = {"surface_mean": 3e-5, "surface_p99": 3e-4, "zero_set_p99": 1e-3}
+SHARED_MESHES = ROOT.parent / "shared" / "meshes"
+MESHES = tuple(sorted(path.stem for path in SHARED_MESHES.glob("*.obj")))
+# issue 12's goals for `default` (normalised units)
+GOALS = {"surface_mean": 3e-5, "surface_p99": 3e-4, "zero_set_p99": 1e-3, "sign": 0.999, "overestimation": 1e-3,
+         "distance_mean": 4e-5, "neighbours": 60}
 
 
 def _parse_variant(text: str) -> tuple[str, dict]:
@@ -48,11 +52,14 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         if stage != "detail" or fraction in (0.0, 0.35, 0.95):
             print(f"  [{time.perf_counter() - started:7.1f}s] {stage} {message}", file=sys.stderr, flush=True)
 
-    result = fit_file(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj", destination, config,
-                      reporter=Reporter(log))
+    try:
+        result = fit_file(SHARED_MESHES / f"{mesh_name}.obj", destination, config, reporter=Reporter(log))
+    except MeshError as exc:
+        return {"mesh": mesh_name, "preset": preset_name, "variant": label or "-", "refused": str(exc)}
     wall = time.perf_counter() - started
     manifest = result.bundle.manifest
     fit, quality, detail = manifest["fit"], manifest["quality"], manifest["detail"]
+    levels = detail.get("levels", [])
     return {
         "mesh": mesh_name, "preset": preset_name, "variant": label or "-",
         "faces": manifest["source"]["faces"], "watertight": manifest["source"]["watertight"],
@@ -60,8 +67,13 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         "grad_f_surface_mean": fit["training"]["surface_grad_norm"]["mean"],
         "distance_max": fit["projection"]["distance_normalised"]["max"],
         "distance_p99": fit["projection"]["distance_normalised"]["p99"],
-        "sigma": detail["sigma_normalised"], "sigma_rule": detail["sigma_rule"],
+        "sigma": detail.get("fine_sigma_normalised", detail["sigma_normalised"]), "sigma_rule": detail["sigma_rule"],
+        "sigma_max": detail["sigma_normalised"], "coarse_levels": len(levels) - 1 if levels else 0,
+        "coarse_centres": sum(level["count"] for level in levels[:-1]),
         "neighbours": detail["mean_neighbours"], "centres": detail["count"],
+        "neighbours_near_surface": quality.get("neighbours_near_surface"),
+        "overestimation": (quality.get("overestimation") or {}).get("fraction"),
+        "detail_bytes": detail["bytes"], "network_bytes": manifest["network"]["bytes"],
         "cg_iterations": fit["solver"]["iterations"],
         "surface": quality["surface_abs_F"], "surface_f": quality["network_surface_abs_f"],
         "surface_distance": quality["surface_distance_estimate"],
@@ -75,32 +87,59 @@ def _g(value) -> str:
     return "-" if value is None else f"{value:.2g}"
 
 
+def _met(row: dict) -> dict[str, bool]:
+    """Which of issue 12's goals a `default` row meets."""
+    near = row["neighbours_near_surface"] or {}
+    return {
+        "mean |F|": row["surface"]["mean"] <= GOALS["surface_mean"],
+        "p99 |F|": row["surface"]["p99"] <= GOALS["surface_p99"],
+        "zero set p99": (row["zero_set"]["p99"] or 0.0) <= GOALS["zero_set_p99"],
+        "sign": row["sign"] >= GOALS["sign"],
+        "overest.": row["overestimation"] is not None and row["overestimation"] <= GOALS["overestimation"],
+        "|F|/|grad F|": row["surface_distance"]["mean"] <= GOALS["distance_mean"],
+        "neigh. <= 60": near.get("mean") is not None and near["mean"] <= GOALS["neighbours"],
+    }
+
+
 def write_report(rows: list[dict], path: Path) -> None:
     lines = [
         "# Fit benchmark",
         "",
         f"`python bench/fit.py` on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch threads = all cores. Lengths in normalised units (longest bbox side = 2).",
-        "Goals for `default` (all meshes but suzanne): mean |F| on the surface <= 3e-5, p99 <= 3e-4, "
-        "zero-set-to-mesh p99 <= 1e-3, wall <= 300 s; `fast` <= 90 s.",
+        "Goals for `default` (issue 12): mean |F| on the surface <= 3e-5, p99 <= 3e-4, zero-set-to-mesh p99 <= 1e-3, "
+        "sign agreement >= 99.9%, overestimation (|F| > |SDF| + 1e-3 on box points) <= 0.1%, |F|/|grad F| mean "
+        "<= 4e-5, neighbours per query point near the surface <= 60, wall <= 300 s (ogre 360 s); `fast` <= 90 s.",
         "",
-        "| mesh | preset | variant | wall s | train s | detail s | quality s | mean |grad f| | max dist | sigma | "
-        "neigh. | CG it. | |F| mean / p99 / max | |F|/|grad F| mean / p99 | |f| mean | zero set mean / p99 / max | sign | far rel. err mean | K | "
-        "bundle KB | ratio |",
-        "|" + "---|" * 21,
+        "| mesh | preset | variant | wall s | train s | detail s | quality s | max dist | sigma fine / largest | "
+        "levels (coarse centres) | neigh. per centre | neigh. near surface mean / p99 | CG it. | "
+        "|F| mean / p99 / max | |F|/|grad F| mean / p99 | zero set mean / p99 / max | sign | overest. | "
+        "far rel. err mean | K | bundle KB | B per centre | goals met |",
+        "|" + "---|" * 23,
     ]
     for r in rows:
+        if "refused" in r:
+            lines.append(f"| {r['mesh']} | {r['preset']} | {r['variant']} | refused: {r['refused']} |"
+                         + " |" * 19)
+            continue
         t = r["timings_s"]
+        near = r.get("neighbours_near_surface") or {}
+        met = _met(r)
+        missed = [name for name, ok in met.items() if not ok]
+        goals = "all" if not missed else "missed: " + ", ".join(missed)
+        overestimation = "-" if r.get("overestimation") is None else f"{100 * r['overestimation']:.2f}%"
         lines.append(
             f"| {r['mesh']} | {r['preset']} | {r['variant']} | {r['wall_s']:.0f} | {t.get('training', 0):.0f} | "
-            f"{t.get('detail', 0):.1f} | {t.get('quality', 0):.1f} | {r['grad_f_surface_mean']:.2f} | "
-            f"{r['distance_max']:.3g} | {r['sigma']:.3g} | {r['neighbours']:.0f} | {r['cg_iterations']} | "
+            f"{t.get('detail', 0):.1f} | {t.get('quality', 0):.1f} | {r['distance_max']:.3g} | "
+            f"{r['sigma']:.3g} / {r.get('sigma_max', r['sigma']):.3g} | "
+            f"{r.get('coarse_levels', 0)} ({r.get('coarse_centres', 0)}) | {r['neighbours']:.0f} | "
+            f"{_g(near.get('mean'))} / {_g(near.get('p99'))} | {r['cg_iterations']} | "
             f"{_g(r['surface']['mean'])} / {_g(r['surface']['p99'])} / {_g(r['surface']['max'])} | "
             f"{_g(r['surface_distance']['mean'])} / {_g(r['surface_distance']['p99'])} | "
-            f"{_g(r['surface_f']['mean'])} | "
             f"{_g(r['zero_set']['mean'])} / {_g(r['zero_set']['p99'])} / {_g(r['zero_set']['max'])} | "
-            f"{100 * r['sign']:.2f}% | {_g(r['far']['mean'])} | {r['K']:.3g} | {r['bundle_bytes'] / 1024:.0f} | "
-            f"{r['ratio']:.2f} |"
+            f"{100 * r['sign']:.2f}% | {overestimation} | "
+            f"{_g(r['far']['mean'])} | {r['K']:.3g} | {r['bundle_bytes'] / 1024:.0f} | "
+            f"{r.get('detail_bytes', 0) / max(r['centres'], 1):.1f} | {goals if r['preset'] == 'default' else '-'} |"
         )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")

@@ -217,14 +217,26 @@ def test_pruning_keeps_accuracy(tmp_path, torus_fit):
     assert np.abs(mesh_distance(mesh.trimesh, pruned.centers)).max() < 1e-5
 
 
-def test_centres_are_thinned_to_respect_the_matrix_memory_cap(tmp_path):
+@pytest.mark.parametrize("refine", [False, True])
+def test_the_matrix_memory_cap_degrades_the_field_smoothly(tmp_path, refine):
+    """The cap thins uniform centres first; refinement and the zero-set round still run, within the budget."""
     mesh = procedural_mesh("sphere")
-    bundle = fit_mesh(mesh, tmp_path / "capped", TINY.replace(epochs=2, max_matrix_entries=20_000)).bundle
-    thinned = bundle.manifest["fit"]["thinned_for_memory"]
-    assert thinned["kept"] == len(bundle.centers) < thinned["placed"]
+    config = TINY.replace(epochs=2, max_matrix_entries=20_000, coarse_levels=0, zero_set_rounds=1,
+                          refine_rounds=1 if refine else 0, refine_fraction=0.25)
+    bundle = fit_mesh(mesh, tmp_path / "capped", config).bundle
+    fit = bundle.manifest["fit"]
+    thinned = fit["thinned_for_memory"]
+    assert thinned["kept"] < thinned["placed"] and str(thinned["max_centers"]) in thinned["reason"]
+    assert len(bundle.centers) <= thinned["max_centers"]
+    assert fit["zero_set_refinement"] is not None, "no stage is dropped"
+    if refine:
+        assert fit["refinement"]["added"] and fit["refinement"]["added"][0]["centers"] > 0
+        assert thinned["kept"] < 0.8 * thinned["max_centers"], "room is left for centres where |F| is largest"
+    else:
+        assert thinned["kept"] == thinned["max_centers"]
     # the matrix of the kept centres respects the cap (up to the sampling error of the estimate)
     assert rbf_matrix(bundle.centers, bundle.sigma, bundle.kernel).nnz < 1.5 * 20_000
-    assert bundle.manifest["fit"]["solver"]["relative_residual"] <= TINY.solver_tolerance
+    assert fit["solver"]["relative_residual"] <= TINY.solver_tolerance
 
 
 def test_block_jacobi_blocks_are_the_matrix_blocks_and_the_symmetric_product_is_the_matrix_product():

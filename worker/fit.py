@@ -384,32 +384,35 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     max_distance = float(distances.max())
     thinned = None
     placed_entries = detail_fit.estimate_matrix_entries(centers, sigma, rng)
-    entries = placed_entries
-    if refining:
-        # refinement roughly scales the entries by (final count / uniform_count)^2; a target may go to the cap
-        final_count = config.centers * (config.refine_cap if config.refine_target > 0.0 else 1.0)
-        entries *= (final_count / max(len(centers), 1)) ** 2
-    if entries > config.max_matrix_entries:
-        # A's non-zeros grow with the square of the centre count at fixed sigma:
-        # keep the share of the placed centres that fits the memory cap (refinement
-        # is then skipped) instead of failing.
-        keep = max(2, int(len(centers) * np.sqrt(config.max_matrix_entries / placed_entries)))
-        keep = min(keep, len(centers))
+    # A's non-zeros grow with the square of the centre count at fixed sigma: the most centres that fit the cap
+    memory_max = max(2, int(len(centers) * np.sqrt(config.max_matrix_entries / max(placed_entries, 1.0))))
+    planned_count = config.centers * (config.refine_cap if refining and config.refine_target > 0.0 else 1.0)
+    if refining and planned_count > memory_max:
+        # the budget binds: fewer centres where they are least needed. Uniform centres
+        # are thinned to leave the refinement its share; the rounds, which place
+        # centres where |F| is largest, then stop at the budget
+        keep = min(len(centers), max(2, int(memory_max * (1.0 - config.refine_fraction))))
+    else:
+        keep = min(len(centers), memory_max)
+    if keep < len(centers) or planned_count > memory_max:
         chosen = np.sort(rng.choice(len(centers), size=keep, replace=False))
-        thinned = {"placed": int(len(centers)), "kept": keep, "estimated_entries": entries,
-                   "reason": f"sigma {sigma:.3g} would give about {entries:.3g} matrix entries "
-                             f"(cap max_matrix_entries = {config.max_matrix_entries}); no refinement"}
+        thinned = {"placed": int(len(centers)), "kept": keep, "max_centers": memory_max,
+                   "planned_centers": int(planned_count),
+                   "estimated_entries": placed_entries * (planned_count / max(len(centers), 1)) ** 2,
+                   "reason": f"sigma {sigma:.3g} with {int(planned_count)} centres would give about "
+                             f"{placed_entries * (planned_count / max(len(centers), 1)) ** 2:.3g} matrix entries "
+                             f"(cap max_matrix_entries = {config.max_matrix_entries}): at most {memory_max} centres, "
+                             f"{int(planned_count) - memory_max} fewer than planned, uniform ones first"}
         centers = centers[chosen]
-        refining = False
     network_at_centers = network_field.values(centers)
     reporter.update("detail", 0.25, f"sparse matrix, sigma {sigma:.4g}")
 
     rounds = config.refine_rounds if refining else 0
     per_round = max(1, int(round((config.centers - len(centers)) / rounds))) if rounds else 0
     targeting = rounds > 0 and config.refine_target > 0.0
-    cap = int(round(config.refine_cap * config.centers)) if targeting else config.centers
+    cap = min(int(round(config.refine_cap * config.centers)) if targeting else config.centers, memory_max)
     extra_rounds = max(0, math.ceil((cap - config.centers) / per_round)) if targeting else 0
-    zero_set_rounds = config.zero_set_rounds if thinned is None else 0
+    zero_set_rounds = config.zero_set_rounds
     planned = rounds + extra_rounds + zero_set_rounds
     # A round's solve only scores the field to place the next centres, so it
     # stops at a looser residual (at 300k centres 117 instead of 315 CG
@@ -479,7 +482,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
              "target_mean_abs_F_normalised": config.refine_target if targeting else None,
              "max_centers": cap if targeting else None},
             keep_going=(lambda record: record["mean_abs_F_normalised"] > config.refine_target) if targeting else None,
-            limit=cap if targeting else None)
+            limit=cap)
     zero_set = None
     if zero_set_rounds:
         separation = ZERO_SET_SEPARATION * spacing
@@ -490,7 +493,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             zero_set_rounds,
             {"kind": "zero-set refinement", "rounds": zero_set_rounds, "added": [],
              "dropped_far_from_zero_set": 0, "deviation_normalised": ZERO_SET_DEVIATION,
-             "separation_normalised": separation})
+             "separation_normalised": separation},
+            limit=max(memory_max, len(centers)))
     neighbours = system.mean_neighbours
     if round_tolerance > config.solver_tolerance:
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
