@@ -106,6 +106,8 @@ def test_listing_and_manifest(api, store):
     assert set(models) == {"sphere", "bumpy"}
     bumpy = models["bumpy"]
     assert bumpy["detail_count"] == 100 and bumpy["sigma_world"] == pytest.approx(bumpy["sigma_normalised"] * SCALE)
+    assert bumpy["detail_levels"] == [{"sigma_normalised": bumpy["sigma_normalised"], "kernel": bumpy["kernel"],
+                                       "count": 100}]
     assert bumpy["bounds_world"]["min"] == pytest.approx((CENTER - SCALE * 0.5).tolist())
     assert bumpy["lipschitz_bound"] > 1 and bumpy["sizes"]["network_bytes"] > 0
     manifest = api.get("/v1/models/bumpy").json()

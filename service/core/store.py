@@ -73,6 +73,10 @@ def model_summary(model_id: str, manifest: dict) -> dict:
         "detail_count": detail.get("count"),
         "sigma_normalised": sigma,
         "sigma_world": sigma_world,
+        # coarse first; a format-1 bundle is the one level above
+        "detail_levels": [{key: level.get(key) for key in ("sigma_normalised", "kernel", "count")}
+                          for level in detail.get("levels", [])]
+                         or [{"sigma_normalised": sigma, "kernel": detail.get("kernel"), "count": detail.get("count")}],
         "lipschitz_bound": manifest.get("lipschitz_bound"),
         "sizes": {"network_bytes": network.get("bytes"), "detail_bytes": detail.get("bytes")},
         "quality": manifest.get("quality"),
