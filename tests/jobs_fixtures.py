@@ -68,7 +68,8 @@ def job(client: httpx.Client, job_id: str) -> dict:
 
 
 @contextlib.contextmanager
-def worker_process(store: Path, log: Path, *, lease_s: float = 10.0, poll_s: float = 0.1, worker_id: str | None = None):
+def worker_process(store: Path, log: Path, *, lease_s: float = 10.0, poll_s: float = 0.1, worker_id: str | None = None,
+                   env: dict | None = None):
     """Run ``lipsdf worker`` on ``store`` in a child process (stderr to ``log``); yield the Popen."""
     command = [sys.executable, "-m", "lipsdf.worker.cli", "worker", "--store", str(store), "--lease-seconds", str(lease_s),
                "--poll-seconds", str(poll_s)]
@@ -76,7 +77,7 @@ def worker_process(store: Path, log: Path, *, lease_s: float = 10.0, poll_s: flo
         command += ["--worker-id", worker_id]
     with open(log, "wb") as handle:
         process = subprocess.Popen(command, cwd=REPO, stdout=handle, stderr=subprocess.STDOUT,
-                                   env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                   env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
     try:
         yield process
     finally:

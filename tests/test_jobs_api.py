@@ -40,7 +40,8 @@ def test_a_submitted_job_is_queued_with_a_location(server, mesh):
     assert response.status_code == 202, response.text
     body = response.json()
     assert response.headers["location"] == f"/v1/jobs/{body['id']}"
-    assert body["state"] == "queued" and body["progress"] == 0.0 and body["model_id"] == "ball"
+    assert body["state"] == "queued" and body["stage"] == "queued" and body["progress"] == 0.0
+    assert body["model_id"] == "ball"
     assert body["options"] == TINY_OPTIONS and body["error"] is None and body["created"] and body["started"] is None
     assert set(body) >= {"id", "state", "stage", "progress", "message", "model_id", "error", "created", "started",
                          "finished"}

@@ -62,8 +62,15 @@ def test_a_job_follows_the_stages_to_a_queryable_model(embedded, mesh):
     progress = [body["progress"] for body in seen]
     assert progress == sorted(progress) and progress[-1] == 1.0, "progress never decreases"
     observed = list(dict.fromkeys(body["stage"] for body in seen if body["stage"]))
-    assert observed == [stage for stage in STAGES if stage in observed], f"stages out of order: {observed}"
+    assert all(body["stage"] for body in seen), "a job is always in some stage, queued included"
+    stages = [stage for stage in observed if stage != "queued"]
+    assert observed[: len(observed) - len(stages)] in ([], ["queued"]), observed
+    assert stages == [stage for stage in STAGES if stage in stages], f"stages out of order: {observed}"
     assert {"training", "quality"} <= set(observed)
+    messages = [body["message"] or "" for body in seen]
+    assert not any(".tmp-" in message or str(store) in message for message in messages), "no internal paths"
+    epochs = [body["message"] for body in seen if re.match(r"epoch \d+/", body["message"] or "")]
+    assert epochs and all(re.search(r"\(lambda [\d.e+]+, phase \d/3\)", message) for message in epochs), epochs
     assert final["device"] == "cpu" and set(final["timings_s"]) == set(STAGES)
     assert final["started"] and final["finished"] and final["attempts"] == 1 and final["error"] is None
 
@@ -158,3 +165,22 @@ def test_two_workers_never_run_the_same_job(tmp_path, mesh):
     assert claimed[0] and claimed[1], "both workers took jobs"
     assert sorted(claim["job_id"] for claim in open_queue(store).claims()) == sorted(ids)
     assert {p.name for p in store.iterdir()} == {".jobs"}, "failed fits leave no model"
+
+
+@pytest.mark.parametrize("log_format", ["json", "text"])
+def test_the_worker_logs_in_the_servers_format(tmp_path, log_format):
+    """One setting (LIPSDF_LOG_FORMAT) chooses the format of the server's and the worker's lines alike."""
+    import json
+
+    log = tmp_path / "worker.log"
+    with worker_process(tmp_path / "store", log, worker_id="fmt", env={"LIPSDF_LOG_FORMAT": log_format}):
+        wait_for(lambda: "serving store" in log.read_text(), 60, what="the worker's first line")
+    lines = [line for line in log.read_text().splitlines() if line.strip()]
+    assert any("stopped" in line for line in lines)
+    if log_format == "json":
+        records = [json.loads(line) for line in lines]
+        assert all(record["logger"].startswith("lipsdf") and record["level"] for record in records)
+        assert any("worker fmt: serving store" in record["message"] for record in records)
+    else:
+        assert not any(line.startswith("{") for line in lines)
+        assert any(" INFO lipsdf.worker " in line and "worker fmt: serving store" in line for line in lines)

@@ -23,18 +23,18 @@ from scipy.spatial import cKDTree
 
 from lipsdf.service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
 from lipsdf.service.core.detail import DetailField
-from lipsdf.service.core.multilevel import MultilevelDetail
 from lipsdf.service.core.engine import build_value_only_network
+from lipsdf.service.core.fit_config import FitConfig
+from lipsdf.service.core.mesh_input import NormalisedMesh, load_mesh
+from lipsdf.service.core.multilevel import MultilevelDetail
 
 from . import detail as detail_fit
-from lipsdf.service.core.fit_config import FitConfig
 from .coarse_levels import fit_coarse_levels, levels_detail
 from .export import build_onnx, onnx_session, verify_export
-from lipsdf.service.core.mesh_input import NormalisedMesh, load_mesh
 from .quality import mesh_closest_points, quality_report
 from .sampling import (BOX_PADDING, balance_classes, blue_noise_centers, draw_training_points, sample_surface,
                        winding_inside)
-from .train import evaluate_network, resolve_device, train_network
+from .train import evaluate_network, lambda_phase, resolve_device, train_network
 
 # Share of the overall progress bar each stage takes (for the CPU default preset).
 STAGE_WEIGHTS = {
@@ -585,7 +585,11 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     reporter.update("training", 0.0, f"{config.epochs} epochs on {device.type}")
 
     def on_epoch(epoch: int, loss: float) -> None:
-        reporter.update("training", (epoch + 1) / config.epochs, f"epoch {epoch + 1}/{config.epochs} loss {loss:.5f}")
+        # the loss steps up when lambda does: say which phase it is in, so a jump does not read as divergence
+        phase = lambda_phase(config, epoch)
+        reporter.update("training", (epoch + 1) / config.epochs,
+                        f"epoch {epoch + 1}/{config.epochs} loss {loss:.5f} "
+                        f"(lambda {config.lambdas[phase]:g}, phase {phase + 1}/{len(config.lambdas)})")
 
     model, history = train_network(points, labels, config, device=device, on_epoch=on_epoch,
                                    should_stop=reporter.stopping)

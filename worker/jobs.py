@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import logging
+import logging.config
 import os
 import shutil
 import signal
@@ -276,6 +277,7 @@ def worker_main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from pydantic import ValidationError  # noqa: PLC0415
 
+    from lipsdf.service.api.observability import logging_config  # noqa: PLC0415
     from lipsdf.service.config import Settings  # noqa: PLC0415
 
     overrides = {"store": args.store, "worker_concurrency": args.concurrency, "job_lease_s": args.lease_seconds,
@@ -290,8 +292,8 @@ def worker_main(argv: list[str]) -> int:
         print(f"lipsdf worker: cannot fit here: {', '.join(missing)} not installed (install lipsdf[worker])",
               file=sys.stderr)
         return EXIT_CANNOT_RUN
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s lipsdf worker: %(message)s")
+    # the same lines as the server's (LIPSDF_LOG_FORMAT: json or text), so one output holds one format
+    logging.config.dictConfig(logging_config(settings.log_format, settings.log_level))
     worker = JobWorker(settings.store, open_queue(settings.store, settings.queue_url), worker_id=args.worker_id or _default_worker_id(),
                        concurrency=settings.worker_concurrency, lease_s=settings.job_lease_s,
                        poll_s=settings.job_poll_s, parent_pid=args.parent_pid)

@@ -21,6 +21,11 @@ from .muon import BatchedMuon
 from .network import LipschitzSDF
 
 
+def lambda_phase(config: FitConfig, epoch: int) -> int:
+    """Index into ``config.lambdas`` of the hinge weight used in ``epoch`` (equal shares of the epochs)."""
+    return min(epoch * len(config.lambdas) // config.epochs, len(config.lambdas) - 1)
+
+
 def hkr_loss(values: torch.Tensor, labels: torch.Tensor, margin: float, hinge_weight: float) -> torch.Tensor:
     """Hinge-Kantorovich-Rubinstein loss: mean of ``-y f + lambda * relu(m - y f)``.
 
@@ -107,7 +112,7 @@ def train_network(
     history = TrainHistory()
     for epoch in range(config.epochs):
         started = time.perf_counter()
-        hinge_weight = config.lambdas[min(epoch * len(config.lambdas) // config.epochs, len(config.lambdas) - 1)]
+        hinge_weight = config.lambdas[lambda_phase(config, epoch)]
         order = torch.randperm(count, generator=shuffler).to(device)
         epoch_loss = torch.zeros((), device=device)
         for step in range(steps_per_epoch):

@@ -191,9 +191,10 @@ def quality_summary(manifest: dict) -> str:
 
 
 def _title(model: SdfModel, model_id: str) -> str:
-    sigma_world = model.sigma * model.scale
-    return (f"{model_id}: sigma = {_format(sigma_world)} world ({_format(model.sigma)} normalised), "
-            f"K = {_format(model.lipschitz_bound)}, {model.detail.count} RBF centres")
+    sigmas = [_format(level.sigma * model.scale) for level in model.detail.levels]
+    support = (f"sigma = {sigmas[0]} world ({_format(model.sigma)} normalised)" if len(sigmas) == 1
+               else f"sigma = {' / '.join(sigmas)} world ({len(sigmas)} levels, coarse first)")
+    return f"{model_id}: {support}, K = {_format(model.lipschitz_bound)}, {model.detail.count} RBF centres"
 
 
 def _iso_levels(values: np.ndarray) -> np.ndarray:

@@ -108,7 +108,8 @@ class Job:
         return {
             "id": self.id,
             "state": self.state,
-            "stage": self.stage,
+            # a job waiting for a worker is in its own stage, not in none
+            "stage": self.stage if self.stage is not None or self.state != "queued" else "queued",
             "progress": round(self.progress, 6),
             "message": self.message,
             "model_id": self.model_id,
