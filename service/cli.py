@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from pydantic import ValidationError
+
+from .cli_support import EXIT_FAILED, unwritable_store
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,6 +43,10 @@ def serve_main(argv: list[str]) -> int:
     except ValidationError as exc:
         print(f"lipsdf serve: invalid configuration:\n{exc}")
         return 2
+    problem = unwritable_store(settings.store)
+    if problem:
+        print(f"lipsdf serve: error: {problem}", file=sys.stderr)
+        return EXIT_FAILED
     import uvicorn  # noqa: PLC0415
 
     from lipsdf.service.api import create_app  # noqa: PLC0415

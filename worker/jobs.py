@@ -278,6 +278,7 @@ def worker_main(argv: list[str]) -> int:
     from pydantic import ValidationError  # noqa: PLC0415
 
     from lipsdf.service.api.observability import logging_config  # noqa: PLC0415
+    from lipsdf.service.cli_support import unwritable_store  # noqa: PLC0415
     from lipsdf.service.config import Settings  # noqa: PLC0415
 
     overrides = {"store": args.store, "worker_concurrency": args.concurrency, "job_lease_s": args.lease_seconds,
@@ -291,6 +292,10 @@ def worker_main(argv: list[str]) -> int:
     if missing:
         print(f"lipsdf worker: cannot fit here: {', '.join(missing)} not installed (install lipsdf[worker])",
               file=sys.stderr)
+        return EXIT_CANNOT_RUN
+    problem = unwritable_store(settings.store)
+    if problem:
+        print(f"lipsdf worker: error: {problem}", file=sys.stderr)
         return EXIT_CANNOT_RUN
     # the same lines as the server's (LIPSDF_LOG_FORMAT: json or text), so one output holds one format
     logging.config.dictConfig(logging_config(settings.log_format, settings.log_level))
