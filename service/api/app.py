@@ -20,6 +20,7 @@ from .errors import install_error_handlers
 from .jobs import router as jobs_router
 from .metrics import router as metrics_router
 from .observability import RequestContextMiddleware
+from .open_inference import router as open_inference_router
 from .routes import router
 from .security import APIKeyMiddleware, parse_api_keys
 from .visual import router as visual_router
@@ -75,6 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(visual_router)
     app.include_router(jobs_router)
     app.include_router(metrics_router)
+    app.include_router(open_inference_router)
     # The last added runs first: request ids, logs and metrics cover refused requests too.
     app.add_middleware(APIKeyMiddleware, keys=parse_api_keys(settings.api_keys.get_secret_value()),
                        metrics_public=settings.metrics_public)

@@ -1,4 +1,9 @@
-"""The one mapping from errors to HTTP responses ``{"error": {"code", "message"}}``."""
+"""The one mapping from errors to HTTP responses.
+
+/v1 answers ``{"error": {"code", "message"}}``; the Open Inference Protocol's
+paths (/v2) answer its own shape, ``{"error": "message"}``, and a bad request
+there is 400, as its clients expect.
+"""
 
 from __future__ import annotations
 
@@ -31,8 +36,17 @@ STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
 
+OPEN_INFERENCE_PREFIX = "/v2"
+# the protocol's clients read any 4xx as "bad request"; 422 is /v1's
+OPEN_INFERENCE_STATUS = {422: 400}
 
-def error_response(status: int, code: str, message: str, headers: dict | None = None) -> JSONResponse:
+
+def error_response(status: int, code: str, message: str, headers: dict | None = None,
+                   request: Request | None = None) -> JSONResponse:
+    if request is not None and (request.url.path == OPEN_INFERENCE_PREFIX
+                                or request.url.path.startswith(OPEN_INFERENCE_PREFIX + "/")):
+        return JSONResponse({"error": message}, status_code=OPEN_INFERENCE_STATUS.get(status, status),
+                            headers=headers)
     return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
 
 
@@ -42,23 +56,24 @@ async def _domain_error(request: Request, exc: LipsdfError) -> JSONResponse:
     headers = {"Connection": "close"} if status == 413 else None
     if isinstance(exc, QueueFull):
         headers = {"Retry-After": str(exc.retry_after_s)}
-    return error_response(status, exc.code, exc.message, headers)
+    return error_response(status, exc.code, exc.message, headers, request)
 
 
 async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     return error_response(exc.status_code, HTTP_CODES.get(exc.status_code, "http_error"), str(exc.detail),
-                          getattr(exc, "headers", None))
+                          getattr(exc, "headers", None), request)
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
     first = exc.errors()[0] if exc.errors() else {}
     where = ".".join(str(part) for part in first.get("loc", ()))
-    return error_response(422, InvalidInput.code, f"{where}: {first.get('msg', 'invalid request')}")
+    return error_response(422, InvalidInput.code, f"{where}: {first.get('msg', 'invalid request')}",
+                          request=request)
 
 
 async def _unexpected_error(request: Request, exc: Exception) -> JSONResponse:
     logger.exception("unhandled error on %s %s", request.method, request.url.path)
-    return error_response(500, "internal_error", "internal server error")
+    return error_response(500, "internal_error", "internal server error", request=request)
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hmac
 
+from starlette.requests import Request
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from .errors import error_response
@@ -58,5 +59,5 @@ class APIKeyMiddleware:
             await self.app(scope, receive, send)
             return
         response = error_response(401, "unauthorized", UNAUTHORIZED_MESSAGE,
-                                  headers={"WWW-Authenticate": "Bearer"})
+                                  headers={"WWW-Authenticate": "Bearer"}, request=Request(scope))
         await response(scope, receive, send)
