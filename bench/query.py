@@ -39,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
-from lipsdf.service.core.detail import DetailField  # noqa: E402
+from lipsdf.service.core.multilevel import MultilevelDetail  # noqa: E402
 from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network  # noqa: E402
 
 
@@ -161,6 +161,31 @@ class HttpBench:
                 parts.append({key: archive[key] for key in archive.files})
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
+    def infer_v2(self, rows: np.ndarray, outputs: tuple[str, ...], request_rows: int = 250_000) -> dict:
+        """The Open Inference Protocol's infer with binary tensors in and out (the extension), same HTTP client."""
+        import json
+
+        parts = []
+        for start in range(0, len(rows), request_rows):
+            data = np.ascontiguousarray(rows[start:start + request_rows], dtype="<f4")
+            header = json.dumps({
+                "inputs": [{"name": "points", "datatype": "FP32", "shape": list(data.shape),
+                            "parameters": {"binary_data_size": data.nbytes}}],
+                "outputs": [{"name": name, "parameters": {"binary_data": True}} for name in outputs]}).encode()
+            response = self.client.post("/v2/models/model/infer", content=header + data.tobytes(),
+                                        headers={"Inference-Header-Content-Length": str(len(header)),
+                                                 "content-type": "application/octet-stream"})
+            response.raise_for_status()
+            size = int(response.headers["Inference-Header-Content-Length"])
+            answer, offset, part = json.loads(response.content[:size]), size, {}
+            for output in answer["outputs"]:
+                length = output["parameters"]["binary_data_size"]
+                part[output["name"]] = np.frombuffer(response.content[offset:offset + length],
+                                                     dtype="<f8").reshape(output["shape"])
+                offset += length
+            parts.append(part)
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
     def close(self):
         self.client.close()
         self.server.should_exit = True
@@ -253,8 +278,8 @@ def main(argv=None) -> int:
 
     # detail field: grid vs kd-tree baseline, single thread, on the normalised near points
     x_near = (near - bundle.center) / bundle.scale
-    grid = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel, index="grid")
-    tree = DetailField(bundle.centers, bundle.weights, bundle.sigma, bundle.kernel, index="kdtree")
+    grid = MultilevelDetail(bundle.centers, bundle.weights, bundle.levels, index="grid")
+    tree = MultilevelDetail(bundle.centers, bundle.weights, bundle.levels, index="kdtree")
     sub = x_near[: min(len(x_near), 200_000)]
     (v_grid, g_grid), t_grid = timed(grid.evaluate, sub, gradient=True, repeat=2)
     (v_tree, g_tree), t_tree = timed(tree.evaluate, sub, gradient=True)
@@ -263,7 +288,7 @@ def main(argv=None) -> int:
     report["detail"] = dict(grid=rate(len(sub), t_grid), tree=rate(len(sub), t_tree),
                             grid_value=rate(len(sub), t_grid_value),
                             max_diff=max(np.abs(v_grid - v_tree).max(), np.abs(g_grid - g_tree).max()),
-                            support=np.mean(support))
+                            support=np.mean(support), neighbours=grid.neighbour_count(sub[:20_000]).mean())
 
     flops_value = network_flops(build_value_only_network(bundle.network))
     flops_full = network_flops(bundle.network)
@@ -278,6 +303,15 @@ def main(argv=None) -> int:
             for name, data in (("value", uniform32), ("value_near", near32), ("gradient", near32)):
                 _, seconds = timed(server.query, name.replace("_near", ""), data)
                 http[name] = rate(len(data), seconds)
+            server.infer_v2(near32[:20000], ("distance",))
+            v2_value, seconds = timed(server.infer_v2, near32, ("distance",))
+            http["v2_value_near"] = rate(len(near32), seconds)
+            v2_both, seconds = timed(server.infer_v2, near32, ("distance", "gradient"))
+            http["v2_gradient"] = rate(len(near32), seconds)
+            v1_both = server.query("gradient", near32)
+            notes.append("Open Inference Protocol answers equal /v1's: "
+                         + str(bool(np.array_equal(v2_value["distance"], v1_both["distance"])
+                                    and np.array_equal(v2_both["gradient"], v1_both["gradient"]))))
             _, seconds = timed(server.query, "closest-point", queries.astype(np.float32))
             http["closest"] = rate(len(queries), seconds)
             _, seconds = timed(server.query, "raycast", np.hstack([origins, units]))
@@ -308,8 +342,9 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
     lines = [
         "# Query benchmark",
         "",
-        f"Bundle `{args.bundle}` ({bundle.centers.shape[0]} centres, kernel {bundle.kernel}, "
-        f"sigma {bundle.sigma:.4g} normalised, K {bundle.lipschitz_bound:.3g}); mesh `{args.mesh}`. "
+        f"Bundle `{args.bundle}` ({bundle.centers.shape[0]} centres in {len(bundle.levels)} level(s): sigma "
+        f"{' / '.join(f'{level.sigma:.4g}' for level in bundle.levels)} normalised, coarse first; kernel "
+        f"{bundle.kernel}; K {bundle.lipschitz_bound:.3g}); mesh `{args.mesh}`. "
         f"{args.points:,} points per set, {args.closest_points:,} closest-point queries, {args.rays:,} rays, "
         f"{threads} threads (engine query threads; Open3D {o3d_version} uses the same cores), chunks of "
         f"{args.chunk_points} ({EngineConfig.march_chunk_points} for raycast and closest point). Command: `python bench/query.py {args.bundle} {args.mesh} --points {args.points}`.",
@@ -327,6 +362,10 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{ratio(u['gradient'], u['o3d_sdf'])} |",
         f"| gradient | near surface | {n['gradient']:.3f} | {http_cell('gradient', n['gradient'])} | "
         f"{n['o3d_sdf']:.3f} | {ratio(n['gradient'], n['o3d_sdf'])} |",
+        f"| value, Open Inference Protocol (v2 infer, binary tensors) | near surface | - | "
+        f"{http_cell('v2_value_near', n['value'])}, {ratio(http.get('v2_value_near', 0), http.get('value_near', 1))} of /v1 | - | - |",
+        f"| value + gradient, Open Inference Protocol | near surface | - | "
+        f"{http_cell('v2_gradient', n['gradient'])}, {ratio(http.get('v2_gradient', 0), http.get('gradient', 1))} of /v1 | - | - |",
         f"| closest point | near surface | {cp['ours']:.3f} | {http_cell('closest', cp['ours'])} | {cp['o3d']:.3f} | "
         f"{ratio(cp['ours'], cp['o3d'])} |",
         f"| raycast | from a sphere around the box | {ray['ours'] / 1e3:.1f} k/s | "
@@ -351,7 +390,8 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"| cKDTree.query_ball_point + numpy (baseline) | {det['tree']:.3f} |",
         "",
         f"Speed-up {det['grid'] / det['tree']:.1f}x; largest difference between the two {det['max_diff']:.1e} "
-        f"(summation order); {det['support']:.1%} of these points lie in the support.",
+        f"(summation order); {det['support']:.1%} of these points lie in the support, which holds "
+        f"{det['neighbours']:.1f} centres per point on average (all levels).",
         "",
         "## Network cost",
         "",
