@@ -17,7 +17,7 @@ import trimesh
 from lipsdf.service.core.engine import SdfModel
 from lipsdf.service.core.fit_config import preset
 from lipsdf.service.core.mesh_input import NormalisedMesh
-from lipsdf.worker.coarse_levels import REGION_SPACINGS
+from lipsdf.worker.coarse_levels import OFFSET, REGION_SPACINGS, SPACINGS_PER_SIGMA
 from lipsdf.worker.export import onnx_session
 from lipsdf.worker.fit import Reporter, _onnx_field, fit_detail_field
 from lipsdf.worker.sampling import sample_surface
@@ -75,10 +75,14 @@ def test_the_large_support_is_confined_to_the_spike(fits, mesh):
     spike = sample_surface(mesh.trimesh, 50_000, np.random.default_rng(3))
     spike = spike[_on_spike(spike)]
     for level in adaptive.coarse_levels:
-        # every centre of a large support lies on the spike or within the level's margin of it
+        # every centre of a large support lies on the spike or within the level's margin of it (its surface
+        # centres within REGION_SPACINGS of its spacing, the off-surface ones OFFSET x sigma from those)
         distance_to_spike = np.linalg.norm(level.centers[:, None] - spike[None, ::5], axis=2).min(axis=1)
-        assert distance_to_spike.max() <= REGION_SPACINGS * level.sigma / CONFIG.min_support_spacing + 0.01
-        assert level.sigma > 3 * adaptive.sigma
+        margin = REGION_SPACINGS * level.sigma / SPACINGS_PER_SIGMA + OFFSET * level.sigma
+        assert distance_to_spike.max() <= margin + 0.01
+        assert level.record["surface_centers"] * 3 == len(level.weights)
+        assert level.sigma > adaptive.sigma
+    assert adaptive.coarse_levels[0].sigma > 3 * adaptive.sigma
     # the finest level keeps the support the centre spacing asks for, not the spike's
     assert "spacing" in adaptive.sigma_rule and "distance" in single.sigma_rule
     assert adaptive.sigma < 0.25 * single.sigma

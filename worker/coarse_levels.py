@@ -10,13 +10,17 @@ set, get coarse levels first:
 
 1. sigma_l = ``support_scale`` x the largest distance among those far centres
    (the paper's rule, applied to them only);
-2. the level's centres are the fine centres within REGION_SPACINGS of its
-   spacing of a far one, thinned to one per cell of that spacing,
-   sigma_l / ``min_support_spacing``, so a coarse level has about as many
-   neighbours per centre as the finest one and its centres stay where the
-   need is (its tail beyond them is what step 4 measures);
+2. the level's surface centres are the fine centres within REGION_SPACINGS
+   of its spacing of a far one, thinned to one per cell of that spacing,
+   sigma_l / SPACINGS_PER_SIGMA, so they stay where the need is; each also
+   gets two off-surface centres, at +-OFFSET x sigma_l along the mesh normal;
 3. its weights solve the usual SPD system on the residual of the field so far,
-   ``A_l w_l = -(f + d_0 + ... + d_{l-1})(x_i)``;
+   ``A_l w_l = SDF(x_i) - (f + d_0 + ... + d_{l-1})(x_i)``, where SDF is the
+   exact signed distance to the mesh (0 at the surface centres). Pinning only
+   the surface, a level this wide would bend F anywhere in its support and
+   could put zeros of F away from the mesh (the paper's "bubbles", measured on
+   the ogre: zero set p99 1.2e-2); with the off-surface values F keeps the
+   sign and about the size of the distance across the band it changes;
 4. the fine centres whose projection can meet the new support are projected
    again onto the zero set of the corrected field (safe steps with the levels'
    rigorous gradient bounds), and the loop goes on while some are still far,
@@ -34,6 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from lipsdf.service.core.bundle import Level
@@ -41,6 +46,7 @@ from lipsdf.service.core.fit_config import FitConfig
 from lipsdf.service.core.multilevel import MultilevelDetail
 
 from . import detail as detail_fit
+from .quality import mesh_closest_faces, signed_mesh_distance
 from .sampling import thin_to_cells
 
 # Fewer far centres than this: not worth a level (their region is a few centres wide).
@@ -48,6 +54,11 @@ MIN_FAR_CENTERS = 1
 # A coarse level's centres reach this many of its spacings beyond the far centres, so that its
 # correction tapers off over the surface around them rather than at their edge.
 REGION_SPACINGS = 2.0
+# Its surface centres are sigma / this apart (three layers of centres, so sparser than the finest level's
+# sigma / min_support_spacing: about as many centres within sigma of a query point).
+SPACINGS_PER_SIGMA = 3.5
+# Its off-surface centres sit this share of sigma from the surface, on both sides.
+OFFSET = 0.5
 
 
 @dataclass(frozen=True)
@@ -108,14 +119,16 @@ def levels_detail(levels: list[CoarseLevel], finest: tuple[np.ndarray, np.ndarra
                             [Level(sigma, kernel, len(w)) for _, w, sigma, kernel in parts])
 
 
-def fit_coarse_levels(network_field: detail_fit.FieldFunction, centers: np.ndarray, distances: np.ndarray,
-                      spacing: float, config: FitConfig,
+def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
+                      distances: np.ndarray, spacing: float, config: FitConfig,
                       choose_kernel: Callable[[float, float, FitConfig], tuple[str, str]],
                       progress: Callable[[str], None] | None = None) -> CoarseLevels:
     """Coarse levels for the fine centres that are too far from f's zero set for the finest support.
 
     Parameters
     ----------
+    mesh : trimesh.Trimesh
+      The normalised mesh (normals and the exact signed distance of the off-surface centres).
     network_field : callable
       f and grad f, with ``.values``.
     centers : (N, 3) float
@@ -145,22 +158,28 @@ def fit_coarse_levels(network_field: detail_fit.FieldFunction, centers: np.ndarr
         if far.sum() < MIN_FAR_CENTERS:
             break
         sigma = config.support_scale * float(distances[far].max())
-        cell = sigma / config.min_support_spacing
+        cell = sigma / SPACINGS_PER_SIGMA
         near_far = np.isfinite(cKDTree(centers[far]).query(centers, distance_upper_bound=REGION_SPACINGS * cell)[0])
         candidates = centers[near_far]
-        level_centers = candidates[thin_to_cells(candidates, cell)]
-        if len(level_centers) < 2:
+        on_surface = candidates[thin_to_cells(candidates, cell)]
+        if len(on_surface) < 2:
             break
+        _, faces, _ = mesh_closest_faces(mesh, on_surface)
+        normals = mesh.face_normals[faces]
+        off_surface = np.concatenate([on_surface + OFFSET * sigma * normals, on_surface - OFFSET * sigma * normals])
+        level_centers = np.concatenate([on_surface, off_surface])
+        target = np.concatenate([np.zeros(len(on_surface)), signed_mesh_distance(mesh, off_surface)])
         level_spacing = float(np.median(cKDTree(level_centers).query(level_centers, k=2)[0][:, 1]))
         kernel, kernel_rule = choose_kernel(level_spacing, sigma, config)
         if progress is not None:
             progress(f"coarse level {number + 1}: {len(level_centers)} centres, sigma {sigma:.4g}")
         system = detail_fit.RbfSystem(level_centers, sigma, kernel)
-        solve = system.solve(-field.values(level_centers), tolerance=config.solver_tolerance)
+        solve = system.solve(target - field.values(level_centers), tolerance=config.solver_tolerance)
         weights32 = solve.weights.astype(np.float32)
         centers32 = level_centers.astype(np.float32)
         record = {
             "sigma_normalised": sigma, "kernel": kernel, "kernel_rule": kernel_rule, "count": int(len(level_centers)),
+            "surface_centers": int(len(on_surface)), "offset_normalised": OFFSET * sigma,
             "spacing_normalised": level_spacing, "far_centers": int(far.sum()),
             "region_centers": int(near_far.sum()), "reach_normalised": reach,
             "max_distance_before_normalised": float(distances.max()),

@@ -375,7 +375,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     spacing = _median_spacing(centers)
     # centres too far from f's zero set for the finest support get coarse levels first; the finest
     # level is then fitted on the residual field they leave, f + d_coarse
-    coarse = fit_coarse_levels(network_field, centers, projection.distances, spacing, config, _choose_kernel,
+    coarse = fit_coarse_levels(tm, network_field, centers, projection.distances, spacing, config, _choose_kernel,
                                progress=lambda message: reporter.update("detail", 0.2, message))
     network_field = coarse.field
     distances = coarse.distances

@@ -29,12 +29,21 @@ def mesh_closest_points(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.n
 
     points : (n, 3) float -> distances (n,) float64, closest (n, 3) float64
     """
-    squared, _, closest = igl.point_mesh_squared_distance(
+    distances, _, closest = mesh_closest_faces(mesh, points)
+    return distances, closest
+
+
+def mesh_closest_faces(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact distance to the mesh, the index of the closest face and the closest point on it.
+
+    points : (n, 3) float -> distances (n,) float64, faces (n,) int64, closest (n, 3) float64
+    """
+    squared, faces, closest = igl.point_mesh_squared_distance(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(mesh.vertices, dtype=np.float64),
         np.ascontiguousarray(mesh.faces, dtype=np.int64),
     )
-    return np.sqrt(squared), np.asarray(closest, dtype=np.float64)
+    return np.sqrt(squared), np.asarray(faces, dtype=np.int64).reshape(-1), np.asarray(closest, dtype=np.float64)
 
 
 def signed_mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
