@@ -80,7 +80,7 @@ def test_the_large_support_is_confined_to_the_spike(fits, mesh):
         distance_to_spike = np.linalg.norm(level.centers[:, None] - spike[None, ::5], axis=2).min(axis=1)
         margin = REGION_SPACINGS * level.sigma / SPACINGS_PER_SIGMA + OFFSET * level.sigma
         assert distance_to_spike.max() <= margin + 0.01
-        assert level.record["surface_centers"] * 3 == len(level.weights)
+        assert level.record["surface_centers"] < len(level.weights) <= 3 * level.record["surface_centers"]
         assert level.sigma > adaptive.sigma
     assert adaptive.coarse_levels[0].sigma > 3 * adaptive.sigma
     # the finest level keeps the support the centre spacing asks for, not the spike's

@@ -432,7 +432,8 @@ def test_zero_set_refinement_adds_centres_where_F_strays_from_the_mesh(torus_fit
 
 
 def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
-    from lipsdf.worker.fit import _full_field, _onnx_field, _step_bound, fit_detail_field
+    from lipsdf.worker.detail import plus_detail
+    from lipsdf.worker.fit import _onnx_field, _step_bound, fit_detail_field
     from lipsdf.worker.quality import mesh_distance
 
     mesh, bundle, _ = torus_fit
@@ -443,7 +444,7 @@ def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
     for rounds in (0, 1):
         fit = fit_detail_field(mesh, network, TINY.replace(zero_set_rounds=rounds), np.random.default_rng(0), Reporter())
         detail = DetailField(fit.centers, fit.weights, fit.sigma, TINY.kernel)
-        landed = project_to_zero_set(_full_field(network, detail), starts, tolerance=1e-6, max_steps=120,
+        landed = project_to_zero_set(plus_detail(network, detail), starts, tolerance=1e-6, max_steps=120,
                                      step_bound=_step_bound(detail, fit.lipschitz_bound))
         deviations.append(mesh_distance(mesh.trimesh, landed.points[landed.converged]))
     assert np.quantile(deviations[1], 0.99) < 0.9 * np.quantile(deviations[0], 0.99)

@@ -15,8 +15,10 @@ set, get coarse levels first:
    sigma_l / SPACINGS_PER_SIGMA, so they stay where the need is; each also
    gets two off-surface centres, at +-OFFSET x sigma_l along the mesh normal;
 3. its weights solve the usual SPD system on the residual of the field so far,
-   ``A_l w_l = SDF(x_i) - (f + d_0 + ... + d_{l-1})(x_i)``, where SDF is the
-   exact signed distance to the mesh (0 at the surface centres). Pinning only
+   ``A_l w_l = t_i - (f + d_0 + ... + d_{l-1})(x_i)``, where t_i is 0 at the
+   surface centres and 0.8 x the exact signed distance to the mesh at the
+   off-surface ones (below it, so that the interpolant's error between
+   centres does not make F overestimate the distance). Pinning only
    the surface, a level this wide would bend F anywhere in its support and
    could put zeros of F away from the mesh (the paper's "bubbles", measured on
    the ogre: zero set p99 1.2e-2); with the off-surface values F keeps the
@@ -57,8 +59,12 @@ REGION_SPACINGS = 2.0
 # Its surface centres are sigma / this apart (three layers of centres, so sparser than the finest level's
 # sigma / min_support_spacing: about as many centres within sigma of a query point).
 SPACINGS_PER_SIGMA = 3.5
-# Its off-surface centres sit this share of sigma from the surface, on both sides.
+# Its off-surface centres sit this share of sigma from the surface, on both sides...
 OFFSET = 0.5
+# ...where the mesh is at least this share of that offset away from them (not across a thin part).
+MIN_CLEARANCE = 0.8
+# Their target is the exact signed distance shrunk by this share.
+UNDERSHOOT = 0.2
 
 
 @dataclass(frozen=True)
@@ -96,12 +102,7 @@ def residual_field(network_field: detail_fit.FieldFunction, levels: list[CoarseL
     if not levels:
         return network_field
     detail = levels_detail(levels)
-
-    def field(points: np.ndarray):
-        value, gradient = network_field(points)
-        level_value, level_gradient = detail.evaluate(points, gradient=True)
-        return value + level_value, gradient + level_gradient
-
+    field = detail_fit.plus_detail(network_field, detail)
     field.values = lambda points: network_field.values(points) + detail.evaluate(points)
     field.step_bound = lambda points, radii: 1.0 + detail.gradient_bound(points, radii)
     field.detail = detail
@@ -166,9 +167,17 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
             break
         _, faces, _ = mesh_closest_faces(mesh, on_surface)
         normals = mesh.face_normals[faces]
-        off_surface = np.concatenate([on_surface + OFFSET * sigma * normals, on_surface - OFFSET * sigma * normals])
-        level_centers = np.concatenate([on_surface, off_surface])
-        target = np.concatenate([np.zeros(len(on_surface)), signed_mesh_distance(mesh, off_surface)])
+        offset = OFFSET * sigma
+        off_surface = np.concatenate([on_surface + offset * normals, on_surface - offset * normals])
+        off_surface = off_surface[thin_to_cells(off_surface, cell)]
+        signed = signed_mesh_distance(mesh, off_surface)
+        # where the mesh is thinner than the offset (or folds back), an offset point lands near another part
+        # of the surface: its value would contradict its neighbours' and blow the weights up, so it is left out
+        clear = np.abs(signed) >= MIN_CLEARANCE * offset
+        level_centers = np.concatenate([on_surface, off_surface[clear]])
+        # aim below the distance off the surface, so that the interpolant's error between centres does not
+        # make F overestimate it (a safe field may underestimate the distance, never overestimate it)
+        target = np.concatenate([np.zeros(len(on_surface)), (1.0 - UNDERSHOOT) * signed[clear]])
         level_spacing = float(np.median(cKDTree(level_centers).query(level_centers, k=2)[0][:, 1]))
         kernel, kernel_rule = choose_kernel(level_spacing, sigma, config)
         if progress is not None:
@@ -179,7 +188,8 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
         centers32 = level_centers.astype(np.float32)
         record = {
             "sigma_normalised": sigma, "kernel": kernel, "kernel_rule": kernel_rule, "count": int(len(level_centers)),
-            "surface_centers": int(len(on_surface)), "offset_normalised": OFFSET * sigma,
+            "surface_centers": int(len(on_surface)), "offset_normalised": offset,
+            "offsets_left_out": int((~clear).sum()),
             "spacing_normalised": level_spacing, "far_centers": int(far.sum()),
             "region_centers": int(near_far.sum()), "reach_normalised": reach,
             "max_distance_before_normalised": float(distances.max()),

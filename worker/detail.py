@@ -34,6 +34,16 @@ FieldFunction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 Progress = Callable[[float, str], None]
 
 
+def plus_detail(field: FieldFunction, detail) -> FieldFunction:
+    """``field + detail`` as a field function (values and gradients summed); ``detail`` evaluates like DetailField."""
+    def summed(points: np.ndarray):
+        value, gradient = field(points)
+        detail_value, detail_gradient = detail.evaluate(points, gradient=True)
+        return value + detail_value, gradient + detail_gradient
+
+    return summed
+
+
 class SolverError(RuntimeError):
     """Conjugate gradients did not reach the requested residual."""
 

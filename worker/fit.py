@@ -160,15 +160,6 @@ def _onnx_field(session, value_session=None) -> detail_fit.FieldFunction:
     return field
 
 
-def _full_field(network_field, detail: DetailField) -> detail_fit.FieldFunction:
-    def field(points: np.ndarray):
-        value, gradient = network_field(points)
-        d_value, d_gradient = detail.evaluate(points, gradient=True)
-        return value + d_value, gradient + d_gradient
-
-    return field
-
-
 def _step_bound(detail, lipschitz_bound: float, under=None):
     """Lambda(points, radii): the service's rigorous bound on |grad F| over each ball (at most K).
 
@@ -324,7 +315,7 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
     starts = np.concatenate([
         sample_surface(mesh.trimesh, half, rng) + rng.normal(0.0, config.surface_noise, size=(half, 3)),
         rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(ZERO_SET_STARTS - half, 3))])
-    landed = detail_fit.project_to_zero_set(_full_field(network_field, detail), starts,
+    landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, detail), starts,
                                             tolerance=config.solver_tolerance, max_steps=120,
                                             step_bound=_step_bound(detail, bound, under=network_field))
     deviation, closest = mesh_closest_points(mesh.trimesh, landed.points[landed.converged])
@@ -615,7 +606,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     timer.start("quality")
     reporter.update("quality", 0.0, "against the input mesh")
     detail = detail_result.detail()
-    full_field = _full_field(network_field, detail)
+    full_field = detail_fit.plus_detail(network_field, detail)
     step_bound = _step_bound(detail, detail_result.lipschitz_bound)
     quality = quality_report(tm, full_field, network_field, detail, step_bound, rng,
                              samples=config.quality_samples, tolerance=config.solver_tolerance)
