@@ -127,6 +127,13 @@ def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str 
     return value
 
 
+def ball_samples(centre, radius: float, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) points uniform in the closed ball B(centre, radius)."""
+    directions = rng.normal(size=(count, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    return np.asarray(centre) + directions * radius * rng.uniform(0, 1, size=(count, 1)) ** (1 / 3)
+
+
 def two_level_detail(seed: int = 0):
     """A coarse level (40 centres, sigma 0.5) on a patch of the sphere under the bumpy fine level.
 

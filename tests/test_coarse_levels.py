@@ -21,7 +21,7 @@ from lipsdf.worker.coarse_levels import OFFSET, REGION_SPACINGS, SPACINGS_PER_SI
 from lipsdf.worker.export import onnx_session
 from lipsdf.worker.fit import Reporter, _onnx_field, fit_detail_field
 from lipsdf.worker.sampling import sample_surface
-from tests.service_fixtures import SPHERE_RADIUS, make_sphere_bundle, oracle_field, sphere_network
+from tests.service_fixtures import SPHERE_RADIUS, ball_samples, make_sphere_bundle, oracle_field, sphere_network
 
 SPIKE_HALF_ANGLE = 0.22  # radians around +z
 SPIKE_LENGTH = 0.42  # normalised units beyond the sphere
@@ -131,10 +131,8 @@ def test_every_bound_holds_under_dense_sampling(fits, tmp_path):
     balls, radii = points[inside][:80], rng.uniform(0.0, 0.05, size=80)
     bounds = detail.gradient_bound(balls, radii)
     for centre, radius, bound in zip(balls, radii, bounds):
-        directions = rng.normal(size=(400, 3))
-        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        samples = centre + directions * radius * rng.uniform(0, 1, size=(400, 1)) ** (1 / 3)
-        assert np.linalg.norm(detail.evaluate(samples, gradient=True)[1], axis=1).max() <= bound + 1e-9
+        gradients = detail.evaluate(ball_samples(centre, radius, 400, rng), gradient=True)[1]
+        assert np.linalg.norm(gradients, axis=1).max() <= bound + 1e-9
     # no sign change of F inside any ball the engine certifies zero-free
     bundle = make_sphere_bundle(tmp_path / "spiked", centers=centers, weights=weights, levels=levels)
     with ThreadPoolExecutor(1) as pool:
@@ -145,7 +143,5 @@ def test_every_bound_holds_under_dense_sampling(fits, tmp_path):
         radius = model.zero_free_radius(x, np.abs(value))
     assert (radius > 0).mean() > 0.9
     for point, v, r in zip(x, value, radius):
-        directions = rng.normal(size=(300, 3))
-        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        samples = point + directions * (r * rng.uniform(0, 1, size=(300, 1)) ** (1 / 3))
+        samples = ball_samples(point, r, 300, rng)
         assert (np.sign(oracle_field(samples, centers, weights, levels=levels)) == np.sign(v)).all()

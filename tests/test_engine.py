@@ -13,8 +13,8 @@ from lipsdf.service.core.detail import DetailField
 from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.kernels import MAX_ABS_DPHI
-from tests.service_fixtures import (SPHERE_RADIUS, bumpy_detail, make_sphere_bundle, oracle_field, sphere_network,
-                                    two_level_detail)
+from tests.service_fixtures import (SPHERE_RADIUS, ball_samples, bumpy_detail, make_sphere_bundle, oracle_field,
+                                    sphere_network, two_level_detail)
 
 CENTER = np.array([1.0, -2.0, 0.5])
 SCALE = 2.0
@@ -460,10 +460,7 @@ def test_levels_add_up_and_their_bounds_hold_on_every_ball():
     np.testing.assert_allclose(support_free[reaches], exact_free[:60][reaches], atol=1e-6)
     assert (exact_free[:60][~reaches] >= radii[~reaches] - 1e-9).all()
     for centre, radius, bound in zip(balls, radii, bounds):
-        directions = rng.normal(size=(500, 3))
-        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        samples = centre + directions * radius * rng.uniform(0, 1, size=(500, 1)) ** (1 / 3)
-        _, gradients = field.evaluate(samples, gradient=True)
+        _, gradients = field.evaluate(ball_samples(centre, radius, 500, rng), gradient=True)
         assert np.linalg.norm(gradients, axis=1).max() <= bound + 1e-12
 
 

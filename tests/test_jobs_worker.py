@@ -69,8 +69,6 @@ def test_a_job_follows_the_stages_to_a_queryable_model(embedded, mesh):
     assert {"training", "quality"} <= set(observed)
     messages = [body["message"] or "" for body in seen]
     assert not any(".tmp-" in message or str(store) in message for message in messages), "no internal paths"
-    epochs = [body["message"] for body in seen if re.match(r"epoch \d+/", body["message"] or "")]
-    assert epochs and all(re.search(r"\(lambda [\d.e+]+, phase \d/3\)", message) for message in epochs), epochs
     assert final["device"] == "cpu" and set(final["timings_s"]) == set(STAGES)
     assert final["started"] and final["finished"] and final["attempts"] == 1 and final["error"] is None
 

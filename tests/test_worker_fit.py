@@ -1,5 +1,7 @@
 """End-to-end tiny fits of procedural meshes: the detail field, K, pruning, partial fields."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -33,18 +35,29 @@ def _fields(bundle):
 def torus_fit(tmp_path_factory):
     mesh = procedural_mesh("torus")
     stages = []
-    reporter = Reporter(lambda stage, fraction, overall, message: stages.append((stage, overall)))
+    reporter = Reporter(lambda stage, fraction, overall, message: stages.append((stage, overall, message)))
     result = fit_mesh(mesh, tmp_path_factory.mktemp("fits") / "torus", TINY.replace(preview=True), reporter=reporter)
     return mesh, result.bundle, stages
 
 
 def test_progress_covers_every_stage_and_never_decreases(torus_fit):
     _, _, stages = torus_fit
-    names = [stage for stage, _ in stages]
+    names = [stage for stage, _, _ in stages]
     for stage in ("sampling", "labelling", "training", "exporting", "detail", "quality", "writing"):
         assert stage in names
-    overall = [value for _, value in stages]
+    overall = [value for _, value, _ in stages]
     assert overall == sorted(overall) and overall[-1] == pytest.approx(1.0)
+
+
+def test_progress_messages_name_the_lambda_phase_and_no_path(torus_fit, tmp_path):
+    _, bundle, stages = torus_fit
+    epochs = [message for stage, _, message in stages if stage == "training" and message.startswith("epoch ")]
+    assert len(epochs) == TINY.epochs
+    phases = [re.search(r"\(lambda ([\d.e+]+), phase (\d)/3\)", message) for message in epochs]
+    assert all(phases), epochs
+    assert [float(match.group(1)) for match in phases] == [TINY.lambdas[int(match.group(2)) - 1] for match in phases]
+    assert [int(match.group(2)) for match in phases] == sorted(int(match.group(2)) for match in phases)
+    assert not any(str(bundle.path.parent) in message or ".tmp-" in message for _, _, message in stages)
 
 
 def test_bundle_reads_back_and_records_the_fit(torus_fit, tmp_path):
