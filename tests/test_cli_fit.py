@@ -63,6 +63,8 @@ def test_bad_mesh_exits_1_with_one_line_and_writes_nothing(tmp_path, capsys, cas
         ["--device", "tpu"],
         ["--region-box", "1", "1", "1", "0", "0", "0"],
         ["--epochs", "many"],
+        ["--coarse-levels", "-1"],
+        ["--coarse-levels", "9"],
     ],
 )
 def test_bad_options_exit_2(tmp_path, capsys, sphere_file, options):
@@ -105,3 +107,15 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     assert bundle.manifest["fit"]["config"]["seed"] == 3
     assert np.isfinite(bundle.lipschitz_bound)
     assert (out / "preview.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
+    from lipsdf.service.core.fit_config import config_from_options
+    from lipsdf.worker.fit_cli import build_parser, config_from_args
+
+    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--coarse-levels", "0"])
+    assert config_from_args(args).coarse_levels == 0
+    assert config_from_options({"preset": "default"}).coarse_levels == 3
+    assert config_from_options({"preset": "paper"}).coarse_levels == 0
+    with pytest.raises(ValueError, match="coarse_levels"):
+        config_from_options({"coarse_levels": 2.5})
