@@ -97,6 +97,12 @@ def build_value_only_network(network: bytes) -> bytes:
     return pruned_model.SerializeToString()
 
 
+# Queries take points within this many normalised units (half the model's longest side) of its centre on
+# every axis: beyond it float32, which the network computes in, cannot hold the offset to the model
+# (1e6 model sizes: for a 1 cm part, 10 km), so there is no meaningful distance to give.
+MAX_REACH_NORMALISED = 1e6
+
+
 def check_array(values, columns: int, name: str) -> np.ndarray:
     """Validate a batch as a finite float64 ``(n, columns)`` array.
 
@@ -310,6 +316,17 @@ class SdfModel:
         return radius
 
     # -------------------------------------------------------------- helpers
+    def _check_reach(self, points: np.ndarray, name: str) -> np.ndarray:
+        """``points`` (world), refused with a clear limit when one lies beyond MAX_REACH_NORMALISED of the model."""
+        with np.errstate(over="ignore"):
+            offset = np.abs(self._to_normalised(points))
+        beyond = np.flatnonzero((offset > MAX_REACH_NORMALISED).any(axis=1))
+        if beyond.size:
+            limit = MAX_REACH_NORMALISED * self.scale
+            raise InvalidInput(f"{name}[{beyond[0]}] lies more than {limit:.6g} world units (10^6 model sizes) from "
+                               f"the model's centre on some axis; queries take points within that reach")
+        return points
+
     def _to_normalised(self, points: np.ndarray) -> np.ndarray:
         return (points - self.center) / self.scale
 
@@ -345,7 +362,7 @@ class SdfModel:
         distance : (n,) float64
           ``scale * F``, world units, negative inside.
         """
-        points = check_array(points, 3, "points")
+        points = self._check_reach(check_array(points, 3, "points"), "points")
 
         def run(chunk):
             return (self.field(self._to_normalised(chunk)) * self.scale,)
@@ -367,7 +384,7 @@ class SdfModel:
         gradient : (n, 3) float64
           ``grad F`` (unit-free: the same in world and normalised units).
         """
-        points = check_array(points, 3, "points")
+        points = self._check_reach(check_array(points, 3, "points"), "points")
 
         def run(chunk):
             value, grad = self.field(self._to_normalised(chunk), gradient=True)
@@ -403,7 +420,7 @@ class SdfModel:
         converged : (n,) bool
           ``|F(closest)| <= tolerance``.
         """
-        points = check_array(points, 3, "points")
+        points = self._check_reach(check_array(points, 3, "points"), "points")
         iterations = _iterations_option(max_iterations)
         tolerance = _positive_option(tolerance, "tolerance")
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
@@ -481,14 +498,17 @@ class SdfModel:
         normals : (n, 3) float64
           Unit ``grad F`` at the hit; NaN rows for misses.
         """
-        origins = check_array(origins, 3, "origins")
+        origins = self._check_reach(check_array(origins, 3, "origins"), "origins")
         directions = check_array(directions, 3, "directions")
         if origins.shape != directions.shape:
             raise InvalidInput(f"origins and directions must have the same shape, got {origins.shape} "
                                f"and {directions.shape}")
-        lengths = np.linalg.norm(directions, axis=1)
-        if (lengths == 0.0).any():
+        # scaled first, so that a direction of huge components has a finite length
+        largest = np.abs(directions).max(axis=1, initial=0.0)
+        if (largest == 0.0).any():
             raise InvalidInput("directions must have non-zero length")
+        directions = directions / largest[:, None]
+        lengths = np.linalg.norm(directions, axis=1)
         max_distance = _positive_option(max_distance, "max_distance")
         tolerance = _positive_option(tolerance, "tolerance")
         t_max = math.inf if max_distance is None else max_distance / self.scale
@@ -673,6 +693,7 @@ class SdfModel:
           ``Lambda``: bound on ``|grad F|`` on the ball).
         """
         spheres = check_array(spheres, 4, "spheres")
+        self._check_reach(spheres[:, :3], "spheres")
         if (spheres[:, 3] < 0.0).any():
             raise InvalidInput("sphere radii must be non-negative")
 
