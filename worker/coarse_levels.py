@@ -51,8 +51,6 @@ from . import detail as detail_fit
 from .quality import mesh_closest_faces, signed_mesh_distance
 from .sampling import thin_to_cells
 
-# Fewer far centres than this: not worth a level (their region is a few centres wide).
-MIN_FAR_CENTERS = 1
 # A coarse level's centres reach this many of its spacings beyond the far centres, so that its
 # correction tapers off over the surface around them rather than at their edge.
 REGION_SPACINGS = 2.0
@@ -83,17 +81,12 @@ class CoarseLevels:
     """The coarse levels, the field they leave for the finest level, and the fine centres' distances to it."""
 
     levels: list[CoarseLevel]
-    field: detail_fit.FieldFunction  # f + the levels (with .values; .step_bound and .detail when levels exist)
+    field: detail_fit.FieldFunction  # f + the levels (with .values, and .step_bound when levels exist)
     distances: np.ndarray  # (N,) the fine centres' distances to that field's zero set
-    reach: float  # the distance the finest level covers at its smallest support
-
-    @property
-    def detail(self) -> MultilevelDetail | None:
-        return getattr(self.field, "detail", None)
 
 
 def residual_field(network_field: detail_fit.FieldFunction, levels: list[CoarseLevel]) -> detail_fit.FieldFunction:
-    """``f + d_0 + ... `` as a field function, with ``.values``, ``.step_bound`` and ``.detail``.
+    """``f + d_0 + ... `` as a field function, with ``.values`` and ``.step_bound``.
 
     ``.step_bound(points, radii)`` bounds ``|grad|`` on each ball (1 for f plus
     the levels' rigorous bounds), for safe projection steps. Without levels it
@@ -105,7 +98,6 @@ def residual_field(network_field: detail_fit.FieldFunction, levels: list[CoarseL
     field = detail_fit.plus_detail(network_field, detail)
     field.values = lambda points: network_field.values(points) + detail.evaluate(points)
     field.step_bound = lambda points, radii: 1.0 + detail.gradient_bound(points, radii)
-    field.detail = detail
     return field
 
 
@@ -153,10 +145,10 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
     levels: list[CoarseLevel] = []
     field = network_field
     if config.min_support_spacing <= 0.0:
-        return CoarseLevels(levels, field, distances, reach)
+        return CoarseLevels(levels, field, distances)
     for number in range(config.coarse_levels):
         far = distances > reach
-        if far.sum() < MIN_FAR_CENTERS:
+        if not far.any():
             break
         sigma = config.support_scale * float(distances[far].max())
         cell = sigma / SPACINGS_PER_SIGMA
@@ -209,4 +201,4 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
         record["reprojected"] = int(len(affected))
         record["max_distance_after_normalised"] = float(distances.max())
         record["far_after"] = int((distances > reach).sum())
-    return CoarseLevels(levels, field, distances, reach)
+    return CoarseLevels(levels, field, distances)

@@ -29,7 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from lipsdf.service.core.errors import InvalidInput, ModelUnavailable, PayloadTooLarge
 
 from .metrics import record_points
-from .transport import limited_stream
+from .transport import read_body
 
 router = APIRouter(prefix="/v2", tags=["Open Inference Protocol (KServe v2)"])
 
@@ -56,7 +56,7 @@ def model_metadata(model_id: str) -> dict:
     }
 
 
-def _split_body(body: bytes, header_length: str | None) -> tuple[dict, memoryview]:
+def _split_body(body: bytes | bytearray, header_length: str | None) -> tuple[dict, memoryview]:
     """The JSON header and the binary section of an inference request."""
     if header_length is None:
         size = len(body)
@@ -68,7 +68,7 @@ def _split_body(body: bytes, header_length: str | None) -> tuple[dict, memoryvie
         if not 0 <= size <= len(body):
             raise InvalidInput(f"{HEADER_LENGTH} {size} does not fit the {len(body)}-byte body")
     try:
-        header = json.loads(bytes(body[:size]))
+        header = json.loads(body[:size])
     except (ValueError, UnicodeDecodeError) as exc:
         raise InvalidInput(f"inference header is not valid JSON ({exc})") from None
     if not isinstance(header, dict):
@@ -197,10 +197,8 @@ async def model_ready(model_id: str, request: Request) -> Response:
 async def model_infer(model_id: str, request: Request) -> Response:
     store, settings = request.app.state.store, request.app.state.settings
     await run_in_threadpool(store.manifest, model_id)  # 404 before reading the body
-    body = bytearray()
-    async for chunk in limited_stream(request, settings.max_request_bytes):
-        body += chunk
-    header, binary = _split_body(bytes(body), request.headers.get(HEADER_LENGTH))
+    body = await read_body(request, settings.max_request_bytes)
+    header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
     points = parse_points(header, binary, settings.max_points)
     wanted = requested_outputs(header)
     model = await run_in_threadpool(store.get_model, model_id)

@@ -64,11 +64,17 @@ async def limited_stream(request: Request, limit: int) -> AsyncIterator[bytes]:
         yield chunk
 
 
-async def read_json(request: Request, limit: int) -> dict:
-    """Parse a JSON object body of at most ``limit`` bytes (parsed off the event loop)."""
+async def read_body(request: Request, limit: int) -> bytearray:
+    """The whole body, refusing (413) more than ``limit`` bytes."""
     body = bytearray()
     async for chunk in limited_stream(request, limit):
         body += chunk
+    return body
+
+
+async def read_json(request: Request, limit: int) -> dict:
+    """Parse a JSON object body of at most ``limit`` bytes (parsed off the event loop)."""
+    body = await read_body(request, limit)
     try:
         payload = await run_in_threadpool(json.loads, body)
     except (ValueError, UnicodeDecodeError) as exc:

@@ -63,13 +63,12 @@ class MultilevelDetail:
         self.sigma = max(level.sigma for level in levels)
         # the finest level's, which sets the cost of a lookup ball
         self.finest_sigma = levels[-1].sigma
-        self.kernel = levels[-1].kernel
         self._used = [field for field in self.fields if field.count]
 
     @property
     def centers(self) -> np.ndarray:
         """(N, 3) float64: every centre (in the lookup's order, not the bundle's)."""
-        return np.concatenate([field.centers for field in self.fields]) if self.fields else np.zeros((0, 3))
+        return np.concatenate([field.centers for field in self.fields])
 
     def evaluate(self, points, gradient: bool = False):
         """``d(x)`` (and ``grad d(x)``): the sum over levels; see :meth:`DetailField.evaluate`."""
@@ -177,8 +176,3 @@ class MultilevelDetail:
                 support_free = np.minimum(support_free, np.where(np.isfinite(nearest),
                                                                  np.maximum(nearest - field.sigma, 0.0), np.inf))
         return bounds, support_free, terms
-
-    def describe(self) -> list[dict]:
-        """Per level: sigma, kernel and centre count, for summaries and pictures."""
-        return [{"sigma_normalised": level.sigma, "kernel": level.kernel, "count": level.count}
-                for level in self.levels]
