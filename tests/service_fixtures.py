@@ -187,3 +187,29 @@ def npy_bytes(array) -> bytes:
 def read_npz(data: bytes) -> dict:
     with np.load(io.BytesIO(data), allow_pickle=False) as archive:
         return {name: archive[name] for name in archive.files}
+
+
+BUMPY_KINDS = ("quadratic", "wendland-c2", "two levels")
+
+
+def bumpy_model(kind: str, directory, executor, center, scale, **engine_options):
+    """A sphere with a random signed detail field (one level of ``kind``'s kernel, or two levels): (model, oracle).
+
+    ``oracle(points_world)`` is the exact F in world units.
+    """
+    from lipsdf.service.core.engine import EngineConfig, SdfModel
+
+    if kind == "two levels":
+        centers, weights, levels = two_level_detail()
+    else:
+        centers, weights, sigma = bumpy_detail()
+        levels = [(sigma, kind, len(weights))]
+    bundle = make_sphere_bundle(directory / "bumpy", center=center, scale=scale,
+                                centers=centers, weights=weights, levels=levels)
+    model = SdfModel(bundle, executor, EngineConfig(chunk_points=128, **engine_options))
+
+    def oracle(points_world):
+        x = (np.asarray(points_world) - center) / scale
+        return scale * oracle_field(x, centers, weights, levels=levels)
+
+    return model, oracle

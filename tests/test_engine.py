@@ -13,8 +13,8 @@ from lipsdf.service.core.detail import DetailField
 from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.kernels import MAX_ABS_DPHI
-from tests.service_fixtures import (SPHERE_RADIUS, ball_samples, bumpy_detail, make_sphere_bundle, oracle_field,
-                                    sphere_network, two_level_detail)
+from tests.service_fixtures import (BUMPY_KINDS, SPHERE_RADIUS, ball_samples, bumpy_detail, bumpy_model,
+                                    make_sphere_bundle, oracle_field, sphere_network, two_level_detail)
 
 CENTER = np.array([1.0, -2.0, 0.5])
 SCALE = 2.0
@@ -34,23 +34,10 @@ def plain(tmp_path_factory, executor):
     return SdfModel(bundle, executor, EngineConfig(chunk_points=64))
 
 
-@pytest.fixture(scope="module", params=["quadratic", "wendland-c2", "two levels"])
+@pytest.fixture(scope="module", params=BUMPY_KINDS)
 def bumpy(request, tmp_path_factory, executor):
-    """Sphere with a random signed detail field (one level of each kernel, or two levels): (model, oracle)."""
-    if request.param == "two levels":
-        centers, weights, levels = two_level_detail()
-    else:
-        centers, weights, sigma = bumpy_detail()
-        levels = [(sigma, request.param, len(weights))]
-    bundle = make_sphere_bundle(tmp_path_factory.mktemp("bumpy") / "bumpy", center=CENTER, scale=SCALE,
-                                centers=centers, weights=weights, levels=levels)
-    model = SdfModel(bundle, executor, EngineConfig(chunk_points=128))
-
-    def oracle(points_world):
-        x = (np.asarray(points_world) - CENTER) / SCALE
-        return SCALE * oracle_field(x, centers, weights, levels=levels)
-
-    return model, oracle
+    """Sphere with a random signed detail field: (model, oracle)."""
+    return bumpy_model(request.param, tmp_path_factory.mktemp("bumpy"), executor, CENTER, SCALE)
 
 
 def random_points(rng, n, spread=1.6):
@@ -413,24 +400,6 @@ def test_nearest_center_lower_bound_never_exceeds_the_distance():
     assert (lower <= exact + 1e-12).all() and (lower >= 0).all()
     far = exact > 0.5
     assert np.median(lower[far] / exact[far]) > 0.8  # it is a useful bound, not just zero
-
-
-def test_far_field_radius_certifies_empty_balls_without_the_network(bumpy):
-    model, oracle = bumpy
-    rng = np.random.default_rng(16)
-    x = rng.uniform(model._domain_lo, model._domain_hi, size=(3000, 3))
-    radius, sign = model.far_field_radius(x)
-    certified = radius > 0
-    assert certified.mean() > 0.3
-    value = oracle(CENTER + SCALE * x) / SCALE
-    assert (radius <= np.abs(value) + 1e-12).all()
-    assert (sign[certified] == np.sign(value[certified])).all()
-    assert not model.detail.support_mask(x[certified]).any()
-    directions = rng.normal(size=(300, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    for point, r, s in zip(x[certified][:300], radius[certified][:300], sign[certified][:300]):
-        samples = point + directions * r * rng.uniform(0, 1, size=(300, 1)) ** (1 / 3)
-        assert (np.sign(oracle(CENTER + SCALE * samples)) == s).all()
 
 
 # ------------------------------------------------------------------ detail field in levels

@@ -44,6 +44,26 @@ def winding_inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     return igl.fast_winding_number(vertices, faces, query) >= 0.5
 
 
+def separating_surface_points(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator, *,
+                              offset: float = 2e-3) -> np.ndarray:
+    """Area-uniform surface points where the mesh separates inside from outside.
+
+    A point is kept when the winding-number label differs ``offset`` to either
+    side along its face normal; on an open or non-manifold mesh this drops the
+    sheets that bound nothing (f need not vanish there), on a closed one it
+    keeps nearly all.
+
+    Returns
+    -------
+    points : (k, 3) float64, k <= count
+    """
+    points, faces = trimesh.sample.sample_surface(mesh, int(count), seed=rng)
+    normals = mesh.face_normals[faces]
+    ahead = winding_inside(mesh, points + offset * normals)
+    behind = winding_inside(mesh, points - offset * normals)
+    return np.asarray(points[ahead != behind], dtype=np.float64)
+
+
 def draw_training_points(
     mesh: trimesh.Trimesh,
     count: int,

@@ -45,6 +45,15 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def surface_loss(values: torch.Tensor, hinge_weight: float, weight: float) -> torch.Tensor:
+    """``weight * lambda * mean |f|`` on surface samples: pulls f's zero set onto the mesh.
+
+    Scaled with the hinge weight so that it keeps the same share of the loss
+    in every lambda phase (the hinge is what moves the zero set).
+    """
+    return (weight * hinge_weight) * values.abs().mean()
+
+
 def make_optimizers(model: LipschitzSDF, config: FitConfig) -> list[torch.optim.Optimizer]:
     """Muon (batched over the ten equal-shaped matrices) for the SLL weights, AdamW for everything else."""
     matrices = [layer.weight for layer in model.layers]
@@ -78,6 +87,7 @@ def train_network(
     config: FitConfig,
     *,
     device: torch.device,
+    surface: np.ndarray | None = None,
     on_epoch: Callable[[int, float], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> tuple[LipschitzSDF, TrainHistory]:
@@ -89,6 +99,10 @@ def train_network(
       Normalised sample positions.
     labels : (m,) float32
       -1 inside, +1 outside.
+    surface : (s, 3) float32, optional
+      Normalised points on the mesh where it separates inside from outside; with
+      ``config.surface_weight`` > 0, every step adds :func:`surface_loss` on
+      ``config.batch_size // 4`` of them.
     on_epoch : callable, optional
       Called as ``on_epoch(epoch_index, mean_loss)`` after every epoch.
     should_stop : callable, optional
@@ -101,6 +115,10 @@ def train_network(
     inputs = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)).to(device)
     targets = torch.from_numpy(np.ascontiguousarray(labels, dtype=np.float32)).to(device)
     count = inputs.shape[0]
+    use_surface = surface is not None and len(surface) > 0 and config.surface_weight > 0.0
+    surface_points = (torch.from_numpy(np.ascontiguousarray(surface, dtype=np.float32)).to(device)
+                      if use_surface else None)
+    surface_batch = max(1, config.batch_size // 4)
     steps_per_epoch = math.ceil(count / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     shuffler = torch.Generator(device="cpu").manual_seed(config.seed)
@@ -124,6 +142,11 @@ def train_network(
             with autocast:
                 values = model(inputs[batch])
             loss = hkr_loss(values.float(), targets[batch], config.margin, hinge_weight)
+            if use_surface:
+                picks = torch.randint(len(surface_points), (surface_batch,), generator=shuffler).to(device)
+                with autocast:
+                    on_surface = model(surface_points[picks])
+                loss = loss + surface_loss(on_surface.float(), hinge_weight, config.surface_weight)
             for opt in optimizers:
                 opt.zero_grad(set_to_none=True)
             loss.backward()

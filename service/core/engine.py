@@ -32,6 +32,8 @@ import numpy as np
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .multilevel import MultilevelDetail
 from .errors import InvalidInput
+from .zero_set_cover import LEVELS as COVER_LEVELS
+from .zero_set_cover import ZeroSetCover, build_cover
 
 # Closest point: default iteration cap and tolerance on |F| (normalised units,
 # about 100x the float32 rounding of the network near unit coordinates).
@@ -53,14 +55,9 @@ BISECTION_STEPS = 40
 # otherwise the ray falls back to one certified step.
 RAY_OVERRELAXATION = 1.9  # the largest factor tried
 RAY_RELAX_MARGIN = 0.9
-# Far-field pre-march: f sampled once per model at the centres of a grid with
-# this many cells along the domain's longest side. A ray first advances by the
-# certified radius |f(cell centre)| - |x - cell centre| (1-Lipschitz f, outside
-# the support) without evaluating the network, while that radius exceeds this
-# many cell sides.
-COARSE_FIELD_CELLS = 64
-COARSE_MIN_STEP_CELLS = 0.5
-COARSE_MAX_STEPS = 64
+# Skips through certified-free leaves of the zero-set cover per ray, at most
+# (a ray crosses a few dozen leaves from one crossed region to the next).
+COVER_MAX_SKIPS = 512
 # Hits are searched in the model's domain: the box around the mesh bounds
 # (or [-1, 1]^3 and the centres) padded by this much plus sigma, normalised.
 DOMAIN_PADDING = 0.1
@@ -165,12 +162,21 @@ class EngineConfig:
       whose per-iteration overhead favours larger chunks.
     detail_index : str
       ``"grid"`` or ``"kdtree"`` (see ``DetailField``).
+    zero_set_cover : bool
+      Let raycast and clearance skip certified-free space with the model's
+      :class:`ZeroSetCover` (built on their first call); off, they certify
+      every step and sphere with the network (the reference behaviour).
+    cover_levels : int
+      Depth of the cover, root included (finest cells: the domain's longest
+      side / (16 * 2^(levels - 1))); each level costs about 4x the last to build.
     """
 
     onnx_threads: int = 1
     chunk_points: int = 1024
     march_chunk_points: int = 8192
     detail_index: str = "grid"
+    zero_set_cover: bool = True
+    cover_levels: int = COVER_LEVELS
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -225,8 +231,10 @@ class SdfModel:
         self._value_session = ort.InferenceSession(build_value_only_network(bundle.network), options,
                                                    providers=providers)
         self._domain_lo, self._domain_hi = self._domain_box(bundle)
-        self._coarse_field = None  # (lo, cell, dims, f at cell centres), built by the first raycast
-        self._coarse_lock = threading.Lock()
+        self._use_cover = bool(config.zero_set_cover)
+        self._cover_levels = max(1, int(config.cover_levels))
+        self._cover = None  # ZeroSetCover, built by the first query that needs it
+        self._cover_lock = threading.Lock()
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -514,9 +522,10 @@ class SdfModel:
         t_max = math.inf if max_distance is None else max_distance / self.scale
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
         units = directions / lengths[:, None]
+        cover = self.zero_set_cover() if self._use_cover else None
 
         def run(o, u):
-            hit, t, x = self._raycast_normalised(self._to_normalised(o), u, t_max, tol)
+            hit, t, x = self._raycast_normalised(self._to_normalised(o), u, t_max, tol, cover)
             normals = np.full((len(o), 3), np.nan)
             points = np.full((len(o), 3), np.nan)
             if hit.any():
@@ -541,90 +550,97 @@ class SdfModel:
         t_exit = np.minimum(far.min(axis=1), t_max)
         return t_enter, t_exit
 
-    def _coarse(self):
-        with self._coarse_lock:
-            if self._coarse_field is None:
-                lo, hi = self._domain_lo, self._domain_hi
-                cell = float(np.max(hi - lo)) / COARSE_FIELD_CELLS
-                dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
-                axes = [lo[i] + (np.arange(dims[i]) + 0.5) * cell for i in range(3)]
-                nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-                values = np.concatenate([self._network(nodes[start:start + self._chunk_points], False)
-                                         for start in range(0, len(nodes), self._chunk_points)])
-                self._coarse_field = (lo, cell, dims, values.reshape(tuple(dims)))
-            return self._coarse_field
+    def zero_set_cover(self) -> ZeroSetCover:
+        """The model's :class:`ZeroSetCover`, built on first use (once per loaded model, on the executor).
 
-    def far_field_radius(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A zero-free radius and the sign of F at each point, without evaluating the network.
-
-        For x outside the detail support, ``F = f`` on ``B(x, a)`` (``a`` the
-        support-free radius) and, f being 1-Lipschitz, ``|f(x)| >= |f(c)| -
-        |x - c| = L`` for the centre c of x's coarse cell; so ``B(x, min(L, a))``
-        holds no zero and F has the sign of ``f(c)`` there.
-
-        Parameters
-        ----------
-        x : (m, 3) float
-          Normalised points.
-
-        Returns
-        -------
-        radius : (m,) float64
-          Normalised units; 0 where nothing is certified.
-        sign : (m,) float64
-          Sign of F where ``radius > 0``.
+        Call it from a thread that is not one of the executor's (the queries
+        do, before they split into chunks).
         """
-        lo, cell, dims, values = self._coarse()
-        index = np.floor((x - lo) / cell).astype(np.int64)
-        inside = np.all((index >= 0) & (index < dims), axis=1)
-        index = np.clip(index, 0, dims - 1)
-        at_node = values[index[:, 0], index[:, 1], index[:, 2]]
-        bound = np.abs(at_node) - np.linalg.norm(x - (lo + (index + 0.5) * cell), axis=1)
-        if self.detail.count:
-            bound = np.minimum(bound, self.detail.support_distance_lower_bound(x))
-        radius = np.where(inside & (bound > 0.0), bound, 0.0)
-        return radius, np.sign(at_node)
+        with self._cover_lock:
+            if self._cover is None:
+                def value(x):
+                    return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
 
-    def _pre_march(self, o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray) -> np.ndarray:
-        """Advance rays through empty space by far-field radii; ``t`` beyond ``t_exit`` means a miss."""
-        cell = self._coarse()[1]
-        moving = np.flatnonzero(t <= t_exit)
-        for _ in range(COARSE_MAX_STEPS):
-            if moving.size == 0:
-                break
-            radius, _ = self.far_field_radius(o[moving] + t[moving, None] * u[moving])
-            far = radius > COARSE_MIN_STEP_CELLS * cell
-            moving = moving[far]
-            t[moving] += radius[far]
-            moving = moving[t[moving] <= t_exit[moving]]
-        return t
+                def radius(x, abs_value):
+                    return self._map_chunks(lambda chunk, v: (self.zero_free_radius(chunk, v),), x, abs_value)[0]
 
-    def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float):
+                self._cover = build_cover(self._domain_lo, self._domain_hi, value, radius, levels=self._cover_levels)
+            return self._cover
+
+    def _skip_free(self, cover: ZeroSetCover, o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray,
+                   rays: np.ndarray) -> np.ndarray:
+        """Advance ``rays`` through certified-free leaves of the cover without evaluating F.
+
+        From a point of a free leaf, the ray runs in the leaf up to its exit
+        and then at most the leaf's bound from it, all of it farther from the
+        zero set than zero; it stops at the first possibly crossed leaf (or
+        beyond ``t_exit``). Returns the rays that moved.
+        """
+        moved = np.zeros(len(t), dtype=bool)
+        moving = rays[t[rays] <= t_exit[rays]]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            for _ in range(COVER_MAX_SKIPS):
+                if moving.size == 0:
+                    break
+                leaves = cover.locate(o[moving] + t[moving, None] * u[moving])
+                moving, leaves_free = moving[leaves.free], np.flatnonzero(leaves.free)
+                if moving.size == 0:
+                    break
+                direction = u[moving]
+                wall = np.where(direction > 0.0, leaves.upper[leaves_free], leaves.lower[leaves_free])
+                to_wall = np.where(direction != 0.0, (wall - o[moving]) / direction, np.inf).min(axis=1)
+                ahead = to_wall + leaves.bound[leaves_free]
+                progress = ahead > t[moving]
+                moving = moving[progress]
+                t[moving] = ahead[progress]
+                moved[moving] = True
+                moving = moving[t[moving] <= t_exit[moving]]
+        return moved
+
+    def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float,
+                            cover: ZeroSetCover | None = None):
         """March each ray from its domain entry; (hit, t, point), normalised.
 
         Invariant: the segment from the entry to ``t`` holds no zero of F.
         A candidate ``t + omega * radius`` is accepted when the zero-free balls
         around ``t`` and around the candidate overlap (so they cover the
         segment) and F keeps its sign; a plain step (``omega = 1``) lies in the
-        first ball and is always safe.
+        first ball and is always safe. With a ``cover``, rays cross its
+        certified-free leaves without evaluating F (:meth:`_skip_free`), at
+        the start and after every step that lands in one.
         """
         n = len(o)
         t, t_exit = self._ray_domain(o, u, t_max)
-        t = self._pre_march(o, u, t, t_exit)
+        if cover is not None:
+            self._skip_free(cover, o, u, t, t_exit, np.arange(n))
         hit = np.zeros(n, dtype=bool)
         active = t <= t_exit
         value = np.full(n, np.nan)
         radius = np.zeros(n)
         relax = np.full(n, RAY_OVERRELAXATION)
-        start = np.flatnonzero(active)
-        x = o[start] + t[start, None] * u[start]
-        value[start] = self.field(x)
-        radius[start] = self.zero_free_radius(x, np.abs(value[start]))
-        start_sign = np.sign(value)
-        close = np.abs(value[start]) <= tol
-        hit[start[close]] = True
-        active[start[close]] = False
+        start_sign = np.zeros(n)
+        # rays whose value and radius at t are still to be computed (at the start, after a skip)
+        fresh = active.copy()
+        behind = t.copy()  # the last t whose F was seen, for a skip that rounding carried across
         for _ in range(MAX_RAY_STEPS):
+            idx = np.flatnonzero(fresh & active)
+            if idx.size:
+                x = o[idx] + t[idx, None] * u[idx]
+                value[idx] = self.field(x)
+                radius[idx] = self.zero_free_radius(x, np.abs(value[idx]))
+                relax[idx] = RAY_OVERRELAXATION
+                first = start_sign[idx] == 0.0
+                start_sign[idx[first]] = np.sign(value[idx[first]])
+                flipped = ~first & (np.sign(value[idx]) != start_sign[idx])
+                if flipped.any():
+                    rays = idx[flipped]
+                    t[rays] = self._bisect_crossing(o[rays], u[rays], behind[rays], t[rays], start_sign[rays])
+                    hit[rays] = True
+                    active[rays] = False
+                close = np.abs(value[idx]) <= tol
+                hit[idx[close]] = True
+                active[idx[close]] = False
+                fresh[idx] = False
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 break
@@ -660,9 +676,15 @@ class SdfModel:
             t[rays] = candidate[accept]
             value[rays] = new_value[accept]
             radius[rays] = new_radius[accept]
-            landed = rays[np.abs(new_value[accept]) <= tol]
-            hit[landed] = True
-            active[landed] = False
+            landed = np.abs(new_value[accept]) <= tol
+            hit[rays[landed]] = True
+            active[rays[landed]] = False
+            if cover is not None:
+                onward = rays[~landed]
+                behind[onward] = t[onward]
+                skipped = onward[self._skip_free(cover, o, u, t, t_exit, onward)[onward]]
+                fresh[skipped] = True
+                active[skipped] &= t[skipped] <= t_exit[skipped]
         return hit, t, o + t[:, None] * u
 
     def _bisect_crossing(self, o, u, t_near, t_far, start_sign):
@@ -688,27 +710,100 @@ class SdfModel:
           ``scale * F(centre) - radius``, world units (negative: the sphere
           reaches into the model, by this estimate).
         certified_free : (n,) bool
-          True only if F > 0 on the whole closed sphere, proven with
+          True only if F > 0 on the whole closed sphere, proven by the
+          zero-set cover (the centre lies in a certified-free leaf of positive
+          sign whose distance bound exceeds the radius) or with
           ``F(c) > min(r, a) + Lambda (r - a)_+`` (``a``: support-free radius,
-          ``Lambda``: bound on ``|grad F|`` on the ball).
+          ``Lambda``: bound on ``|grad F|`` on the ball). The cover can prove
+          a sphere free where ``F(c) <= r``: F underestimates the distance.
         """
-        spheres = check_array(spheres, 4, "spheres")
-        self._check_reach(spheres[:, :3], "spheres")
-        if (spheres[:, 3] < 0.0).any():
-            raise InvalidInput("sphere radii must be non-negative")
+        spheres = self._check_spheres(spheres)
+        cover = self.zero_set_cover() if self._use_cover else None
 
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
             radius = chunk[:, 3] / self.scale
             value = self.field(c)
-            return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value)
+            return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, cover)
 
         return self._map_chunks(run, spheres)
 
-    def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray) -> np.ndarray:
-        free = value > radius
-        idx = np.flatnonzero(free)
-        if idx.size == 0 or self.detail.count == 0:
+    def collision(self, spheres):
+        """Certified collision flags of spheres, without the exact clearance (for planners).
+
+        A sphere whose centre lies in a certified-free leaf of positive sign of
+        the zero-set cover, farther from the zero set than its radius, is
+        settled from the cover alone; the others are certified as in
+        :meth:`clearance`. The answer is the same flag as :meth:`clearance`
+        would give or a stronger one (more spheres proven free), never a weaker
+        guarantee.
+
+        Parameters
+        ----------
+        spheres : (n, 4) float
+          Centre (world) and radius (world units, >= 0).
+
+        Returns
+        -------
+        certified_free : (n,) bool
+          True only if F > 0 on the whole closed sphere.
+        margin : (n,) float64
+          World units, >= 0: a certified lower bound on the distance from the
+          sphere to the zero set of F where ``certified_free`` (it may be 0
+          there, when the proof leaves no room to spare), 0 elsewhere.
+        """
+        spheres = self._check_spheres(spheres)
+        cover = self.zero_set_cover() if self._use_cover else None
+
+        def run(chunk):
+            c = self._to_normalised(chunk[:, :3])
+            radius = chunk[:, 3] / self.scale
+            free = np.zeros(len(c), dtype=bool)
+            margin = np.zeros(len(c))
+            undecided = np.ones(len(c), dtype=bool)
+            if cover is not None:
+                leaves = cover.locate(c)
+                settled = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius)
+                free[settled] = True
+                margin[settled] = leaves.bound[settled] - radius[settled]
+                # a centre in a free leaf of negative sign is inside the model: no sphere there is free
+                undecided = ~settled & ~(leaves.free & (leaves.sign < 0.0))
+            rest = np.flatnonzero(undecided)
+            if rest.size:
+                value = self.field(c[rest])
+                proven = self._certify_free(c[rest], radius[rest], value, None)
+                free[rest] = proven
+                gap = self.zero_free_radius(c[rest], np.maximum(value, 0.0)) - radius[rest]
+                margin[rest] = np.where(proven, np.maximum(gap, 0.0), 0.0)
+            return free, margin * self.scale
+
+        return self._map_chunks(run, spheres)
+
+    def _check_spheres(self, spheres) -> np.ndarray:
+        spheres = check_array(spheres, 4, "spheres")
+        self._check_reach(spheres[:, :3], "spheres")
+        if (spheres[:, 3] < 0.0).any():
+            raise InvalidInput("sphere radii must be non-negative")
+        return spheres
+
+    def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray,
+                      cover: ZeroSetCover | None) -> np.ndarray:
+        """Which spheres ``B(c, radius)`` (normalised) are proven to hold only F > 0, given ``value = F(c)``.
+
+        Proven either by the cover (the centre in a positive free leaf whose
+        bound exceeds the radius) or by ``F(c) > min(r, a) + Lambda (r - a)_+``.
+        """
+        free = np.zeros(len(c), dtype=bool)
+        candidates = value > radius
+        if cover is not None and len(c):
+            leaves = cover.locate(c)
+            free = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius)
+            candidates &= ~free
+        idx = np.flatnonzero(candidates)
+        if idx.size == 0:
+            return free
+        free[idx] = True
+        if self.detail.count == 0:
             return free
         support_free = self.detail.support_distance(c[idx])
         reaches_support = radius[idx] > support_free

@@ -28,6 +28,7 @@ class FitConfig:
     lr_decay: float = 0.0  # share of the steps at the end over which both learning rates decay linearly
     margin: float = 0.01  # hKR hinge margin m (normalised units)
     lambdas: tuple[float, ...] = (10.0, 100.0, 1000.0)  # hKR hinge weight, one per equal share of the epochs
+    surface_weight: float = 0.0  # weight (x lambda) of mean |f| on separating surface samples in the loss: pulls f's zero set onto the mesh (0 = the paper's hKR only)
     bf16: bool = False  # bf16 autocast of matmuls on CPU (AMX) / CUDA
     # --- detail field (paper 3.2-3.4) ---
     centers: int = 100_000  # RBF centres sampled on the surface (in all, refinement included)
