@@ -211,6 +211,8 @@ def main(argv=None) -> int:
     bundle = read_bundle(args.bundle)
     executor = ThreadPoolExecutor(args.threads)
     model = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points))
+    # the same bundle with the zero-set cover off: the reference marcher and certificates, same process
+    without_cover = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, zero_set_cover=False))
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     Tensor = o3d.core.Tensor
     o3d_threads = args.threads  # Open3D uses all cores it is given; the machine has args.threads
@@ -229,10 +231,11 @@ def main(argv=None) -> int:
     # warm-up (numba, onnxruntime)
     model.gradient(near[:20000])
     model.closest_point(near[:2000])
-    # the first raycast of a model samples its far-field grid (about a second, once per loaded model)
-    model.raycast(near[:100], np.ones((100, 3)))
-
+    without_cover.raycast(near[:100], np.ones((100, 3)))
     report = {}
+    # the first raycast, clearance or collision of a loaded model builds its zero-set cover: timed here
+    cover, t_cover = timed(model.zero_set_cover)
+    report["cover"] = dict(cover.describe(), wall=t_cover)
     for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
         ours, t_value = timed(model.value, points)
         theirs, t_o3d = timed(scene.compute_signed_distance, Tensor(points32))
@@ -261,6 +264,8 @@ def main(argv=None) -> int:
     targets = rng.uniform(lo, hi, size=(args.rays, 3))
     units = (targets - origins) / np.linalg.norm(targets - origins, axis=1, keepdims=True)
     (hit, t, _, _), t_ray = timed(model.raycast, origins, units)
+    (hit_ref, t_ref, _, _), t_ray_ref = timed(without_cover.raycast, origins, units)
+    both_ref = hit & hit_ref
     answer, t_o3d_ray = timed(scene.cast_rays, Tensor(np.hstack([origins, units]).astype(np.float32)))
     t_o3d = answer["t_hit"].numpy().astype(np.float64)
     o3d_hit = np.isfinite(t_o3d)
@@ -268,13 +273,27 @@ def main(argv=None) -> int:
     tolerance = 1e-3 * bundle.scale
     overshoot = np.mean(t[both] > t_o3d[both] + tolerance) if both.any() else 0.0
     report["raycast"] = dict(ours=len(origins) / t_ray, o3d=len(origins) / t_o3d_ray,
+                             without_cover=len(origins) / t_ray_ref, same_hits=np.mean(hit == hit_ref),
+                             dt_max=np.abs(t[both_ref] - t_ref[both_ref]).max() / bundle.scale if both_ref.any() else 0,
                              agreement=np.mean(hit == o3d_hit), overshoot=overshoot,
                              t_err_median=np.median(np.abs(t[both] - t_o3d[both])) / bundle.scale if both.any() else 0)
 
-    # clearance
-    spheres = np.column_stack([uniform, rng.uniform(0, 0.05 * bundle.scale, size=len(uniform))])
+    # clearance, the robotics mix (issue 13): half uniform in the padded box, half surface samples + N(0, 0.02^2),
+    # radii uniform in [0.01, 0.05] (normalised)
+    half = len(uniform) // 2
+    mix = np.vstack([uniform[:half], surface_samples(vertices, triangles, len(uniform) - half, rng)
+                     + rng.normal(scale=0.02 * bundle.scale, size=(len(uniform) - half, 3))])
+    spheres = np.column_stack([mix, rng.uniform(0.01, 0.05, size=len(mix)) * bundle.scale])
     (_, free), t_clear = timed(model.clearance, spheres)
-    report["clearance"] = dict(ours=rate(len(spheres), t_clear), free=np.mean(free))
+    (_, free_ref), t_clear_ref = timed(without_cover.clearance, spheres)
+    (flags, margin), t_collision = timed(model.collision, spheres)
+    exact, t_o3d_sdf = timed(scene.compute_signed_distance, Tensor(mix.astype(np.float32)))
+    truly_free = exact.numpy() > spheres[:, 3]
+    report["clearance"] = dict(ours=rate(len(spheres), t_clear), without_cover=rate(len(spheres), t_clear_ref),
+                               collision=rate(len(spheres), t_collision), o3d=rate(len(spheres), t_o3d_sdf),
+                               violations=int((free & ~truly_free).sum() + (flags & ~truly_free).sum()),
+                               certified=np.mean(free[truly_free]), certified_ref=np.mean(free_ref[truly_free]),
+                               same_flags=bool(np.array_equal(flags, free)))
 
     # detail field: grid vs kd-tree baseline, single thread, on the normalised near points
     x_near = (near - bundle.center) / bundle.scale
@@ -332,6 +351,7 @@ def main(argv=None) -> int:
 def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, threads, o3d_version):
     u, n = report["uniform"], report["near"]
     cp, ray, det = report["closest"], report["raycast"], report["detail"]
+    cl, cv = report["clearance"], report["cover"]
 
     def ratio(a, b):
         return f"{a / b:.2f}x" if b else "-"
@@ -371,7 +391,14 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"| raycast | from a sphere around the box | {ray['ours'] / 1e3:.1f} k/s | "
         + (f"{http['raycast'] / 1e3:.1f} k/s ({http['raycast'] / ray['ours']:.0%})" if "raycast" in http else "-")
         + f" | {ray['o3d'] / 1e3:.1f} k/s | {ratio(ray['ours'], ray['o3d'])} |",
-        f"| clearance | uniform, r <= 0.05 scale | {report['clearance']['ours']:.3f} | - | - | - |",
+        f"| raycast, zero-set cover off (reference) | same rays | {ray['without_cover'] / 1e3:.1f} k/s | - | - | "
+        f"cover on: {ratio(ray['ours'], ray['without_cover'])} |",
+        f"| clearance | robotics mix | {cl['ours']:.3f} | - | {cl['o3d']:.3f} (signed distance) | "
+        f"{ratio(cl['ours'], cl['o3d'])} |",
+        f"| clearance, cover off (reference) | robotics mix | {cl['without_cover']:.3f} | - | - | "
+        f"cover on: {ratio(cl['ours'], cl['without_cover'])} |",
+        f"| collision (flags + margin) | robotics mix | {cl['collision']:.3f} | - | {cl['o3d']:.3f} | "
+        f"{ratio(cl['collision'], cl['o3d'])} |",
         "",
         "## Accuracy",
         "",
@@ -379,7 +406,15 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"(p99 distance {cp['gap_p99']:.2e}); {cp['converged']:.2%} converged.",
         f"- Raycast: first-hit agreement with Open3D {ray['agreement']:.2%}; overshoot (t beyond Open3D's by more "
         f"than 1e-3 normalised) {ray['overshoot']:.3%}; median |t - t_Open3D| {ray['t_err_median']:.2e} normalised.",
-        f"- Clearance: {report['clearance']['free']:.1%} of the uniform spheres certified free.",
+        f"- Clearance (robotics mix: half uniform in the padded box, half surface samples + N(0, 0.02^2), radii "
+        f"uniform in [0.01, 0.05], normalised): {cl['certified']:.1%} of the truly free spheres (Open3D signed "
+        f"distance > r) certified free with the cover, {cl['certified_ref']:.1%} without; violations (certified "
+        f"but not free) {cl['violations']}; collision flags equal clearance's: {cl['same_flags']}.",
+        f"- Raycast with the cover: hits equal the reference marcher's on {ray['same_hits']:.2%} of rays, largest "
+        f"|t - t_reference| {ray['dt_max']:.1e} normalised.",
+        f"- Zero-set cover: built in {cv['wall']:.2f} s, {cv['nodes']:,} nodes, {cv['free_leaves']:,} free and "
+        f"{cv['crossed_leaves']:,} possibly crossed leaves (finest cell {cv['finest_cell']:.4f} normalised), "
+        f"{cv['bytes'] / 2**20:.1f} MB.",
         *[f"- {note}" for note in notes],
         "",
         "## Detail field lookup (one thread, near-surface points, value and gradient)",

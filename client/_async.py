@@ -25,7 +25,7 @@ from ._base import (
     RequestSpec,
     Transport,
 )
-from .models import Clearance, ClosestPoints, Gradient, ModelSummary, RayHits, _JobBase, _ModelBase
+from .models import Clearance, ClosestPoints, Collision, Gradient, ModelSummary, RayHits, _JobBase, _ModelBase
 
 # Indirection so that tests can observe backoff without waiting.
 _sleep = asyncio.sleep
@@ -321,6 +321,25 @@ class AsyncModel(_ModelBase):
           does not touch the model.
         """
         return await self._query("clearance", _base.sphere_rows(centers, radii))
+
+    async def collision(self, centers: Any, radii: Any) -> Collision:
+        """Certified collision flags of spheres, without the exact clearance (faster for planners).
+
+        The flags are those of :meth:`clearance`; spheres in space the model's
+        zero-set cover proves empty are settled without evaluating the network.
+
+        Parameters
+        ----------
+        centers : (n, 3) float
+        radii : (n,) float or float
+
+        Returns
+        -------
+        Collision
+          ``certified_free`` (n,) bool and ``margin`` (n,) float64 >= 0, a
+          certified lower bound on the gap to the surface where free.
+        """
+        return await self._query("collision", _base.sphere_rows(centers, radii))
 
     async def download_bundle(self, path: str | os.PathLike) -> Path:
         """Save the model's bundle: a ``.zip`` path gets the archive, any other path the bundle directory."""

@@ -27,7 +27,7 @@ import httpx
 import numpy as np
 
 from . import errors
-from .models import Clearance, ClosestPoints, Gradient, JobStatus, ModelSummary, RayHits
+from .models import Clearance, ClosestPoints, Collision, Gradient, JobStatus, ModelSummary, RayHits
 
 __version__ = "0.1.0"
 
@@ -137,6 +137,9 @@ QUERIES: dict[str, QuerySpec] = {
     ),
     "clearance": QuerySpec(
         "clearance", 4, {"clearance": "scalar", "certified_free": "flag"}, lambda rows: {"spheres": rows.tolist()}
+    ),
+    "collision": QuerySpec(
+        "collision", 4, {"certified_free": "flag", "margin": "scalar"}, lambda rows: {"spheres": rows.tolist()}
     ),
 }
 
@@ -261,6 +264,8 @@ class QueryPlan:
             return ClosestPoints(merged["points"], merged["distance"], merged["converged"])
         if self.query == "raycast":
             return RayHits(merged["hit"], merged["t"], merged["points"], merged["normals"])
+        if self.query == "collision":
+            return Collision(merged["certified_free"], merged["margin"])
         return Clearance(merged["clearance"], merged["certified_free"])
 
 

@@ -63,6 +63,23 @@ class Clearance(NamedTuple):
     certified_free: np.ndarray
 
 
+class Collision(NamedTuple):
+    """Result of ``Model.collision``; unpacks as ``certified_free, margin = ...``.
+
+    Attributes
+    ----------
+    certified_free : (n,) bool
+      True only where the server proved the sphere does not touch the model.
+    margin : (n,) float64
+      World units, >= 0: where ``certified_free``, a certified lower bound on
+      the gap between the sphere and the surface (a planner may move the
+      sphere that far without a new check); 0 elsewhere.
+    """
+
+    certified_free: np.ndarray
+    margin: np.ndarray
+
+
 @dataclass(frozen=True)
 class RayHits:
     """First hits of a batch of rays (``Model.raycast``).

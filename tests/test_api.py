@@ -65,6 +65,7 @@ QUERIES = {
     "closest-point": ({"points": POINTS}, POINTS, {"max_iterations": 30, "tolerance": 1e-6}),
     "raycast": ({"origins": POINTS, "directions": DIRECTIONS}, np.hstack([POINTS, DIRECTIONS]), {"max_distance": 5.0}),
     "clearance": ({"spheres": SPHERES}, SPHERES, {}),
+    "collision": ({"spheres": SPHERES}, SPHERES, {}),
 }
 
 
@@ -149,6 +150,10 @@ def test_query_values_are_right(api):
     free = api.post("/v1/models/sphere/clearance", json={"spheres": [[4.0, -2.0, 0.5, 1.0], [4.0, -2.0, 0.5, 2.5]]})
     assert free.json()["certified_free"] == [True, False]
     assert free.json()["clearance"] == pytest.approx([1.0, -0.5], abs=1e-6)
+    flags = api.post("/v1/models/sphere/collision", json={"spheres": [[4.0, -2.0, 0.5, 1.0], [4.0, -2.0, 0.5, 2.5]]})
+    assert flags.json()["certified_free"] == [True, False]
+    # the sphere's gap to the surface is 1.0: the certified margin is positive and never more than that
+    assert 0.0 < flags.json()["margin"][0] <= 1.0 + 1e-6 and flags.json()["margin"][1] == 0.0
 
 
 @pytest.mark.parametrize("query", sorted(QUERIES))
@@ -202,6 +207,7 @@ BAD_JSON = [
     ("raycast", b'{"origins": [[0, 0, 0]], "directions": [[1, 0, 0]], "max_distance": "far"}'),
     ("clearance", b'{"spheres": [[0, 0, 0, -1]]}'),
     ("clearance", b'{"spheres": [[0, 0, 0]]}'),
+    ("collision", b'{"spheres": [[0, 0, 0, -1]]}'),
     ("closest-point", b'{"points": [[0, 0, 0]], "max_iterations": 0}'),
     ("closest-point", b'{"points": [[0, 0, 0]], "max_iterations": 1.5}'),
     ("closest-point", b'{"points": [[0, 0, 0]], "max_iterations": true}'),

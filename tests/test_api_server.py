@@ -50,9 +50,10 @@ POINTS = CENTER + rng.uniform(-1.2, 1.2, size=(500, 3))
 DIRECTIONS = CENTER + rng.uniform(-0.5, 0.5, size=(500, 3)) - POINTS
 SPHERES = np.column_stack([POINTS, rng.uniform(0, 0.3, size=500)])
 ROWS = {"value": POINTS, "gradient": POINTS, "closest-point": POINTS, "raycast": np.hstack([POINTS, DIRECTIONS]),
-        "clearance": SPHERES}
+        "clearance": SPHERES, "collision": SPHERES}
 ARRAYS = {"value": {"points": POINTS}, "gradient": {"points": POINTS}, "closest-point": {"points": POINTS},
-          "raycast": {"origins": POINTS, "directions": DIRECTIONS}, "clearance": {"spheres": SPHERES}}
+          "raycast": {"origins": POINTS, "directions": DIRECTIONS}, "clearance": {"spheres": SPHERES},
+          "collision": {"spheres": SPHERES}}
 
 
 def binary_query(http, query, rows, model="bumpy", **params):

@@ -88,7 +88,8 @@ def run_all(model, points, spheres, origins, directions) -> dict[str, np.ndarray
     closest, closest_distance, converged = model.closest_point(points, max_iterations=80)
     hits = model.raycast(origins, directions, max_distance=8.0)
     clearance, free = model.clearance(spheres[:, :3], spheres[:, 3])
-    return {
+    flags, margin = model.collision(spheres[:, :3], spheres[:, 3])
+    return {"flags": flags, "margin": margin,
         "value": model.value(points), "distance": distance, "gradient": gradient, "closest": closest,
         "closest_distance": closest_distance, "converged": converged, "hit": hits.hit, "t": hits.t,
         "hit_points": hits.points, "normals": hits.normals, "clearance": clearance, "free": free,
@@ -100,7 +101,8 @@ async def run_all_async(model, points, spheres, origins, directions) -> dict[str
     closest, closest_distance, converged = await model.closest_point(points, max_iterations=80)
     hits = await model.raycast(origins, directions, max_distance=8.0)
     clearance, free = await model.clearance(spheres[:, :3], spheres[:, 3])
-    return {
+    flags, margin = await model.collision(spheres[:, :3], spheres[:, 3])
+    return {"flags": flags, "margin": margin,
         "value": await model.value(points), "distance": distance, "gradient": gradient, "closest": closest,
         "closest_distance": closest_distance, "converged": converged, "hit": hits.hit, "t": hits.t,
         "hit_points": hits.points, "normals": hits.normals, "clearance": clearance, "free": free,
@@ -150,6 +152,10 @@ def test_exact_answers_on_the_analytic_sphere(server, inputs):
     sphere_distance = np.linalg.norm(spheres[:, :3] - CENTER, axis=1) - SCALE * SPHERE_RADIUS
     np.testing.assert_allclose(out["clearance"], sphere_distance - spheres[:, 3], atol=tolerance)
     assert not (out["free"] & (out["clearance"] <= 0)).any()
+    np.testing.assert_array_equal(out["flags"], out["free"])
+    # the exact sphere: the margin is a lower bound on the gap between sphere and surface
+    assert (out["margin"] <= np.maximum(sphere_distance - spheres[:, 3], 0.0) + tolerance).all()
+    assert (out["margin"][out["flags"]] > 0).mean() > 0.9
     hit = out["hit"]
     assert hit.any() and not hit.all()
     np.testing.assert_allclose(np.linalg.norm(out["hit_points"][hit] - CENTER, axis=1), SCALE * SPHERE_RADIUS,

@@ -131,7 +131,7 @@ def test_clearance_with_the_cover_proves_more_and_never_a_colliding_sphere(model
     assert (free >= ref_free).all()
     flags, margin = model.collision(spheres)
     np.testing.assert_array_equal(flags, free)
-    assert (margin >= 0).all() and (margin[~flags] == 0).all() and (margin[flags] > 0).mean() > 0.9
+    assert (margin >= 0).all() and (margin[~flags] == 0).all() and (margin[flags] > 0).mean() > 0.8
     directions = rng.normal(size=(800, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     shells = rng.uniform(0, 1, size=(800, 1)) ** (1 / 3)

@@ -1,4 +1,4 @@
-"""The five query endpoints as data: inputs, options, engine call, outputs.
+"""The six query endpoints as data: inputs, options, engine call, outputs.
 
 Each query takes its arrays from a JSON object (one key per array) or, in
 the binary transport, from one .npy array whose columns are the JSON arrays
@@ -133,6 +133,12 @@ class ClearanceResponse(BaseModel):
     certified_free: list[bool] = Field(description="True only if the closed sphere provably misses the model.")
 
 
+class CollisionResponse(BaseModel):
+    certified_free: list[bool] = Field(description="True only if the closed sphere provably misses the model.")
+    margin: list[float] = Field(description="World units, >= 0: a certified lower bound on the gap between the "
+                                            "sphere and the surface where certified_free, 0 elsewhere.")
+
+
 def _value(model, arrays, options):
     return {"distance": model.value(arrays["points"])}, None
 
@@ -157,6 +163,11 @@ def _clearance(model, arrays, options):
     return {"clearance": clearance, "certified_free": free}, None
 
 
+def _collision(model, arrays, options):
+    free, margin = model.collision(arrays["spheres"])
+    return {"certified_free": free, "margin": margin}, None
+
+
 QUERIES = (
     QuerySpec("value", "Signed distance F", {"points": 3}, {}, _value, PointsRequest, ValueResponse),
     QuerySpec("gradient", "F and its gradient", {"points": 3}, {}, _gradient, PointsRequest, GradientResponse),
@@ -166,4 +177,6 @@ QUERIES = (
               {"max_distance": float, "tolerance": float}, _raycast, RaycastRequest, RaycastResponse),
     QuerySpec("clearance", "Sphere clearance and collision certificate", {"spheres": 4}, {},
               _clearance, ClearanceRequest, ClearanceResponse),
+    QuerySpec("collision", "Certified collision flags and margins, without the exact clearance", {"spheres": 4},
+              {}, _collision, ClearanceRequest, CollisionResponse),
 )

@@ -770,11 +770,8 @@ class SdfModel:
                 undecided = ~settled & ~(leaves.free & (leaves.sign < 0.0))
             rest = np.flatnonzero(undecided)
             if rest.size:
-                value = self.field(c[rest])
-                proven = self._certify_free(c[rest], radius[rest], value, None)
-                free[rest] = proven
-                gap = self.zero_free_radius(c[rest], np.maximum(value, 0.0)) - radius[rest]
-                margin[rest] = np.where(proven, np.maximum(gap, 0.0), 0.0)
+                free[rest], margin[rest] = self._certify_free(c[rest], radius[rest], self.field(c[rest]), None,
+                                                              with_margin=True)
             return free, margin * self.scale
 
         return self._map_chunks(run, spheres)
@@ -787,29 +784,35 @@ class SdfModel:
         return spheres
 
     def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray,
-                      cover: ZeroSetCover | None) -> np.ndarray:
+                      cover: ZeroSetCover | None, with_margin: bool = False):
         """Which spheres ``B(c, radius)`` (normalised) are proven to hold only F > 0, given ``value = F(c)``.
 
         Proven either by the cover (the centre in a positive free leaf whose
         bound exceeds the radius) or by ``F(c) > min(r, a) + Lambda (r - a)_+``.
+        With ``with_margin``, also return a certified lower bound on the gap
+        between each free sphere and the zero set from the same proof (0 where
+        not free): ``bound - r`` from the cover; ``min(F(c), a) - r`` where the
+        sphere stays out of the support (``B(c, min(F(c), a))`` holds no zero);
+        0 where the proof used the support's bound for this radius only.
         """
         free = np.zeros(len(c), dtype=bool)
+        margin = np.zeros(len(c))
         candidates = value > radius
         if cover is not None and len(c):
             leaves = cover.locate(c)
             free = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius)
+            margin[free] = leaves.bound[free] - radius[free]
             candidates &= ~free
         idx = np.flatnonzero(candidates)
-        if idx.size == 0:
-            return free
-        free[idx] = True
-        if self.detail.count == 0:
-            return free
-        support_free = self.detail.support_distance(c[idx])
-        reaches_support = radius[idx] > support_free
-        if reaches_support.any():
-            near = idx[reaches_support]
-            a = support_free[reaches_support]
-            bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
-            free[near] = value[near] > a + bound * (radius[near] - a)
-        return free
+        if idx.size:
+            free[idx] = True
+            support_free = self.detail.support_distance(c[idx]) if self.detail.count else np.full(idx.size, np.inf)
+            margin[idx] = np.maximum(np.minimum(value[idx], support_free) - radius[idx], 0.0)
+            reaches_support = radius[idx] > support_free
+            if reaches_support.any():
+                near = idx[reaches_support]
+                a = support_free[reaches_support]
+                bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
+                free[near] = value[near] > a + bound * (radius[near] - a)
+                margin[near] = 0.0
+        return (free, margin) if with_margin else free
