@@ -33,7 +33,7 @@ from .coarse_levels import fit_coarse_levels, levels_detail
 from .export import build_onnx, onnx_session, verify_export
 from .quality import mesh_closest_points, quality_report
 from .sampling import (BOX_PADDING, balance_classes, blue_noise_centers, draw_training_points, sample_surface,
-                       winding_inside)
+                       separating_surface_points, winding_inside)
 from .train import evaluate_network, lambda_phase, resolve_device, train_network
 
 # Share of the overall progress bar each stage takes (for the CPU default preset).
@@ -582,7 +582,10 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                         f"epoch {epoch + 1}/{config.epochs} loss {loss:.5f} "
                         f"(lambda {config.lambdas[phase]:g}, phase {phase + 1}/{len(config.lambdas)})")
 
-    model, history = train_network(points, labels, config, device=device, on_epoch=on_epoch,
+    # drawn only when used, so that a fit without the surface term keeps its random stream
+    surface = (separating_surface_points(tm, config.samples, rng).astype(np.float32)
+               if config.surface_weight > 0.0 else None)
+    model, history = train_network(points, labels, config, device=device, surface=surface, on_epoch=on_epoch,
                                    should_stop=reporter.stopping)
     if reporter.stopping():
         raise FitCancelled("fit cancelled")

@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--coarse-levels", type=int,
                         help="up to this many coarser detail levels where centres are too far from f = 0 for the "
                              "finest support (default preset 3; 0 = the paper's single sigma)")
+    parser.add_argument("--surface-weight", type=float,
+                        help="weight (x the hinge weight) of mean |f| on the mesh's separating surface in the "
+                             "training loss: pulls f's zero set onto the mesh (0 = off, the presets' value)")
     parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                         help="partial detail field: centres only in this box (mesh units)")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast in training")

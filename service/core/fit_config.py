@@ -74,6 +74,9 @@ class FitConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not value > 0 or value != value or value == float("inf"):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.surface_weight, (int, float)) and not isinstance(self.surface_weight, bool)
+                and 0.0 <= self.surface_weight <= 100.0):
+            raise ValueError(f"surface_weight must be a number in [0, 100], got {self.surface_weight!r}")
         if not (isinstance(self.lr_decay, (int, float)) and 0.0 <= self.lr_decay <= 1.0):
             raise ValueError("lr_decay must be in [0, 1]")
         if not 0.0 <= self.uniform_fraction <= 1.0:
@@ -168,7 +171,7 @@ USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "coarse_levels": int, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "coarse_levels": int, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool,
 }
 
