@@ -194,9 +194,6 @@ class ModelStore:
                     raise ModelNotFound(f"no model {model_id!r}") from None
                 raise ModelUnavailable(f"model {model_id!r} cannot be loaded: {exc}") from None
             model = SdfModel(bundle, self._executor, self._engine_config)
-            if self._engine_config.zero_set_cover:
-                # the cover takes seconds to build: start now, so that the first raycast or clearance rarely waits
-                threading.Thread(target=model.zero_set_cover, name=f"cover-{model_id}", daemon=True).start()
             with self._lock:
                 self._loaded[model_id] = (stamp, model)
                 self._loaded.move_to_end(model_id)

@@ -38,7 +38,7 @@ import numpy as np
 # float32 rounding of the network near unit coordinates (normalised units).
 ROUNDING = 1e-5
 ROOT_CELLS = 16
-LEVELS = 5
+LEVELS = 4
 # Cells are certified in batches of this many centres (bounded memory).
 BUILD_BATCH = 65_536
 
