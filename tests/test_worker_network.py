@@ -1,6 +1,10 @@
 """The SLL network, its explicit gradient and the ONNX export."""
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
+import onnx
 import pytest
 import torch
 
@@ -98,3 +102,25 @@ def test_batched_muon_takes_the_same_steps_as_torch_muon():
         assert (p - q).norm() < 0.02 * moved
     with pytest.raises(ValueError, match="one shape"):
         BatchedMuon([torch.nn.Parameter(torch.zeros(3, 3)), torch.nn.Parameter(torch.zeros(3, 4))])
+
+
+def test_onnx_stores_each_weight_matrix_once():
+    """The value and gradient branches share one copy of W per layer: about 4 bytes per parameter on disk."""
+    model = LipschitzSDF(layers=6, width=64)
+    network = build_onnx(model.export_arrays())
+    parameters = sum(p.numel() for p in model.parameters())
+    assert len(network) < 4 * parameters * 1.1 + 20_000
+    graph = onnx.load_model_from_string(network).graph
+    square = [t for t in graph.initializer if list(t.dims) == [64, 64]]
+    assert len(square) == 6
+    # and the session folds A = diag(t) W and B = 2 W: the optimised graph multiplies by constants only
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    optimised = Path(tempfile.mkdtemp()) / "optimised.onnx"
+    options.optimized_model_filepath = str(optimised)
+    ort.InferenceSession(network, options, providers=["CPUExecutionProvider"])
+    folded = onnx.load(str(optimised)).graph
+    constants = {t.name for t in folded.initializer}
+    assert not any(node.input and all(i in constants for i in node.input) for node in folded.node)
+    assert sum(node.op_type in ("MatMul", "Gemm", "FusedGemm", "FusedMatMul") for node in folded.node) >= 6

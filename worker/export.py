@@ -8,6 +8,10 @@ not traced from autograd. Per SLL layer, with the normaliser t baked in
     forward:   h = relu(z A^T + a);          z <- z - h B
     backward:  g <- g - ((g A^T) * [h > 0]) B
 
+Each W is stored once (with t); A and B are graph nodes over initializers only,
+folded into constants by onnxruntime when a session loads the graph, so the
+file holds about 4 bytes per parameter and runs as fast as with A and B stored.
+
 GroupSort2 between layers sorts channel pairs forward and routes each pair's
 gradient back through the same permutation. The output layer is a unit
 vector, so |gradient| <= 1 everywhere.
@@ -93,15 +97,18 @@ def build_onnx(arrays: dict) -> bytes:
         in_order = None
         if index and groupsort:
             z, in_order = _groupsort_forward(graph, z, width // 2)
-        scaled = graph.const(f"A{index}", (t[:, None] * weight).astype(np.float32))
+        # W is stored once; A and B are computed from it by nodes whose inputs are all initializers, which
+        # onnxruntime folds into constants when it loads the graph (same float32 products as numpy's)
+        stored = graph.const(f"W{index}", weight.astype(np.float32))
+        scaled = graph.op1("Mul", [graph.const(f"t{index}", t[:, None].astype(np.float32)), stored], f"A{index}")
         shift = graph.const(f"a{index}", (t * bias).astype(np.float32))
-        expand = graph.const(f"B{index}", (2.0 * weight).astype(np.float32))
+        expand = graph.op1("Add", [stored, stored], f"B{index}")
         pre = graph.op1("Gemm", [z, scaled, shift], f"pre{index}", transB=1)
         hidden = graph.op1("Relu", [pre], f"h{index}")
         active = graph.op1("Cast", [graph.op1("Greater", [pre, graph.const("zero", np.float32(0.0))])],
                            f"active{index}", to=TensorProto.FLOAT)
         z = graph.op1("Sub", [z, graph.op1("MatMul", [hidden, expand])], f"z{index}")
-        saved.append((scaled, expand, active, in_order))
+        saved.append((scaled, expand, active, in_order, t[:, None].astype(np.float32) * weight.astype(np.float32)))
     head = arrays["head"].astype(np.float32)
     value = graph.op1("Add", [graph.op1("MatMul", [z, graph.const("head", head[:, None])]),
                               graph.const("head_bias", np.array([arrays["head_bias"]], dtype=np.float32))])
@@ -109,9 +116,9 @@ def build_onnx(arrays: dict) -> bytes:
     # The backward sweep starts from the (constant) head vector; the first
     # layer's product g A^T is then a constant too and needs no matmul.
     grad = None
-    for scaled, expand, active, in_order in reversed(saved):
+    for scaled, expand, active, in_order, scaled_array in reversed(saved):
         if grad is None:
-            scaled_head = graph.const("head_A", (numpy_helper.to_array(_find(graph, scaled)) @ head).astype(np.float32))
+            scaled_head = graph.const("head_A", (scaled_array @ head).astype(np.float32))
             masked = graph.op1("Mul", [active, scaled_head])
             grad = graph.op1("Sub", [graph.const("head_row", head[None, :]), graph.op1("MatMul", [masked, expand])])
         else:
@@ -141,10 +148,6 @@ def build_onnx(arrays: dict) -> bytes:
     model.ir_version = IR_VERSION
     onnx.checker.check_model(model)
     return model.SerializeToString()
-
-
-def _find(graph: _Graph, name: str) -> onnx.TensorProto:
-    return next(t for t in graph.initializers if t.name == name)
 
 
 def onnx_session(model: bytes, threads: int = 1):

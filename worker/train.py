@@ -101,7 +101,8 @@ def train_network(
       -1 inside, +1 outside.
     surface : (s, 3) float32, optional
       Normalised points on the mesh where it separates inside from outside; with
-      ``config.surface_weight`` > 0, every step adds :func:`surface_loss` on
+      ``config.surface_weight`` > 0, every step of the last
+      ``config.surface_phases`` lambda phases adds :func:`surface_loss` on
       ``config.batch_size // 4`` of them.
     on_epoch : callable, optional
       Called as ``on_epoch(epoch_index, mean_loss)`` after every epoch.
@@ -130,7 +131,10 @@ def train_network(
     history = TrainHistory()
     for epoch in range(config.epochs):
         started = time.perf_counter()
-        hinge_weight = config.lambdas[lambda_phase(config, epoch)]
+        phase = lambda_phase(config, epoch)
+        hinge_weight = config.lambdas[phase]
+        # the last phases (largest lambda, decaying learning rate) are where the zero set settles
+        surface_now = use_surface and phase >= len(config.lambdas) - config.surface_phases
         order = torch.randperm(count, generator=shuffler).to(device)
         epoch_loss = torch.zeros((), device=device)
         for step in range(steps_per_epoch):
@@ -142,7 +146,7 @@ def train_network(
             with autocast:
                 values = model(inputs[batch])
             loss = hkr_loss(values.float(), targets[batch], config.margin, hinge_weight)
-            if use_surface:
+            if surface_now:
                 picks = torch.randint(len(surface_points), (surface_batch,), generator=shuffler).to(device)
                 with autocast:
                     on_surface = model(surface_points[picks])
