@@ -53,9 +53,25 @@ RUN pip install -c requirements/worker.txt \
 RUN pip install -c requirements/worker.txt -r requirements/worker.txt \
  && pip install --no-deps -c requirements/worker.txt '.[worker,service,client]'
 
+# ------------------------------------------------------------------ trimmed environments
+# What a running container never loads goes before the final stages copy the environment: the
+# packages' own test suites (scipy, numpy, numba, networkx, sympy, ...) and the installers (pip,
+# and in the service setuptools and wheel). The build stages keep them: worker-build installs on top
+# of service-build.
+FROM service-build AS service-trimmed
+RUN find "$VIRTUAL_ENV" -depth -type d -name tests -exec rm -rf {} + \
+ && python -m pip uninstall -y -q pip setuptools wheel \
+ && python -c "import lipsdf.service.api.app, numba, scipy.sparse, onnxruntime, skimage.measure, matplotlib"
+
+FROM worker-build AS worker-trimmed
+# setuptools stays: torch's extension and compile paths import it
+RUN find "$VIRTUAL_ENV" -depth -type d -name tests -exec rm -rf {} + \
+ && python -m pip uninstall -y -q pip wheel \
+ && python -c "import lipsdf.worker.fit, torch, trimesh, igl"
+
 # ------------------------------------------------------------------ service image
 FROM base AS service
-COPY --from=service-build /opt/lipsdf /opt/lipsdf
+COPY --from=service-trimmed /opt/lipsdf /opt/lipsdf
 # One process; LIPSDF_QUERY_THREADS defaults to the CPUs the container may use (its cgroup
 # quota, else its affinity) and every other library is held to one thread per query thread,
 # so queries x onnxruntime threads never exceed the container's CPUs.
@@ -83,7 +99,7 @@ CMD ["serve"]
 
 # ------------------------------------------------------------------ worker image
 FROM base AS worker
-COPY --from=worker-build /opt/lipsdf /opt/lipsdf
+COPY --from=worker-trimmed /opt/lipsdf /opt/lipsdf
 ENV LIPSDF_STORE=/data/store \
     NUMBA_CACHE_DIR=/tmp/numba-cache
 USER 10001:10001

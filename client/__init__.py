@@ -46,7 +46,7 @@ _SOURCES = {
         "TimeoutError",
         "UnexpectedResponseError",
     ),
-    "models": ("Clearance", "ClosestPoints", "Collision", "Gradient", "JobStatus", "ModelSummary", "RayHits"),
+    "models": ("Clearance", "ClosestPoints", "Collision", "Gradient", "JobStatus", "ModelSummary", "RayHits", "Sweep"),
 }
 _MODULE_OF = {name: module for module, names in _SOURCES.items() for name in names}
 
@@ -91,4 +91,4 @@ if TYPE_CHECKING:
         TimeoutError,
         UnexpectedResponseError,
     )
-    from .models import Clearance, ClosestPoints, Collision, Gradient, JobStatus, ModelSummary, RayHits
+    from .models import Clearance, ClosestPoints, Collision, Gradient, JobStatus, ModelSummary, RayHits, Sweep

@@ -27,7 +27,7 @@ import httpx
 import numpy as np
 
 from . import errors
-from .models import Clearance, ClosestPoints, Collision, Gradient, JobStatus, ModelSummary, RayHits
+from .models import Clearance, ClosestPoints, Collision, Gradient, Sweep, JobStatus, ModelSummary, RayHits
 
 __version__ = "0.1.0"
 
@@ -141,6 +141,12 @@ QUERIES: dict[str, QuerySpec] = {
     "collision": QuerySpec(
         "collision", 4, {"certified_free": "flag", "margin": "scalar"}, lambda rows: {"spheres": rows.tolist()}
     ),
+    "sweep": QuerySpec(
+        "sweep",
+        7,
+        {"certified_free": "flag", "t_contact": "scalar", "clearance": "scalar"},
+        lambda rows: {"segments": rows.tolist()},
+    ),
 }
 
 
@@ -187,6 +193,16 @@ def sphere_rows(centers: Any, radii: Any) -> np.ndarray:
     if radii.shape != (centers.shape[0],):
         raise errors.InvalidInputError(f"radii must have shape ({centers.shape[0]},), got {radii.shape}")
     return np.hstack([centers, radii[:, None]])
+
+
+def segment_rows(starts: Any, ends: Any, radii: Any) -> np.ndarray:
+    """Segment starts (n, 3), ends (n, 3) and radii (n,) (or one for all) as one (n, 7) array."""
+    starts = as_rows(starts, 3, "starts")
+    ends = as_rows(ends, 3, "ends")
+    if ends.shape != starts.shape:
+        raise errors.InvalidInputError(f"starts and ends must have the same shape, got {starts.shape} and {ends.shape}")
+    spheres = sphere_rows(starts, radii)
+    return np.hstack([starts, ends.astype(spheres.dtype), spheres[:, 3:]])
 
 
 def encode_npy(array: np.ndarray) -> bytes:
@@ -266,6 +282,8 @@ class QueryPlan:
             return RayHits(merged["hit"], merged["t"], merged["points"], merged["normals"])
         if self.query == "collision":
             return Collision(merged["certified_free"], merged["margin"])
+        if self.query == "sweep":
+            return Sweep(merged["certified_free"], merged["t_contact"], merged["clearance"])
         return Clearance(merged["clearance"], merged["certified_free"])
 
 

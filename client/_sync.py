@@ -21,7 +21,7 @@ from ._base import (
     RequestSpec,
     Transport,
 )
-from .models import Clearance, ClosestPoints, Collision, Gradient, ModelSummary, RayHits, _JobBase, _ModelBase
+from .models import Clearance, ClosestPoints, Collision, Gradient, Sweep, ModelSummary, RayHits, _JobBase, _ModelBase
 
 # Indirection so that tests can observe backoff without waiting.
 _sleep = time.sleep
@@ -332,6 +332,26 @@ class Model(_ModelBase):
           certified lower bound on the gap to the surface where free.
         """
         return self._query("collision", _base.sphere_rows(centers, radii))
+
+    def sweep(self, starts: Any, ends: Any, radii: Any) -> Sweep:
+        """Spheres moving in straight lines: proven free over the whole motion, or where they may touch.
+
+        Checking only the configurations at both ends misses an obstacle the
+        motion passes through; a sweep proves the motion itself.
+
+        Parameters
+        ----------
+        starts, ends : (n, 3) float
+        radii : (n,) float or float
+
+        Returns
+        -------
+        Sweep
+          ``certified_free`` (n,) bool, ``t_contact`` (n,) float64 (NaN where
+          free) and ``clearance`` (n,) float64 (a certified lower bound where
+          free, NaN elsewhere).
+        """
+        return self._query("sweep", _base.segment_rows(starts, ends, radii))
 
     def download_bundle(self, path: str | os.PathLike) -> Path:
         """Save the model's bundle: a ``.zip`` path gets the archive, any other path the bundle directory."""

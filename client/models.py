@@ -80,6 +80,26 @@ class Collision(NamedTuple):
     margin: np.ndarray
 
 
+class Sweep(NamedTuple):
+    """Result of ``Model.sweep``; unpacks as ``certified_free, t_contact, clearance = ...``.
+
+    Attributes
+    ----------
+    certified_free : (n,) bool
+      True only where the server proved that no sphere along the whole segment touches the model.
+    t_contact : (n,) float64
+      Where not free, the first parameter in [0, 1] (0 at the start) from which the sphere may touch;
+      NaN where free.
+    clearance : (n,) float64
+      Where free, a certified lower bound on the smallest gap between the moving sphere and the
+      surface (world units); NaN elsewhere.
+    """
+
+    certified_free: np.ndarray
+    t_contact: np.ndarray
+    clearance: np.ndarray
+
+
 @dataclass(frozen=True)
 class RayHits:
     """First hits of a batch of rays (``Model.raycast``).

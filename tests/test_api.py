@@ -58,6 +58,7 @@ POINTS = CENTER + rng.uniform(-1.5, 1.5, size=(40, 3))
 DIRECTIONS = CENTER + rng.uniform(-0.5, 0.5, size=(40, 3)) - POINTS
 DIRECTIONS[::4] = -DIRECTIONS[::4]  # some misses
 SPHERES = np.column_stack([POINTS, rng.uniform(0, 0.5, size=40)])
+SEGMENTS = np.column_stack([POINTS, POINTS + DIRECTIONS, rng.uniform(0, 0.3, size=40)])
 
 QUERIES = {
     "value": ({"points": POINTS}, POINTS, {}),
@@ -66,6 +67,7 @@ QUERIES = {
     "raycast": ({"origins": POINTS, "directions": DIRECTIONS}, np.hstack([POINTS, DIRECTIONS]), {"max_distance": 5.0}),
     "clearance": ({"spheres": SPHERES}, SPHERES, {}),
     "collision": ({"spheres": SPHERES}, SPHERES, {}),
+    "sweep": ({"segments": SEGMENTS}, SEGMENTS, {}),
 }
 
 
@@ -208,6 +210,8 @@ BAD_JSON = [
     ("clearance", b'{"spheres": [[0, 0, 0, -1]]}'),
     ("clearance", b'{"spheres": [[0, 0, 0]]}'),
     ("collision", b'{"spheres": [[0, 0, 0, -1]]}'),
+    ("sweep", b'{"segments": [[0, 0, 0, 1, 1, 1, -1]]}'),
+    ("sweep", b'{"segments": [[0, 0, 0, 1, 1, 1]]}'),
     ("closest-point", b'{"points": [[0, 0, 0]], "max_iterations": 0}'),
     ("closest-point", b'{"points": [[0, 0, 0]], "max_iterations": 1.5}'),
     ("closest-point", b'{"points": [[0, 0, 0]], "max_iterations": true}'),

@@ -49,11 +49,12 @@ rng = np.random.default_rng(3)
 POINTS = CENTER + rng.uniform(-1.2, 1.2, size=(500, 3))
 DIRECTIONS = CENTER + rng.uniform(-0.5, 0.5, size=(500, 3)) - POINTS
 SPHERES = np.column_stack([POINTS, rng.uniform(0, 0.3, size=500)])
+SEGMENTS = np.column_stack([POINTS, POINTS + DIRECTIONS, rng.uniform(0, 0.2, size=500)])
 ROWS = {"value": POINTS, "gradient": POINTS, "closest-point": POINTS, "raycast": np.hstack([POINTS, DIRECTIONS]),
-        "clearance": SPHERES, "collision": SPHERES}
+        "clearance": SPHERES, "collision": SPHERES, "sweep": SEGMENTS}
 ARRAYS = {"value": {"points": POINTS}, "gradient": {"points": POINTS}, "closest-point": {"points": POINTS},
           "raycast": {"origins": POINTS, "directions": DIRECTIONS}, "clearance": {"spheres": SPHERES},
-          "collision": {"spheres": SPHERES}}
+          "collision": {"spheres": SPHERES}, "sweep": {"segments": SEGMENTS}}
 
 
 def binary_query(http, query, rows, model="bumpy", **params):

@@ -89,7 +89,9 @@ def run_all(model, points, spheres, origins, directions) -> dict[str, np.ndarray
     hits = model.raycast(origins, directions, max_distance=8.0)
     clearance, free = model.clearance(spheres[:, :3], spheres[:, 3])
     flags, margin = model.collision(spheres[:, :3], spheres[:, 3])
-    return {"flags": flags, "margin": margin,
+    swept, t_contact, swept_clearance = model.sweep(origins, origins + directions, spheres[:, 3])
+    return {"flags": flags, "margin": margin, "swept": swept, "t_contact": t_contact,
+            "swept_clearance": swept_clearance,
         "value": model.value(points), "distance": distance, "gradient": gradient, "closest": closest,
         "closest_distance": closest_distance, "converged": converged, "hit": hits.hit, "t": hits.t,
         "hit_points": hits.points, "normals": hits.normals, "clearance": clearance, "free": free,
@@ -102,7 +104,9 @@ async def run_all_async(model, points, spheres, origins, directions) -> dict[str
     hits = await model.raycast(origins, directions, max_distance=8.0)
     clearance, free = await model.clearance(spheres[:, :3], spheres[:, 3])
     flags, margin = await model.collision(spheres[:, :3], spheres[:, 3])
-    return {"flags": flags, "margin": margin,
+    swept, t_contact, swept_clearance = await model.sweep(origins, origins + directions, spheres[:, 3])
+    return {"flags": flags, "margin": margin, "swept": swept, "t_contact": t_contact,
+            "swept_clearance": swept_clearance,
         "value": await model.value(points), "distance": distance, "gradient": gradient, "closest": closest,
         "closest_distance": closest_distance, "converged": converged, "hit": hits.hit, "t": hits.t,
         "hit_points": hits.points, "normals": hits.normals, "clearance": clearance, "free": free,
@@ -156,6 +160,13 @@ def test_exact_answers_on_the_analytic_sphere(server, inputs):
     # the exact sphere: the margin is a lower bound on the gap between sphere and surface
     assert (out["margin"] <= np.maximum(sphere_distance - spheres[:, 3], 0.0) + tolerance).all()
     assert (out["margin"][out["flags"]] > 0).mean() > 0.9
+    # sweeps on the exact sphere: free only when the moving sphere misses it, with a true lower bound
+    starts, ends = origins, origins + directions
+    offset = ends - starts
+    along = np.clip(np.einsum("ij,ij->i", CENTER - starts, offset) / np.einsum("ij,ij->i", offset, offset), 0, 1)
+    gap = np.linalg.norm(starts + along[:, None] * offset - CENTER, axis=1) - SCALE * SPHERE_RADIUS - spheres[:, 3]
+    assert not out["swept"][gap <= 0].any() and out["swept"].any() and not out["swept"].all()
+    assert (out["swept_clearance"][out["swept"]] <= gap[out["swept"]] + tolerance).all()
     hit = out["hit"]
     assert hit.any() and not hit.all()
     np.testing.assert_allclose(np.linalg.norm(out["hit_points"][hit] - CENTER, axis=1), SCALE * SPHERE_RADIUS,

@@ -1,4 +1,4 @@
-"""The six query endpoints as data: inputs, options, engine call, outputs.
+"""The seven query endpoints as data: inputs, options, engine call, outputs.
 
 Each query takes its arrays from a JSON object (one key per array) or, in
 the binary transport, from one .npy array whose columns are the JSON arrays
@@ -107,6 +107,11 @@ class ClearanceRequest(BaseModel):
     spheres: list[list[float]] = Field(description="[x, y, z, radius] per sphere, world units, radius >= 0.")
 
 
+class SweepRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    segments: list[list[float]] = Field(description="[x0, y0, z0, x1, y1, z1, radius] per moving sphere, world units.")
+
+
 class ValueResponse(BaseModel):
     distance: list[float] = Field(description="F, world units, negative inside.")
 
@@ -139,6 +144,16 @@ class CollisionResponse(BaseModel):
                                             "sphere and the surface where certified_free, 0 elsewhere.")
 
 
+class SweepResponse(BaseModel):
+    certified_free: list[bool] = Field(description="True only if no sphere along the whole segment touches the "
+                                                   "model or lies inside it.")
+    t_contact: list[float | None] = Field(description="Where not free: the first parameter in [0, 1] from which "
+                                                      "the sphere may touch; null where free.")
+    clearance: list[float | None] = Field(description="Where free: a certified lower bound on the smallest gap "
+                                                      "between the moving sphere and the surface, world units; "
+                                                      "null elsewhere.")
+
+
 def _value(model, arrays, options):
     return {"distance": model.value(arrays["points"])}, None
 
@@ -163,6 +178,11 @@ def _clearance(model, arrays, options):
     return {"clearance": clearance, "certified_free": free}, None
 
 
+def _sweep(model, arrays, options):
+    free, contact, clearance = model.sweep(arrays["segments"])
+    return {"certified_free": free, "t_contact": contact, "clearance": clearance}, None
+
+
 def _collision(model, arrays, options):
     free, margin = model.collision(arrays["spheres"])
     return {"certified_free": free, "margin": margin}, None
@@ -179,4 +199,6 @@ QUERIES = (
               _clearance, ClearanceRequest, ClearanceResponse),
     QuerySpec("collision", "Certified collision flags and margins, without the exact clearance", {"spheres": 4},
               {}, _collision, ClearanceRequest, CollisionResponse),
+    QuerySpec("sweep", "Swept spheres: certified free along a straight motion, or where they may touch",
+              {"segments": 7}, {}, _sweep, SweepRequest, SweepResponse),
 )

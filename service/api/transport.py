@@ -187,10 +187,13 @@ def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def _json_ready(array: np.ndarray, present: np.ndarray | None):
-    """Array as nested lists, with rows where ``present`` is false as null."""
+    """Array as nested lists, with rows where ``present`` is false, and NaN numbers, as null."""
     if array.dtype == bool:
         return array.tolist()
     values = array.tolist()
+    if array.ndim == 1 and np.isnan(array).any():
+        for index in np.flatnonzero(np.isnan(array)):
+            values[index] = None
     if present is not None and not present.all():
         for index in np.flatnonzero(~present):
             values[index] = None

@@ -31,6 +31,7 @@ import numpy as np
 
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .multilevel import MultilevelDetail
+from .sweeps import sweep_segments
 from .errors import InvalidInput
 from .zero_set_cover import LEVELS as COVER_LEVELS
 from .zero_set_cover import ZeroSetCover, build_cover
@@ -775,6 +776,62 @@ class SdfModel:
             return free, margin * self.scale
 
         return self._map_chunks(run, spheres)
+
+    def sweep(self, segments):
+        """Spheres moving along straight segments: certified free over the whole motion, or where they may touch.
+
+        Parameters
+        ----------
+        segments : (n, 7) float
+          Start (world), end (world) and radius (world units, >= 0) per row.
+
+        Returns
+        -------
+        certified_free : (n,) bool
+          True only if no sphere centred anywhere on the closed segment
+          touches the zero set of F or lies inside (see :mod:`.sweeps`).
+        t_contact : (n,) float64
+          For the others, the first parameter in [0, 1] (0 at the start) from
+          which the sphere may touch; NaN where free.
+        clearance : (n,) float64
+          Where free, a certified lower bound on the smallest distance from the
+          moving sphere to the surface (world units, >= 0); NaN elsewhere.
+        """
+        segments = check_array(segments, 7, "segments")
+        self._check_reach(segments[:, :3], "segments")
+        self._check_reach(segments[:, 3:6], "segments")
+        if (segments[:, 6] < 0.0).any():
+            raise InvalidInput("sphere radii must be non-negative")
+        cover = self.zero_set_cover() if self._use_cover else None
+
+        def run(chunk):
+            free, contact, clearance = sweep_segments(
+                self._to_normalised(chunk[:, :3]), self._to_normalised(chunk[:, 3:6]), chunk[:, 6] / self.scale,
+                lambda p, r: self._positive_free_radius(p, r, cover))
+            return free, contact, clearance * self.scale
+
+        return self._map_chunks(run, segments, rows=self._march_chunk_points)
+
+    def _positive_free_radius(self, x: np.ndarray, sphere: np.ndarray, cover: ZeroSetCover | None) -> np.ndarray:
+        """Radius of a ball around each point on which F > 0 is proven; 0 where F(x) <= 0 (normalised).
+
+        A point in a positive free leaf of the cover whose bound leaves the
+        sphere there a gap of at least its own radius takes the bound without
+        evaluating F; a leaf of negative sign proves the point inside (0).
+        """
+        radius = np.zeros(len(x))
+        undecided = np.ones(len(x), dtype=bool)
+        if cover is not None and len(x):
+            leaves = cover.locate(x)
+            roomy = leaves.free & (leaves.sign > 0.0) & (leaves.bound >= 2.0 * sphere)
+            radius[roomy] = leaves.bound[roomy]
+            undecided = ~roomy & ~(leaves.free & (leaves.sign < 0.0))
+        rows = np.flatnonzero(undecided)
+        if rows.size:
+            value = self.field(x[rows])
+            outside = value > 0.0
+            radius[rows[outside]] = self.zero_free_radius(x[rows[outside]], value[outside])
+        return radius
 
     def _check_spheres(self, spheres) -> np.ndarray:
         spheres = check_array(spheres, 4, "spheres")

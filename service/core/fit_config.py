@@ -29,6 +29,7 @@ class FitConfig:
     margin: float = 0.01  # hKR hinge margin m (normalised units)
     lambdas: tuple[float, ...] = (10.0, 100.0, 1000.0)  # hKR hinge weight, one per equal share of the epochs
     surface_weight: float = 0.0  # weight (x lambda) of mean |f| on separating surface samples in the loss: pulls f's zero set onto the mesh (0 = the paper's hKR only)
+    surface_phases: int = 3  # ...in the last this many lambda phases (the zero set settles in the last)
     bf16: bool = False  # bf16 autocast of matmuls on CPU (AMX) / CUDA
     # --- detail field (paper 3.2-3.4) ---
     centers: int = 100_000  # RBF centres sampled on the surface (in all, refinement included)
@@ -77,6 +78,9 @@ class FitConfig:
         if not (isinstance(self.surface_weight, (int, float)) and not isinstance(self.surface_weight, bool)
                 and 0.0 <= self.surface_weight <= 100.0):
             raise ValueError(f"surface_weight must be a number in [0, 100], got {self.surface_weight!r}")
+        if isinstance(self.surface_phases, bool) or not isinstance(self.surface_phases, int) \
+                or self.surface_phases < 1:
+            raise ValueError(f"surface_phases must be a positive integer, got {self.surface_phases!r}")
         if not (isinstance(self.lr_decay, (int, float)) and 0.0 <= self.lr_decay <= 1.0):
             raise ValueError("lr_decay must be in [0, 1]")
         if not 0.0 <= self.uniform_fraction <= 1.0:
