@@ -64,6 +64,14 @@ class Settings(BaseSettings):
                                     description="Rays or points per chunk of raycast and closest-point queries.")
     detail_index: Literal["grid", "kdtree"] = Field("grid", description="Spatial index of the detail field.")
     max_points: int = Field(2_000_000, ge=1, description="Most points (rows) per query request.")
+    max_inflight_points: int | None = Field(8_000_000, ge=1,
+                                            description="Most query points (rows) the server works on at once, over "
+                                                        "all requests; beyond it requests get 503 with Retry-After "
+                                                        "(a single larger request runs when nothing else does; "
+                                                        "unset: no bound).")
+    request_deadline_s: float | None = Field(120.0, gt=0,
+                                             description="A query still running after this many seconds is stopped "
+                                                         "between chunks and answered 503 (unset: no deadline).")
     max_request_bytes: int = Field(256 * 1024 * 1024, ge=1024, description="Largest query request body.")
     max_upload_bytes: int = Field(512 * 1024 * 1024, ge=1024, description="Largest bundle upload (zip) body.")
     max_bundle_bytes: int = Field(512 * 1024 * 1024, ge=1024,

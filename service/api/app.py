@@ -9,6 +9,8 @@ from fastapi import FastAPI
 from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
+from lipsdf.service.core.load_limits import Admission
+
 from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig
 from lipsdf.service.core.store import ModelStore
@@ -71,6 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.store = store
     app.state.jobs = jobs
     app.state.workers = supervisor
+    app.state.admission = Admission(settings.max_inflight_points)
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(visual_router)

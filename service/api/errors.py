@@ -14,6 +14,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from lipsdf.service.core.load_limits import DeadlineExceeded, Overloaded
 from lipsdf.service.core.errors import (FeatureUnavailable, InvalidBundle, InvalidInput, InvalidModelId, JobConflict,
                                  JobNotFound, LipsdfError, ModelNotFound, ModelUnavailable, PayloadTooLarge,
                                  QueueFull, UnsupportedMediaType)
@@ -32,6 +33,8 @@ STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
     QueueFull: 429,
     ModelUnavailable: 500,
     FeatureUnavailable: 503,
+    Overloaded: 503,
+    DeadlineExceeded: 503,
 }
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
@@ -54,7 +57,7 @@ async def _domain_error(request: Request, exc: LipsdfError) -> JSONResponse:
     status = STATUS_BY_ERROR.get(type(exc), 500)
     # The rest of a refused body is not read: the connection cannot be reused.
     headers = {"Connection": "close"} if status == 413 else None
-    if isinstance(exc, QueueFull):
+    if isinstance(exc, (QueueFull, Overloaded, DeadlineExceeded)):
         headers = {"Retry-After": str(exc.retry_after_s)}
     return error_response(status, exc.code, exc.message, headers, request)
 

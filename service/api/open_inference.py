@@ -29,6 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from lipsdf.service.core.errors import InvalidInput, ModelUnavailable, PayloadTooLarge
 
 from .metrics import record_points
+from .routes import run_query
 from .transport import read_body
 
 router = APIRouter(prefix="/v2", tags=["Open Inference Protocol (KServe v2)"])
@@ -202,6 +203,6 @@ async def model_infer(model_id: str, request: Request) -> Response:
     points = parse_points(header, binary, settings.max_points)
     wanted = requested_outputs(header)
     model = await run_in_threadpool(store.get_model, model_id)
-    outputs = await run_in_threadpool(infer, model, points, wanted)
+    outputs = await run_query(request, len(points), infer, model, points, wanted)
     record_points("v2-infer", len(points))
     return await run_in_threadpool(encode_response, model_id, header.get("id"), outputs, wanted)

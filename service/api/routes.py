@@ -6,11 +6,13 @@ event loop.
 
 from __future__ import annotations
 
+import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from lipsdf.service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from lipsdf.service.core.load_limits import deadline
 
 from .metrics import record_points
 from .queries import QUERIES, QuerySpec
@@ -88,14 +90,23 @@ async def _read_query(request: Request, spec: QuerySpec) -> tuple[dict, dict]:
     return arrays, options
 
 
+async def run_query(request: Request, points: int, function, *args):
+    """``function(*args)`` in the thread pool, admitted against the server's load bound and under its deadline."""
+    settings = request.app.state.settings
+    with request.app.state.admission.admit(points), deadline(settings.request_deadline_s):
+        return await run_in_threadpool(function, *args)
+
+
 def _query_route(spec: QuerySpec):
     async def query(model_id: str, request: Request) -> Response:
         store = request.app.state.store
         await run_in_threadpool(store.manifest, model_id)  # 404 before reading the body
         arrays, options = await _read_query(request, spec)
         model = await run_in_threadpool(store.get_model, model_id)
-        outputs, present = await run_in_threadpool(spec.run, model, arrays, options)
-        record_points(spec.path, len(next(iter(arrays.values()))))
+        first = next(iter(arrays.values()))
+        points = len(first) if isinstance(first, (list, np.ndarray)) else 0  # malformed input fails in the engine
+        outputs, present = await run_query(request, points, spec.run, model, arrays, options)
+        record_points(spec.path, points)
         return await respond(request, outputs, present)
 
     query.__name__ = spec.path.replace("-", "_")

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
+from .load_limits import check_deadline, no_deadline
 from .multilevel import MultilevelDetail
 from .sweeps import sweep_segments
 from .errors import InvalidInput
@@ -167,6 +168,9 @@ class EngineConfig:
       Let raycast and clearance skip certified-free space with the model's
       :class:`ZeroSetCover` (built on their first call); off, they certify
       every step and sphere with the network (the reference behaviour).
+    chunks_per_request : int
+      Chunks of one query waiting on the executor at once (fair sharing:
+      others' chunks interleave with a large request's).
     cover_levels : int
       Depth of the cover, root included (finest cells: the domain's longest
       side / (16 * 2^(levels - 1))); each level costs about 4x the last to build.
@@ -178,6 +182,7 @@ class EngineConfig:
     detail_index: str = "grid"
     zero_set_cover: bool = True
     cover_levels: int = COVER_LEVELS
+    chunks_per_request: int = 4
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -234,6 +239,7 @@ class SdfModel:
         self._domain_lo, self._domain_hi = self._domain_box(bundle)
         self._use_cover = bool(config.zero_set_cover)
         self._cover_levels = max(1, int(config.cover_levels))
+        self._chunks_per_request = max(1, int(config.chunks_per_request))
         self._cover = None  # ZeroSetCover, built by the first query that needs it
         self._cover_lock = threading.Lock()
 
@@ -345,16 +351,37 @@ class SdfModel:
     def _map_chunks(self, function, *arrays, rows: int | None = None):
         """Run ``function`` on row chunks of ``arrays`` on the executor; concatenate results.
 
-        ``function`` returns a tuple of arrays whose first axis matches the chunk's.
+        ``function`` returns a tuple of arrays whose first axis matches the
+        chunk's. At most ``chunks_per_request`` chunks of one call wait on the
+        executor at a time, the next submitted as the oldest finishes, so a
+        small request's chunks queue behind a few of a large one's, not behind
+        all of them; the calling context's deadline (:mod:`.load_limits`) is
+        checked before each submission.
         """
         n = arrays[0].shape[0]
         rows = rows or self._chunk_points
         bounds = [(start, min(start + rows, n)) for start in range(0, n, rows)]
         if not bounds:
             return function(*(array[:0] for array in arrays))
-        futures = [self._executor.submit(function, *(array[start:stop] for array in arrays))
-                   for start, stop in bounds]
-        parts = [future.result() for future in futures]
+        check_deadline()
+
+        def submit(index):
+            start, stop = bounds[index]
+            return self._executor.submit(function, *(array[start:stop] for array in arrays))
+
+        waiting = {index: submit(index) for index in range(min(self._chunks_per_request, len(bounds)))}
+        following = len(waiting)
+        parts = []
+        try:
+            for index in range(len(bounds)):
+                parts.append(waiting.pop(index).result())
+                if following < len(bounds):
+                    check_deadline()
+                    waiting[following] = submit(following)
+                    following += 1
+        finally:
+            for future in waiting.values():
+                future.cancel()
         return tuple(np.concatenate([part[i] for part in parts]) for i in range(len(parts[0])))
 
     # -------------------------------------------------------------- queries
@@ -565,7 +592,9 @@ class SdfModel:
                 def radius(x, abs_value):
                     return self._map_chunks(lambda chunk, v: (self.zero_free_radius(chunk, v),), x, abs_value)[0]
 
-                self._cover = build_cover(self._domain_lo, self._domain_hi, value, radius, levels=self._cover_levels)
+                with no_deadline():  # shared by every later query: not cut short by this one's deadline
+                    self._cover = build_cover(self._domain_lo, self._domain_hi, value, radius,
+                                              levels=self._cover_levels)
             return self._cover
 
     def _skip_free(self, cover: ZeroSetCover, o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray,
