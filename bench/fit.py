@@ -150,11 +150,12 @@ def main() -> int:
     parser.add_argument("--presets", nargs="+", default=["fast", "default"])
     parser.add_argument("--meshes", nargs="+", default=list(MESHES))
     parser.add_argument("--variant", action="append", default=[], help="key=value[,key=value] config change")
+    parser.add_argument("--no-base", action="store_true", help="run only the variants, not the presets as they are")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     parser.add_argument("--report", type=Path, default=ROOT / "bench" / "results" / "fit.md")
     parser.add_argument("--json", type=Path, help="also dump the rows as JSON here")
     args = parser.parse_args()
-    variants = [("", {})] + [_parse_variant(v) for v in args.variant]
+    variants = ([] if args.no_base and args.variant else [("", {})]) + [_parse_variant(v) for v in args.variant]
     rows = []
     for mesh_name in args.meshes:
         for preset_name in args.presets:

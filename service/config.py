@@ -62,6 +62,8 @@ class Settings(BaseSettings):
                                           "per thread; small chunks keep the network in cache).")
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
                                     description="Rays or points per chunk of raycast and closest-point queries.")
+    chunks_per_request: int = Field(4, ge=1, description="Chunks of one query waiting on the thread pool at once "
+                                                         "(small requests' chunks interleave with a large one's).")
     detail_index: Literal["grid", "kdtree"] = Field("grid", description="Spatial index of the detail field.")
     max_points: int = Field(2_000_000, ge=1, description="Most points (rows) per query request.")
     max_inflight_points: int | None = Field(8_000_000, ge=1,

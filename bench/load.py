@@ -1,0 +1,206 @@
+"""Latency under load: small requests on an idle server, beside a flood of large ones, and under a mixed load.
+
+    python bench/load.py BUNDLE_DIR [--flood-points 2000000] [--seconds 20] [--output bench/results/load.md]
+
+Serves a copy of the bundle with uvicorn on loopback (a thread of this process) and drives it with asyncio and
+httpx. Three phases per server configuration:
+
+1. idle: 200 small requests (1-1000 points, value, JSON), one at a time;
+2. flood: one client sends ``--flood-points`` binary value requests back to back while 8 clients send small
+   requests; the p99 of the small ones against idle is the fair-sharing measure (issue 17: within 5x);
+3. mix: 32 clients for ``--seconds``: small value / gradient / clearance requests, JSON and binary, a 250k-point
+   binary request now and then, raycasts and model listings.
+
+The server runs twice in the same process, with ``chunks_per_request`` 4 (the default: a query keeps at most
+four chunks queued on the shared pool) and unbounded (every chunk of a request queued at once, the behaviour
+before), so the two are compared on one machine in one run. Reports p50 / p95 / p99 latency per kind, counts
+by status and the process's RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import random
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lipsdf.service.api.app import create_app  # noqa: E402
+from lipsdf.service.config import Settings  # noqa: E402
+from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from tests.service_fixtures import running_server  # noqa: E402
+
+NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
+
+
+def npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(array, dtype=np.float32))
+    return buffer.getvalue()
+
+
+class Recorder:
+    def __init__(self):
+        self.latency: dict[str, list[float]] = {}
+        self.status: dict[int, int] = {}
+
+    async def send(self, client: httpx.AsyncClient, kind: str, method: str, path: str, **kwargs):
+        started = time.perf_counter()
+        response = await client.request(method, path, **kwargs)
+        self.latency.setdefault(kind, []).append(time.perf_counter() - started)
+        self.status[response.status_code] = self.status.get(response.status_code, 0) + 1
+        return response
+
+    def rows(self) -> list[tuple[str, int, float, float, float]]:
+        return [(kind, len(values), *np.percentile(np.array(values) * 1e3, [50, 95, 99]))
+                for kind, values in sorted(self.latency.items())]
+
+
+def small_points(rng, world):
+    return world(rng.uniform(-1.0, 1.0, size=(int(rng.integers(1, 1001)), 3)))
+
+
+async def idle_phase(url, world, rng) -> Recorder:
+    recorder = Recorder()
+    async with httpx.AsyncClient(base_url=url, timeout=120) as client:
+        for _ in range(200):
+            await recorder.send(client, "small value (idle)", "POST", "/v1/models/m/value",
+                                json={"points": small_points(rng, world).tolist()})
+    return recorder
+
+
+async def flood_phase(url, world, rng, flood_points: int, seconds: float) -> Recorder:
+    recorder = Recorder()
+    big = npy(world(rng.uniform(-1.0, 1.0, size=(flood_points, 3))))
+    stop = time.monotonic() + seconds
+
+    async def flood():
+        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+            while time.monotonic() < stop:
+                await recorder.send(client, f"flood value ({flood_points:,} points, binary)", "POST",
+                                    "/v1/models/m/value", content=big, headers=NPY)
+
+    async def small(seed):
+        local = random.Random(seed)
+        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+            await asyncio.sleep(0.5)  # let the flood start
+            while time.monotonic() < stop:
+                points = small_points(np.random.default_rng(local.randrange(1 << 30)), world)
+                await recorder.send(client, "small value (beside the flood)", "POST", "/v1/models/m/value",
+                                    json={"points": points.tolist()})
+
+    await asyncio.gather(flood(), *(small(i) for i in range(8)))
+    return recorder
+
+
+async def mix_phase(url, world, scale, rng, seconds: float) -> Recorder:
+    recorder = Recorder()
+    stop = time.monotonic() + seconds
+    large = npy(world(rng.uniform(-1.0, 1.0, size=(250_000, 3))))
+
+    async def client_loop(seed):
+        local = np.random.default_rng(seed)
+        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+            while time.monotonic() < stop:
+                choice = local.random()
+                points = small_points(local, world)
+                if choice < 0.3:
+                    await recorder.send(client, "small value (JSON)", "POST", "/v1/models/m/value",
+                                        json={"points": points.tolist()})
+                elif choice < 0.5:
+                    await recorder.send(client, "small gradient (binary)", "POST", "/v1/models/m/gradient",
+                                        content=npy(points), headers=NPY)
+                elif choice < 0.7:
+                    spheres = np.column_stack([points, local.uniform(0.01, 0.05, len(points)) * scale])
+                    await recorder.send(client, "small clearance (binary)", "POST", "/v1/models/m/clearance",
+                                        content=npy(spheres), headers=NPY)
+                elif choice < 0.8:
+                    origins = world(local.normal(size=(100, 3)) * 2.0)
+                    rays = np.hstack([origins, world(np.zeros((100, 3))) - origins])
+                    await recorder.send(client, "raycast (100 rays, binary)", "POST", "/v1/models/m/raycast",
+                                        content=npy(rays), headers=NPY)
+                elif choice < 0.83:
+                    await recorder.send(client, "large value (250k, binary)", "POST", "/v1/models/m/value",
+                                        content=large, headers=NPY)
+                else:
+                    await recorder.send(client, "model listing", "GET", "/v1/models")
+
+    await asyncio.gather(*(client_loop(i) for i in range(32)))
+    return recorder
+
+
+def run_configuration(store: Path, label: str, chunks: int, args, world, scale) -> list[str]:
+    settings = Settings(store=store, query_threads=args.threads, chunks_per_request=chunks, workers=0,
+                        log_level="warning")
+    rng = np.random.default_rng(0)
+    lines = []
+    with running_server(create_app(settings)) as url:
+        httpx.post(f"{url}/v1/models/m/raycast", json={"origins": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+                   timeout=120)  # loads the model and builds its cover before timing
+        recorders = [asyncio.run(idle_phase(url, world, rng)),
+                     asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
+                     asyncio.run(mix_phase(url, world, scale, rng, args.seconds))]
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    idle_p99 = np.percentile(recorders[0].latency["small value (idle)"], 99)
+    beside = recorders[1].latency.get("small value (beside the flood)", [np.nan])
+    lines.append(f"### {label}")
+    lines.append("")
+    lines.append("| phase | request kind | requests | p50 ms | p95 ms | p99 ms |")
+    lines.append("| --- | --- | --- | --- | --- | --- |")
+    for phase, recorder in zip(("idle", "flood", "mix"), recorders):
+        for kind, count, p50, p95, p99 in recorder.rows():
+            lines.append(f"| {phase} | {kind} | {count} | {p50:.1f} | {p95:.1f} | {p99:.1f} |")
+    statuses = {}
+    for recorder in recorders:
+        for status, count in recorder.status.items():
+            statuses[status] = statuses.get(status, 0) + count
+    lines.append("")
+    lines.append(f"Small requests beside the flood: p99 {np.percentile(beside, 99) * 1e3:.1f} ms, "
+                 f"{np.percentile(beside, 99) / idle_p99:.1f}x idle's {idle_p99 * 1e3:.1f} ms. Statuses: "
+                 f"{', '.join(f'{k}: {v}' for k, v in sorted(statuses.items()))}. Peak RSS of the process so far "
+                 f"{rss:.0f} MB.")
+    lines.append("")
+    return lines
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("bundle", type=Path)
+    parser.add_argument("--flood-points", type=int, default=2_000_000)
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--output", type=Path)
+    args = parser.parse_args(argv)
+    bundle = read_bundle(args.bundle)
+
+    def world(x):
+        return bundle.center + bundle.scale * np.asarray(x)
+
+    lines = ["# Load benchmark", "",
+             f"`python bench/load.py {args.bundle} --flood-points {args.flood_points} --seconds {args.seconds:g}`, "
+             f"{args.threads} query threads, server and clients in one process on loopback.", ""]
+    with tempfile.TemporaryDirectory() as temporary:
+        store = Path(temporary) / "store"
+        shutil.copytree(args.bundle, store / "m")
+        lines += run_configuration(store, "chunks_per_request = 4 (default)", 4, args, world, bundle.scale)
+        lines += run_configuration(store, "chunks_per_request unbounded (before)", 10**9, args, world, bundle.scale)
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.output:
+        args.output.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
