@@ -121,6 +121,7 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
         config_from_options({"coarse_levels": 2.5})
     args = build_parser().parse_args(["mesh.obj", "--out", "x", "--surface-weight", "0.1"])
     assert config_from_args(args).surface_weight == 0.1
-    assert config_from_options({"preset": "default"}).surface_weight == 0.0
+    assert config_from_options({"preset": "default"}).surface_weight == 0.3
+    assert config_from_options({"preset": "paper"}).surface_weight == 0.0
     with pytest.raises(ValueError, match="surface_weight"):
         config_from_options({"surface_weight": -1.0})

@@ -143,14 +143,16 @@ def train_network(
                 for group, lr in zip(opt.param_groups, lrs):
                     group["lr"] = lr * factor
             batch = order[step * config.batch_size : (step + 1) * config.batch_size]
-            with autocast:
-                values = model(inputs[batch])
-            loss = hkr_loss(values.float(), targets[batch], config.margin, hinge_weight)
+            rows = inputs[batch]
             if surface_now:
+                # one forward pass for both terms: cheaper than a second, small one
                 picks = torch.randint(len(surface_points), (surface_batch,), generator=shuffler).to(device)
-                with autocast:
-                    on_surface = model(surface_points[picks])
-                loss = loss + surface_loss(on_surface.float(), hinge_weight, config.surface_weight)
+                rows = torch.cat([rows, surface_points[picks]])
+            with autocast:
+                values = model(rows).float()
+            loss = hkr_loss(values[:len(batch)], targets[batch], config.margin, hinge_weight)
+            if surface_now:
+                loss = loss + surface_loss(values[len(batch):], hinge_weight, config.surface_weight)
             for opt in optimizers:
                 opt.zero_grad(set_to_none=True)
             loss.backward()

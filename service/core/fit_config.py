@@ -146,10 +146,14 @@ PAPER = FitConfig()
 # Where the distance rule makes sigma many spacings (an open mesh's
 # outliers), Wendland's matrix is too ill-conditioned for CG and the
 # quadratic kernel ripples little: "auto" switches to it.
+# The surface term in the last lambda phase (weight 0.3) pulls f's zero set
+# onto the mesh: overestimation 0.26-0.68% -> 0-0.16% of box points on every
+# shared mesh, mean |F| and K lower everywhere, at a slightly flatter network
+# (bench/results/fit.md, session 5).
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
-                        coarse_levels=3)
+                        coarse_levels=3, surface_weight=0.3, surface_phases=1)
 # Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds.
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
                        zero_set_rounds=0)
