@@ -2,6 +2,7 @@
 
     python bench/surface_term.py MESH_NAME WEIGHTS [JSON_CONFIG_CHANGES]
     python bench/surface_term.py spot 0,0.1,0.3,1
+    python bench/surface_term.py --step-cost        # training seconds per epoch with and without the term
 
 Trains the `default` preset's network (same samples, labels and seed for every weight) on a mesh of
 ../shared/meshes and prints one JSON line per weight: training seconds, |f| on fresh separating surface samples
@@ -31,7 +32,28 @@ from lipsdf.worker.train import evaluate_network, train_network
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "meshes"
 
 
+def step_cost() -> int:
+    """Seconds per epoch of the default network with the surface rows in every step and without, same process."""
+    torch.set_num_threads(2)
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, size=(51_200, 3)).astype(np.float32)
+    labels = np.where(np.linalg.norm(points, axis=1) < 0.6, -1.0, 1.0).astype(np.float32)
+    surface = rng.normal(size=(20_000, 3))
+    surface = (0.6 * surface / np.linalg.norm(surface, axis=1, keepdims=True)).astype(np.float32)
+    seconds = {}
+    for weight in (0.0, 0.3, 0.0, 0.3):
+        config = DEFAULT.replace(epochs=3, surface_weight=weight, surface_phases=3)
+        _, history = train_network(points, labels, config, device=torch.device("cpu"), surface=surface)
+        seconds.setdefault(weight, []).append(min(history.epoch_seconds))
+    base, term = min(seconds[0.0]), min(seconds[0.3])
+    print(json.dumps({"epoch_s_without": round(base, 3), "epoch_s_with": round(term, 3),
+                      "ratio": round(term / base, 3), "steps_per_epoch": 50}))
+    return 0
+
+
 def main(argv: list[str]) -> int:
+    if argv == ["--step-cost"]:
+        return step_cost()
     if len(argv) < 2:
         print(__doc__, file=sys.stderr)
         return 2
