@@ -86,3 +86,22 @@ def test_deleted_model_is_dropped_from_the_cache(store, tmp_path):
         store.get_model("a")
     shutil.rmtree(tmp_path / "b")
     assert store.list_models() == []
+
+
+def test_a_bundle_corrupted_in_place_after_loading_is_caught(store, tmp_path):
+    """Bytes of detail.npz changed on disk (same size, manifest untouched) once the model is loaded and validated."""
+    assert store.check_ready() == (True, {})
+    store.get_model("a").value([[0.0, 0.0, 0.0]])
+    detail = tmp_path / "a" / "detail.npz"
+    data = bytearray(detail.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    detail.write_bytes(bytes(data))
+    with pytest.raises(ModelUnavailable, match="a"):
+        store.get_model("a")
+    ready, problems = store.check_ready()
+    assert not ready and set(problems) == {"a"}
+    listing = {entry["id"]: entry for entry in store.list_models()}
+    assert listing["a"]["available"] is False and listing["a"]["problem"]
+    assert listing["b"]["available"] is True and "problem" not in listing["b"]
+    # the other model keeps answering
+    np.testing.assert_allclose(store.get_model("b").value([[0.0, 0.0, 0.0]]), [-1.0], atol=1e-6)

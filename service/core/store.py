@@ -24,8 +24,8 @@ from collections import OrderedDict
 from concurrent.futures import Executor
 from pathlib import Path
 
-from .bundle import (DEFAULT_MAX_BUNDLE_BYTES, MANIFEST_FILE, BundleError, bundle_from_zip, bundle_to_zip,
-                     read_bundle, write_bundle_files)
+from .bundle import (DEFAULT_MAX_BUNDLE_BYTES, DETAIL_FILE, MANIFEST_FILE, NETWORK_FILE, BundleError, bundle_from_zip,
+                     bundle_to_zip, read_bundle, write_bundle_files)
 from .engine import EngineConfig, SdfModel
 from .errors import InvalidBundle, InvalidModelId, ModelNotFound, ModelUnavailable
 
@@ -41,11 +41,17 @@ def check_model_id(model_id: str) -> str:
     return model_id
 
 
-def _stamp(directory: Path) -> tuple[int, int, int] | None:
-    """Identity of a bundle directory's current version (changes when it is replaced)."""
+def _stamp(directory: Path) -> tuple | None:
+    """Identity of a bundle directory's current version.
+
+    It changes when the directory is replaced, and when any of its files is
+    rewritten in place (a bundle corrupted on disk after it was loaded), so
+    that the next load and ``/readyz`` validate it again.
+    """
     try:
-        manifest = (directory / MANIFEST_FILE).stat()
-        return directory.stat().st_ino, manifest.st_ino, manifest.st_mtime_ns
+        files = tuple((stat.st_ino, stat.st_size, stat.st_mtime_ns)
+                      for stat in ((directory / name).stat() for name in (MANIFEST_FILE, NETWORK_FILE, DETAIL_FILE)))
+        return (directory.stat().st_ino,) + files
     except OSError:
         return None
 
@@ -155,13 +161,22 @@ class ModelStore:
         return manifest
 
     def list_models(self) -> list[dict]:
-        """Summaries of every model whose manifest can be read (see :func:`model_summary`)."""
+        """Summaries of every model whose manifest can be read (see :func:`model_summary`).
+
+        Each says whether its bundle validates (``available``; ``problem`` names
+        the reason when not), checked once per version of its files.
+        """
         summaries = []
         for model_id in self.model_ids():
             try:
-                summaries.append(model_summary(model_id, self.manifest(model_id)))
+                summary = model_summary(model_id, self.manifest(model_id))
             except (ModelNotFound, ModelUnavailable):
-                continue  # deleted meanwhile, or broken: /readyz reports the latter
+                continue  # deleted meanwhile, or a broken manifest: /readyz reports the latter
+            problem = self._problem(model_id)
+            summary["available"] = problem is None
+            if problem is not None:
+                summary["problem"] = problem
+            summaries.append(summary)
         return summaries
 
     def get_model(self, model_id: str) -> SdfModel:
@@ -224,19 +239,24 @@ class ModelStore:
             return False, {"": f"store {self.root} is not readable"}
         problems = {}
         for model_id in self.model_ids():
-            directory = self.root / model_id
-            stamp = _stamp(directory)
-            cached = self._validated.get(model_id)
-            if cached is None or cached[0] != stamp:
-                try:
-                    read_bundle(directory)
-                    cached = (stamp, None)
-                except BundleError as exc:
-                    cached = (stamp, str(exc))
-                self._validated[model_id] = cached
-            if cached[1] is not None:
-                problems[model_id] = cached[1]
+            problem = self._problem(model_id)
+            if problem is not None:
+                problems[model_id] = problem
         return not problems, problems
+
+    def _problem(self, model_id: str) -> str | None:
+        """Why the model's bundle does not validate, or None; validated once per version of its files."""
+        directory = self.root / model_id
+        stamp = _stamp(directory)
+        cached = self._validated.get(model_id)
+        if cached is None or cached[0] != stamp:
+            try:
+                read_bundle(directory)
+                cached = (stamp, None)
+            except BundleError as exc:
+                cached = (stamp, str(exc))
+            self._validated[model_id] = cached
+        return cached[1]
 
     # ------------------------------------------------------------ writing
     def install_zip(self, data: bytes, model_id: str | None = None) -> tuple[dict, bool]:
