@@ -105,3 +105,27 @@ def test_a_bundle_corrupted_in_place_after_loading_is_caught(store, tmp_path):
     assert listing["b"]["available"] is True and "problem" not in listing["b"]
     # the other model keeps answering
     np.testing.assert_allclose(store.get_model("b").value([[0.0, 0.0, 0.0]]), [-1.0], atol=1e-6)
+
+
+def test_opening_the_store_repairs_what_a_killed_write_left(tmp_path):
+    """A process killed between the two renames of an install, or before its clean-up, leaves no hole."""
+    import os
+    import time
+
+    root = tmp_path / "store"
+    make_sphere_bundle(root / ".a.old-0123abcd", name="a")  # killed after moving the old 'a' aside
+    make_sphere_bundle(root / "b", name="b")
+    make_sphere_bundle(root / ".b.old-89abcdef", name="b")  # killed after installing the new 'b'
+    make_sphere_bundle(root / ".c.tmp-00000000", name="c")  # an old, interrupted write
+    make_sphere_bundle(root / ".d.tmp-11111111", name="d")  # a write in progress elsewhere (young)
+    make_sphere_bundle(root / ".e.deleted-22222222", name="e")  # a committed deletion
+    old = time.time() - 2 * 3600
+    os.utime(root / ".c.tmp-00000000", (old, old))
+    with ThreadPoolExecutor(1) as pool:
+        store = ModelStore(root, pool)
+        assert store.model_ids() == ["a", "b"]
+        assert store.recovered["restored"] == ["a"]
+        assert sorted(store.recovered["removed"]) == [".b.old-89abcdef", ".c.tmp-00000000", ".e.deleted-22222222"]
+        assert sorted(p.name for p in root.iterdir()) == [".d.tmp-11111111", "a", "b"]
+        assert store.check_ready() == (True, {})
+        np.testing.assert_allclose(store.get_model("a").value([[0.0, 0.0, 0.0]]), [-0.5], atol=1e-6)

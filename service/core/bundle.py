@@ -31,7 +31,9 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
+import time
 import uuid
 import zipfile
 from dataclasses import dataclass
@@ -366,6 +368,53 @@ def install_directory(staged: Path, destination: Path) -> None:
         shutil.rmtree(retired, ignore_errors=True)
     else:
         os.rename(staged, destination)
+
+
+# A staging directory older than this is a write that was killed (a live one is seconds old).
+STALE_STAGING_S = 3600.0
+_STAGED = re.compile(r"^\.(?P<name>.+)\.tmp-[0-9a-f]{8}$")
+_RETIRED = re.compile(r"^\.(?P<name>.+)\.old-[0-9a-f]{8}$")
+
+
+def recover_installs(root: str | os.PathLike, *, stale_after_s: float = STALE_STAGING_S) -> dict[str, list[str]]:
+    """Undo what a process killed inside :func:`install_directory` or before it left in ``root``.
+
+    - ``.NAME.old-*`` with no ``NAME`` beside it: the process died between
+      moving the old bundle aside and moving the new one in; the old one is
+      moved back, so the directory holds the old bundle, never none.
+    - ``.NAME.old-*`` beside a ``NAME``: the install finished but its
+      clean-up did not; removed.
+    - ``.NAME.tmp-*`` older than ``stale_after_s``: an interrupted write
+      (nothing was installed from it); removed. Younger ones may be another
+      process's write in progress and are kept.
+
+    Returns
+    -------
+    actions : dict
+      ``{"restored": [...], "removed": [...]}``, directory names.
+    """
+    root = Path(root)
+    actions: dict[str, list[str]] = {"restored": [], "removed": []}
+    if not root.is_dir():
+        return actions
+    now = time.time()
+    for entry in sorted(root.iterdir()):
+        retired, staged = _RETIRED.match(entry.name), _STAGED.match(entry.name)
+        try:
+            if retired and entry.is_dir():
+                target = root / retired["name"]
+                if not target.exists():
+                    os.rename(entry, target)
+                    actions["restored"].append(target.name)
+                else:
+                    shutil.rmtree(entry, ignore_errors=True)
+                    actions["removed"].append(entry.name)
+            elif staged and entry.is_dir() and now - entry.stat().st_mtime > stale_after_s:
+                shutil.rmtree(entry, ignore_errors=True)
+                actions["removed"].append(entry.name)
+        except OSError:
+            continue  # another process got there first
+    return actions
 
 
 def staging_directory(destination: Path) -> Path:

@@ -15,6 +15,7 @@ atomic install, so a bad upload never leaves a partial model behind.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -25,8 +26,10 @@ from concurrent.futures import Executor
 from pathlib import Path
 
 from .bundle import (DEFAULT_MAX_BUNDLE_BYTES, DETAIL_FILE, MANIFEST_FILE, NETWORK_FILE, BundleError, bundle_from_zip,
-                     bundle_to_zip, read_bundle, write_bundle_files)
+                     bundle_to_zip, read_bundle, recover_installs, write_bundle_files)
 from .engine import EngineConfig, SdfModel
+
+logger = logging.getLogger("lipsdf.service")
 from .errors import InvalidBundle, InvalidModelId, ModelNotFound, ModelUnavailable
 
 MODEL_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
@@ -121,6 +124,23 @@ class ModelStore:
         self._lock = threading.Lock()
         self._load_locks: dict[str, threading.Lock] = {}
         self._write_lock = threading.Lock()
+        self.recovered = self.recover()
+
+    def recover(self) -> dict[str, list[str]]:
+        """Finish or undo the writes a killed process left in the store (see ``bundle.recover_installs``).
+
+        Also removes deletions that were committed (renamed aside) but not yet
+        removed. Run when the store is opened; returns what it did.
+        """
+        actions = recover_installs(self.root)
+        for entry in sorted(self.root.glob(".*.deleted-*")):
+            if entry.is_dir():
+                shutil.rmtree(entry, ignore_errors=True)
+                actions["removed"].append(entry.name)
+        if actions["restored"] or actions["removed"]:
+            logger.warning("store %s: restored %s, removed %s after an interrupted write",
+                           self.root, actions["restored"], actions["removed"])
+        return actions
 
     # ------------------------------------------------------------ reading
     def _directory(self, model_id: str) -> Path:
