@@ -21,9 +21,8 @@ API_KEY = "replica-test-key"
 AUTH = {"Authorization": f"Bearer {API_KEY}"}
 
 
-@contextlib.contextmanager
-def serve_process(store: Path, log: Path):
-    """`lipsdf serve` in a child process on a free port, configured only through the environment."""
+def start_serve(store: Path, log: Path) -> tuple[subprocess.Popen, str]:
+    """Start `lipsdf serve` in a child process on a free port (configured only through the environment)."""
     port = free_port()
     env = {**os.environ, "LIPSDF_STORE": str(store), "LIPSDF_PORT": str(port), "LIPSDF_WORKERS": "0",
            "LIPSDF_QUERY_THREADS": "1", "LIPSDF_API_KEYS": API_KEY, "LIPSDF_LOG_LEVEL": "warning"}
@@ -31,17 +30,24 @@ def serve_process(store: Path, log: Path):
         process = subprocess.Popen([sys.executable, "-m", "lipsdf.worker.cli", "serve"], cwd=REPO, env=env,
                                    stdout=subprocess.DEVNULL, stderr=stderr)
     url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                return process, url
+        except httpx.TransportError:
+            pass
+        if process.poll() is not None or time.monotonic() > deadline:
+            process.kill()
+            raise AssertionError(f"lipsdf serve did not start:\n{log.read_text()}")
+        time.sleep(0.1)
+
+
+@contextlib.contextmanager
+def serve_process(store: Path, log: Path):
+    """`lipsdf serve` in a child process, stopped with SIGTERM at the end; yields its URL."""
+    process, url = start_serve(store, log)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"lipsdf serve did not start:\n{log.read_text()}")
-            time.sleep(0.1)
         yield url
     finally:
         process.terminate()
@@ -100,3 +106,40 @@ def test_a_model_written_through_one_replica_is_served_by_the_other(replicas, tm
     for url in (first, second):
         assert httpx.post(f"{url}/v1/models/ball/value", json=query, headers=AUTH, timeout=30).status_code == 404
     assert not (store / "ball").exists()
+
+
+def test_a_server_killed_mid_upload_leaves_the_old_model_whole(tmp_path):
+    """kill -9 while a replacing bundle is being uploaded: after a restart the old model answers, nothing is left over."""
+    store = tmp_path / "store"
+    make_sphere_bundle(store / "sphere", name="sphere")
+    replacement = tmp_path / "replacement"
+    make_sphere_bundle(replacement, name="sphere", scale=3.0)
+    body = bundle_to_zip(replacement)
+    process, url = start_serve(store, tmp_path / "first.log")
+    sent = []
+
+    def slow_body():
+        boundary = b"--lipsdf-test-boundary"
+        yield boundary + b'\r\nContent-Disposition: form-data; name="bundle"; filename="b.zip"\r\n\r\n'
+        for start in range(0, len(body), 64):
+            if start >= len(body) // 2 and not sent:
+                sent.append(start)
+                os.kill(process.pid, 9)  # the server dies with half the archive received
+                process.wait(timeout=20)
+            yield body[start:start + 64]
+        yield b"\r\n" + boundary + b"--\r\n"
+
+    try:
+        with pytest.raises(httpx.TransportError):
+            httpx.post(f"{url}/v1/models", content=slow_body(), timeout=10,
+                       headers={**AUTH, "content-type": "multipart/form-data; boundary=lipsdf-test-boundary"})
+    finally:
+        process.kill()
+        process.wait(timeout=20)
+    assert sent
+    with serve_process(store, tmp_path / "second.log") as restarted:
+        assert httpx.get(f"{restarted}/readyz", headers=AUTH).json() == {"status": "ready", "problems": {}}
+        value = httpx.post(f"{restarted}/v1/models/sphere/value", json={"points": [[0.0, 0.0, 0.0]]},
+                           headers=AUTH).json()["distance"]
+        np.testing.assert_allclose(value, [-0.5], atol=1e-6)  # the old model (scale 1), whole
+    assert sorted(p.name for p in store.iterdir()) == ["sphere"]
