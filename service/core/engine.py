@@ -35,7 +35,7 @@ from .multilevel import MultilevelDetail
 from .sweeps import sweep_segments
 from .errors import InvalidInput
 from .zero_set_cover import LEVELS as COVER_LEVELS
-from .zero_set_cover import ZeroSetCover, build_cover
+from .zero_set_cover import ZeroSetCover, build_cover, skip_free_leaves
 
 # Closest point: default iteration cap and tolerance on |F| (normalised units,
 # about 100x the float32 rounding of the network near unit coordinates).
@@ -57,9 +57,6 @@ BISECTION_STEPS = 40
 # otherwise the ray falls back to one certified step.
 RAY_OVERRELAXATION = 1.9  # the largest factor tried
 RAY_RELAX_MARGIN = 0.9
-# Skips through certified-free leaves of the zero-set cover per ray, at most
-# (a ray crosses a few dozen leaves from one crossed region to the next).
-COVER_MAX_SKIPS = 512
 # Hits are searched in the model's domain: the box around the mesh bounds
 # (or [-1, 1]^3 and the centres) padded by this much plus sigma, normalised.
 DOMAIN_PADDING = 0.1
@@ -597,36 +594,6 @@ class SdfModel:
                                               levels=self._cover_levels)
             return self._cover
 
-    def _skip_free(self, cover: ZeroSetCover, o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray,
-                   rays: np.ndarray) -> np.ndarray:
-        """Advance ``rays`` through certified-free leaves of the cover without evaluating F.
-
-        From a point of a free leaf, the ray runs in the leaf up to its exit
-        and then at most the leaf's bound from it, all of it farther from the
-        zero set than zero; it stops at the first possibly crossed leaf (or
-        beyond ``t_exit``). Returns the rays that moved.
-        """
-        moved = np.zeros(len(t), dtype=bool)
-        moving = rays[t[rays] <= t_exit[rays]]
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for _ in range(COVER_MAX_SKIPS):
-                if moving.size == 0:
-                    break
-                leaves = cover.locate(o[moving] + t[moving, None] * u[moving])
-                moving, leaves_free = moving[leaves.free], np.flatnonzero(leaves.free)
-                if moving.size == 0:
-                    break
-                direction = u[moving]
-                wall = np.where(direction > 0.0, leaves.upper[leaves_free], leaves.lower[leaves_free])
-                to_wall = np.where(direction != 0.0, (wall - o[moving]) / direction, np.inf).min(axis=1)
-                ahead = to_wall + leaves.bound[leaves_free]
-                progress = ahead > t[moving]
-                moving = moving[progress]
-                t[moving] = ahead[progress]
-                moved[moving] = True
-                moving = moving[t[moving] <= t_exit[moving]]
-        return moved
-
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float,
                             cover: ZeroSetCover | None = None):
         """March each ray from its domain entry; (hit, t, point), normalised.
@@ -636,13 +603,13 @@ class SdfModel:
         around ``t`` and around the candidate overlap (so they cover the
         segment) and F keeps its sign; a plain step (``omega = 1``) lies in the
         first ball and is always safe. With a ``cover``, rays cross its
-        certified-free leaves without evaluating F (:meth:`_skip_free`), at
+        certified-free leaves without evaluating F (:func:`.zero_set_cover.skip_free_leaves`), at
         the start and after every step that lands in one.
         """
         n = len(o)
         t, t_exit = self._ray_domain(o, u, t_max)
         if cover is not None:
-            self._skip_free(cover, o, u, t, t_exit, np.arange(n))
+            skip_free_leaves(cover, o, u, t, t_exit, np.arange(n))
         hit = np.zeros(n, dtype=bool)
         active = t <= t_exit
         value = np.full(n, np.nan)
@@ -712,7 +679,7 @@ class SdfModel:
             if cover is not None:
                 onward = rays[~landed]
                 behind[onward] = t[onward]
-                skipped = onward[self._skip_free(cover, o, u, t, t_exit, onward)[onward]]
+                skipped = onward[skip_free_leaves(cover, o, u, t, t_exit, onward)[onward]]
                 fresh[skipped] = True
                 active[skipped] &= t[skipped] <= t_exit[skipped]
         return hit, t, o + t[:, None] * u

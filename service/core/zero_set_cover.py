@@ -223,3 +223,53 @@ def build_cover(lo, hi, value: Callable[[np.ndarray], np.ndarray],
                         first_child=first.astype(np.int32), bound=np.concatenate(bounds),
                         sign=np.concatenate(signs), levels=levels,
                         build_seconds=time.perf_counter() - started)
+
+
+# Skips through certified-free leaves per ray, at most (a ray crosses a few dozen leaves from one crossed region
+# to the next).
+MAX_SKIPS = 512
+
+
+def skip_free_leaves(cover: ZeroSetCover, o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray,
+                     rays: np.ndarray) -> np.ndarray:
+    """Advance ``rays`` through certified-free leaves without evaluating F.
+
+    From a point of a free leaf, the ray runs in the leaf up to its exit and
+    then at most the leaf's bound beyond it, all of it farther from the zero
+    set than zero; it stops at the first possibly crossed leaf (or beyond
+    ``t_exit``).
+
+    Parameters
+    ----------
+    o, u : (n, 3) float
+      Ray origins and unit directions, normalised coordinates.
+    t, t_exit : (n,) float
+      Current parameter of every ray (updated in place) and where it leaves the domain.
+    rays : (k,) int
+      The rays to advance.
+
+    Returns
+    -------
+    moved : (n,) bool
+      The rays whose ``t`` changed.
+    """
+    moved = np.zeros(len(t), dtype=bool)
+    moving = rays[t[rays] <= t_exit[rays]]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(MAX_SKIPS):
+            if moving.size == 0:
+                break
+            leaves = cover.locate(o[moving] + t[moving, None] * u[moving])
+            moving, free = moving[leaves.free], np.flatnonzero(leaves.free)
+            if moving.size == 0:
+                break
+            direction = u[moving]
+            wall = np.where(direction > 0.0, leaves.upper[free], leaves.lower[free])
+            to_wall = np.where(direction != 0.0, (wall - o[moving]) / direction, np.inf).min(axis=1)
+            ahead = to_wall + leaves.bound[free]
+            progress = ahead > t[moving]
+            moving = moving[progress]
+            t[moving] = ahead[progress]
+            moved[moving] = True
+            moving = moving[t[moving] <= t_exit[moving]]
+    return moved
