@@ -730,10 +730,8 @@ class SdfModel:
 
         A sphere whose centre lies in a certified-free leaf of positive sign of
         the zero-set cover, farther from the zero set than its radius, is
-        settled from the cover alone; the others are certified as in
-        :meth:`clearance`. The answer is the same flag as :meth:`clearance`
-        would give or a stronger one (more spheres proven free), never a weaker
-        guarantee.
+        settled from the cover alone, without evaluating F; the others are
+        certified as in :meth:`clearance`, so the flags are :meth:`clearance`'s.
 
         Parameters
         ----------
