@@ -43,13 +43,20 @@ def _bodies():
         st.tuples(st.just("closest-point"), points.map(lambda p: {"points": p})),
         st.tuples(st.just("clearance"), st.lists(st.tuples(vector, radius).map(lambda s: s[0] + [s[1]]),
                                                    min_size=1, max_size=4).map(lambda s: {"spheres": s})),
+        st.tuples(st.just("collision"), st.lists(st.tuples(vector, radius).map(lambda s: s[0] + [s[1]]),
+                                                   min_size=1, max_size=4).map(lambda s: {"spheres": s})),
+        st.tuples(st.just("sweep"), st.lists(st.tuples(vector, vector, radius).map(lambda s: s[0] + s[1] + [s[2]]),
+                                               min_size=1, max_size=3).map(lambda s: {"segments": s})),
         st.tuples(st.just("raycast"), st.lists(st.tuples(vector, vector), min_size=1, max_size=3).map(
             lambda rays: {"origins": [o for o, _ in rays], "directions": [d for _, d in rays]})),
     )
 
 
 def _within_reach(rows) -> bool:
-    return all(abs(value - c) / SCALE <= MAX_REACH_NORMALISED for row in rows for value, c in zip(row[:3], CENTER))
+    """Every point of every row (a segment's both ends) within the engine's reach."""
+    return all(abs(value - c) / SCALE <= MAX_REACH_NORMALISED for row in rows
+               for start in range(0, len(row) - 1 if len(row) in (4, 7) else 3, 3)
+               for value, c in zip(row[start:start + 3], CENTER))
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -58,7 +65,7 @@ def test_no_query_answers_5xx(api, case):
     query, body = case
     response = api.post(f"/v1/models/m/{query}", json=body)
     assert response.status_code < 500, (query, body, response.text)
-    rows = body.get("points") or body.get("spheres") or body.get("origins")
+    rows = body.get("points") or body.get("spheres") or body.get("segments") or body.get("origins")
     directions_ok = "directions" not in body or all(any(v != 0.0 for v in d) for d in body["directions"])
     if response.status_code == 200:
         assert _within_reach(rows)

@@ -791,11 +791,7 @@ class SdfModel:
           Where free, a certified lower bound on the smallest distance from the
           moving sphere to the surface (world units, >= 0); NaN elsewhere.
         """
-        segments = check_array(segments, 7, "segments")
-        self._check_reach(segments[:, :3], "segments")
-        self._check_reach(segments[:, 3:6], "segments")
-        if (segments[:, 6] < 0.0).any():
-            raise InvalidInput("sphere radii must be non-negative")
+        segments = self._check_spheres(segments, 7, "segments")
         cover = self.zero_set_cover() if self._use_cover else None
 
         def run(chunk):
@@ -827,12 +823,14 @@ class SdfModel:
             radius[rows[outside]] = self.zero_free_radius(x[rows[outside]], value[outside])
         return radius
 
-    def _check_spheres(self, spheres) -> np.ndarray:
-        spheres = check_array(spheres, 4, "spheres")
-        self._check_reach(spheres[:, :3], "spheres")
-        if (spheres[:, 3] < 0.0).any():
+    def _check_spheres(self, rows, columns: int = 4, name: str = "spheres") -> np.ndarray:
+        """(n, columns) rows of centres (3 columns each, world) then a radius: checked shape, reach and radii."""
+        rows = check_array(rows, columns, name)
+        for start in range(0, columns - 1, 3):
+            self._check_reach(rows[:, start:start + 3], name)
+        if (rows[:, -1] < 0.0).any():
             raise InvalidInput("sphere radii must be non-negative")
-        return spheres
+        return rows
 
     def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray,
                       cover: ZeroSetCover | None, with_margin: bool = False):
