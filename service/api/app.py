@@ -13,6 +13,7 @@ from lipsdf.service.core.load_limits import Admission
 
 from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig
+from lipsdf.service.core.scenes import SceneStore
 from lipsdf.service.core.store import ModelStore
 from lipsdf.service.jobs import JobFiles, open_queue
 from lipsdf.service.jobs.service import JobLimits, JobService
@@ -24,6 +25,7 @@ from .metrics import router as metrics_router
 from .observability import RequestContextMiddleware
 from .open_inference import router as open_inference_router
 from .routes import router
+from .scenes import router as scenes_router
 from .security import APIKeyMiddleware, parse_api_keys
 from .visual import router as visual_router
 
@@ -71,11 +73,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPIOffline(title="lipsdf", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.store = store
+    app.state.scenes = SceneStore(settings.store, store.manifest)
     app.state.jobs = jobs
     app.state.workers = supervisor
     app.state.admission = Admission(settings.max_inflight_points)
     install_error_handlers(app)
     app.include_router(router)
+    app.include_router(scenes_router)
     app.include_router(visual_router)
     app.include_router(jobs_router)
     app.include_router(metrics_router)

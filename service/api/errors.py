@@ -17,7 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from lipsdf.service.core.load_limits import DeadlineExceeded, Overloaded
 from lipsdf.service.core.errors import (FeatureUnavailable, InvalidBundle, InvalidInput, InvalidModelId, JobConflict,
                                  JobNotFound, LipsdfError, ModelNotFound, ModelUnavailable, PayloadTooLarge,
-                                 QueueFull, UnsupportedMediaType)
+                                 QueueFull, SceneConflict, SceneNotFound, UnsupportedMediaType)
 
 logger = logging.getLogger("lipsdf.service")
 
@@ -25,6 +25,8 @@ STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
     ModelNotFound: 404,
     JobNotFound: 404,
     JobConflict: 409,
+    SceneNotFound: 404,
+    SceneConflict: 409,
     PayloadTooLarge: 413,
     UnsupportedMediaType: 415,
     InvalidInput: 422,

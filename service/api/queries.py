@@ -1,5 +1,8 @@
 """The seven query endpoints as data: inputs, options, engine call, outputs.
 
+``QUERIES`` are the model queries (``/v1/models/{id}/<path>``); ``SCENE_QUERIES``
+the same on scenes (``/v1/scenes/{id}/<path>``), with one more output, ``object``.
+
 Each query takes its arrays from a JSON object (one key per array) or, in
 the binary transport, from one .npy array whose columns are the JSON arrays
 side by side (raycast: origin and direction, 6 columns). Options come from
@@ -9,10 +12,10 @@ the JSON body, or from query parameters in the binary transport.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from lipsdf.service.core.engine import SdfModel
 from lipsdf.service.core.errors import InvalidInput
@@ -32,18 +35,33 @@ class QuerySpec:
       JSON key -> number of columns, in the order the .npy columns hold them.
     options : dict
       Option name -> type (int or float) for parsing query parameters.
-    run : callable
-      ``run(model, arrays, options) -> (outputs by name, present rows or None)``.
+    call : callable
+      ``call(target, arrays, options)``: the engine's answer (an array or a
+      tuple of arrays, in the order of ``outputs``); the target is an
+      ``SdfModel`` or a ``SceneField``.
+    outputs : tuple of str
+      Output names, in the order ``call`` returns them.
     request_model, response_model : pydantic models (for the OpenAPI docs).
+    present : str, optional
+      The flag output whose false rows are null in JSON (raycast's misses).
     """
 
     path: str
     summary: str
     inputs: dict[str, int]
     options: dict[str, type]
-    run: Callable[[SdfModel, dict, dict], tuple[dict[str, np.ndarray], np.ndarray | None]]
+    call: Callable[[SdfModel, dict, dict], np.ndarray | tuple[np.ndarray, ...]]
+    outputs: tuple[str, ...]
     request_model: type[BaseModel]
     response_model: type[BaseModel]
+    present: str | None = None
+
+    def run(self, target, arrays: dict, options: dict) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """(outputs by name, the rows present or None) of the query on ``target``."""
+        answer = self.call(target, arrays, options)
+        answer = answer if isinstance(answer, tuple) else (answer,)
+        outputs = dict(zip(self.outputs, answer, strict=True))
+        return outputs, (outputs[self.present] if self.present else None)
 
     @property
     def columns(self) -> int:
@@ -154,51 +172,62 @@ class SweepResponse(BaseModel):
                                                       "null elsewhere.")
 
 
-def _value(model, arrays, options):
-    return {"distance": model.value(arrays["points"])}, None
+def _value(target, arrays, options):
+    return target.value(arrays["points"])
 
 
-def _gradient(model, arrays, options):
-    distance, gradient = model.gradient(arrays["points"])
-    return {"distance": distance, "gradient": gradient}, None
+def _gradient(target, arrays, options):
+    return target.gradient(arrays["points"])
 
 
-def _closest_point(model, arrays, options):
-    points, distance, converged = model.closest_point(arrays["points"], **options)
-    return {"points": points, "distance": distance, "converged": converged}, None
+def _closest_point(target, arrays, options):
+    return target.closest_point(arrays["points"], **options)
 
 
-def _raycast(model, arrays, options):
-    hit, t, points, normals = model.raycast(arrays["origins"], arrays["directions"], **options)
-    return {"hit": hit, "t": t, "points": points, "normals": normals}, hit
+def _raycast(target, arrays, options):
+    return target.raycast(arrays["origins"], arrays["directions"], **options)
 
 
-def _clearance(model, arrays, options):
-    clearance, free = model.clearance(arrays["spheres"])
-    return {"clearance": clearance, "certified_free": free}, None
+def _clearance(target, arrays, options):
+    return target.clearance(arrays["spheres"])
 
 
-def _sweep(model, arrays, options):
-    free, contact, clearance = model.sweep(arrays["segments"])
-    return {"certified_free": free, "t_contact": contact, "clearance": clearance}, None
+def _sweep(target, arrays, options):
+    return target.sweep(arrays["segments"])
 
 
-def _collision(model, arrays, options):
-    free, margin = model.collision(arrays["spheres"])
-    return {"certified_free": free, "margin": margin}, None
+def _collision(target, arrays, options):
+    return target.collision(arrays["spheres"])
 
 
 QUERIES = (
-    QuerySpec("value", "Signed distance F", {"points": 3}, {}, _value, PointsRequest, ValueResponse),
-    QuerySpec("gradient", "F and its gradient", {"points": 3}, {}, _gradient, PointsRequest, GradientResponse),
+    QuerySpec("value", "Signed distance F", {"points": 3}, {}, _value, ("distance",), PointsRequest, ValueResponse),
+    QuerySpec("gradient", "F and its gradient", {"points": 3}, {}, _gradient, ("distance", "gradient"),
+              PointsRequest, GradientResponse),
     QuerySpec("closest-point", "Closest points on the surface", {"points": 3},
-              {"max_iterations": int, "tolerance": float}, _closest_point, ClosestPointRequest, ClosestPointResponse),
+              {"max_iterations": int, "tolerance": float}, _closest_point, ("points", "distance", "converged"),
+              ClosestPointRequest, ClosestPointResponse),
     QuerySpec("raycast", "First ray hits", {"origins": 3, "directions": 3},
-              {"max_distance": float, "tolerance": float}, _raycast, RaycastRequest, RaycastResponse),
+              {"max_distance": float, "tolerance": float}, _raycast, ("hit", "t", "points", "normals"),
+              RaycastRequest, RaycastResponse, present="hit"),
     QuerySpec("clearance", "Sphere clearance and collision certificate", {"spheres": 4}, {},
-              _clearance, ClearanceRequest, ClearanceResponse),
+              _clearance, ("clearance", "certified_free"), ClearanceRequest, ClearanceResponse),
     QuerySpec("collision", "Certified collision flags and margins, without the exact clearance", {"spheres": 4},
-              {}, _collision, ClearanceRequest, CollisionResponse),
+              {}, _collision, ("certified_free", "margin"), ClearanceRequest, CollisionResponse),
     QuerySpec("sweep", "Swept spheres: certified free along a straight motion, or where they may touch",
-              {"segments": 7}, {}, _sweep, SweepRequest, SweepResponse),
+              {"segments": 7}, {}, _sweep, ("certified_free", "t_contact", "clearance"), SweepRequest,
+              SweepResponse),
 )
+
+OBJECT_DESCRIPTION = ("Index of the scene's object that gives the answer (the least value, the first hit or "
+                      "contact, the first object not proven free); -1 where none does (a miss, a free sphere "
+                      "or motion in collision and sweep).")
+
+
+def _scene_response(response_model: type[BaseModel]) -> type[BaseModel]:
+    return create_model(f"Scene{response_model.__name__}", __base__=response_model,
+                        object=(list[int], Field(description=OBJECT_DESCRIPTION)))
+
+
+SCENE_QUERIES = tuple(replace(spec, outputs=spec.outputs + ("object",),
+                              response_model=_scene_response(spec.response_model)) for spec in QUERIES)

@@ -72,7 +72,7 @@ async def download_bundle(model_id: str, request: Request) -> Response:
                     headers={"Content-Disposition": f'attachment; filename="{model_id}.zip"'})
 
 
-async def _read_query(request: Request, spec: QuerySpec) -> tuple[dict, dict]:
+async def read_query(request: Request, spec: QuerySpec) -> tuple[dict, dict]:
     """The query's input arrays and options, from JSON or the binary transport."""
     settings = request.app.state.settings
     kind = media_type(request)
@@ -101,7 +101,7 @@ def _query_route(spec: QuerySpec):
     async def query(model_id: str, request: Request) -> Response:
         store = request.app.state.store
         await run_in_threadpool(store.manifest, model_id)  # 404 before reading the body
-        arrays, options = await _read_query(request, spec)
+        arrays, options = await read_query(request, spec)
         model = await run_in_threadpool(store.get_model, model_id)
         first = next(iter(arrays.values()))
         points = len(first) if isinstance(first, (list, np.ndarray)) else 0  # malformed input fails in the engine

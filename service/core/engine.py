@@ -34,6 +34,7 @@ from .load_limits import check_deadline, no_deadline
 from .multilevel import MultilevelDetail
 from .sweeps import sweep_segments
 from .errors import InvalidInput
+from .far_field_bound import FarFieldBound, build_far_field_bound
 from .zero_set_cover import LEVELS as COVER_LEVELS
 from .zero_set_cover import ZeroSetCover, build_cover, skip_free_leaves
 
@@ -239,6 +240,7 @@ class SdfModel:
         self._chunks_per_request = max(1, int(config.chunks_per_request))
         self._cover = None  # ZeroSetCover, built by the first query that needs it
         self._cover_lock = threading.Lock()
+        self._far_bound = None  # FarFieldBound, built by the first scene query that needs it
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -593,6 +595,26 @@ class SdfModel:
                     self._cover = build_cover(self._domain_lo, self._domain_hi, value, radius,
                                               levels=self._cover_levels)
             return self._cover
+
+    @property
+    def domain_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), (3,) float64 each, normalised: the box outside which F is the network alone and no hit lies."""
+        return self._domain_lo.copy(), self._domain_hi.copy()
+
+    def far_field_bound(self) -> FarFieldBound:
+        """The model's :class:`FarFieldBound`, built on first use (once per loaded model, on the executor).
+
+        Call it from a thread that is not one of the executor's, as :meth:`zero_set_cover`.
+        """
+        with self._cover_lock:
+            if self._far_bound is None:
+                def network_value(x):
+                    return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
+
+                with no_deadline():
+                    self._far_bound = build_far_field_bound(self._domain_lo, self._domain_hi, network_value,
+                                                            MAX_REACH_NORMALISED)
+            return self._far_bound
 
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float,
                             cover: ZeroSetCover | None = None):

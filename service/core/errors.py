@@ -76,3 +76,13 @@ class FeatureUnavailable(LipsdfError):
     """This installation lacks what the request needs (e.g. trimesh for fit jobs)."""
 
     code = "unavailable"
+
+
+class SceneNotFound(LipsdfError):
+    code = "scene_not_found"
+
+
+class SceneConflict(LipsdfError):
+    """The scene cannot answer as stored (one of its models is gone), or its id is taken."""
+
+    code = "scene_conflict"
