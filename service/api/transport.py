@@ -187,8 +187,11 @@ def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def _json_ready(array: np.ndarray, present: np.ndarray | None):
-    """Array as nested lists, with rows where ``present`` is false, and NaN numbers, as null."""
-    if array.dtype == bool:
+    """Array as nested lists, with rows where ``present`` is false, and NaN numbers, as null.
+
+    Flags and indices (a scene's ``object``, -1 for a miss) are never null.
+    """
+    if array.dtype == bool or array.dtype.kind in "iu":
         return array.tolist()
     values = array.tolist()
     if array.ndim == 1 and np.isnan(array).any():
