@@ -242,8 +242,7 @@ class SceneStore:
     """
 
     def __init__(self, root, model_manifest):
-        self.directory = Path(root) / SCENES_DIRECTORY
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self.directory = Path(root) / SCENES_DIRECTORY  # made by the first write
         self._model_manifest = model_manifest
         self._cache: dict[str, tuple[tuple, Scene]] = {}
         self._lock = threading.Lock()
