@@ -24,9 +24,9 @@ if __name__ != "lipsdf":
     raise ImportError(f"the folder client/ installs as the package 'lipsdf': use `import lipsdf`, not `import {__name__}`")
 
 _SOURCES = {
-    "_async": ("AsyncClient", "AsyncJob", "AsyncModel"),
+    "_async": ("AsyncClient", "AsyncJob", "AsyncModel", "AsyncScene"),
     "_base": ("DEFAULT_CHUNK_SIZE", "DEFAULT_MAX_RETRIES", "DEFAULT_TIMEOUT", "RetryPolicy", "__version__"),
-    "_sync": ("Client", "Job", "Model"),
+    "_sync": ("Client", "Job", "Model", "Scene"),
     "errors": (
         "APIError",
         "AuthenticationError",
@@ -46,7 +46,23 @@ _SOURCES = {
         "TimeoutError",
         "UnexpectedResponseError",
     ),
-    "models": ("Clearance", "ClosestPoints", "Collision", "Gradient", "JobStatus", "ModelSummary", "RayHits", "Sweep"),
+    "models": (
+        "Clearance",
+        "ClosestPoints",
+        "Collision",
+        "Gradient",
+        "JobStatus",
+        "ModelSummary",
+        "RayHits",
+        "SceneClearance",
+        "SceneClosestPoints",
+        "SceneCollision",
+        "SceneDistance",
+        "SceneGradient",
+        "SceneRayHits",
+        "SceneSweep",
+        "Sweep",
+    ),
 }
 _MODULE_OF = {name: module for module, names in _SOURCES.items() for name in names}
 
@@ -69,9 +85,9 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:
-    from ._async import AsyncClient, AsyncJob, AsyncModel
+    from ._async import AsyncClient, AsyncJob, AsyncModel, AsyncScene
     from ._base import DEFAULT_CHUNK_SIZE, DEFAULT_MAX_RETRIES, DEFAULT_TIMEOUT, RetryPolicy, __version__
-    from ._sync import Client, Job, Model
+    from ._sync import Client, Job, Model, Scene
     from .errors import (
         APIError,
         AuthenticationError,
@@ -91,4 +107,20 @@ if TYPE_CHECKING:
         TimeoutError,
         UnexpectedResponseError,
     )
-    from .models import Clearance, ClosestPoints, Collision, Gradient, JobStatus, ModelSummary, RayHits, Sweep
+    from .models import (
+        Clearance,
+        ClosestPoints,
+        Collision,
+        Gradient,
+        JobStatus,
+        ModelSummary,
+        RayHits,
+        SceneClearance,
+        SceneClosestPoints,
+        SceneCollision,
+        SceneDistance,
+        SceneGradient,
+        SceneRayHits,
+        SceneSweep,
+        Sweep,
+    )

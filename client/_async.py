@@ -25,7 +25,7 @@ from ._base import (
     RequestSpec,
     Transport,
 )
-from .models import Clearance, ClosestPoints, Collision, Gradient, Sweep, ModelSummary, RayHits, _JobBase, _ModelBase
+from .models import Clearance, ClosestPoints, Collision, Gradient, Sweep, ModelSummary, RayHits, _JobBase, _ModelBase, _SceneBase
 
 # Indirection so that tests can observe backoff without waiting.
 _sleep = asyncio.sleep
@@ -172,6 +172,43 @@ class AsyncClient(BaseClient):
         body = await self._json(self._upload_bundle_request(bundle, model_id))
         return await self.model(self._uploaded_model_id(body, model_id))
 
+    # -- scenes
+
+    async def scenes(self) -> list[AsyncScene]:
+        """Every scene in the store, with its objects and poses."""
+        body = await self._json(self._list_scenes_request())
+        return [AsyncScene(self, entry) for entry in self._parse_scene_list(body)]
+
+    async def scene(self, scene_id: str) -> AsyncScene:
+        """The scene ``scene_id``; raises NotFoundError if there is none."""
+        return AsyncScene(self, await self._json(self._get_scene_request(scene_id)))
+
+    async def create_scene(self, objects: Any, *, scene_id: str | None = None, replace: bool = False) -> AsyncScene:
+        """Create a scene of stored models at poses.
+
+        Parameters
+        ----------
+        objects : sequence
+          One entry per object: a model (its id or a model object), a
+          ``(model, pose)`` pair or ``{"model": ..., "pose": ...}``. A pose is a
+          (4, 4) model-to-world rigid transform, a ``(translation,
+          quaternion [w, x, y, z])`` pair, or None (identity).
+        scene_id : str, optional
+          The server generates one when not given.
+        replace : bool
+          Replace a scene of that id (``PUT``) instead of failing with
+          ConflictError (409).
+
+        Raises
+        ------
+        NotFoundError
+          An object names no stored model.
+        InvalidInputError
+          A pose is not rigid, a quaternion not a unit one.
+        """
+        return AsyncScene(self, await self._json(self._create_scene_request(objects, scene_id, replace)))
+
+
     # -- jobs
 
     async def fit(
@@ -217,20 +254,17 @@ class AsyncClient(BaseClient):
         return [AsyncJob(self, status) for status in self._parse_job_list(body)]
 
 
-class AsyncModel(_ModelBase):
-    """A fitted model on the server. Queries take array-likes in world units.
+class _AsyncQueries:
+    """The queries models and scenes share. Array-likes in, world units.
 
-    Attributes
-    ----------
-    id : str
-    info : dict
-      The bundle's manifest (normalisation, sigma, Lipschitz bound K, quality, ...).
+    On a scene each answer is the union's (the least F over its objects,
+    the nearest hit, free of every object) and its result type is the
+    model's plus ``object``, the index of the object that gives the answer
+    (:class:`~lipsdf.SceneDistance`, :class:`~lipsdf.SceneGradient`, ...).
     """
 
-    _client: AsyncClient
-
     async def _query(self, query: str, rows: np.ndarray, **options: Any) -> Any:
-        return await self._client._run_query(self._client._query_plan(self.id, query, rows, options))
+        raise NotImplementedError
 
     async def value(self, points: Any) -> np.ndarray:
         """Signed distance F.
@@ -361,6 +395,22 @@ class AsyncModel(_ModelBase):
         """
         return await self._query("sweep", _base.segment_rows(starts, ends, radii))
 
+
+class AsyncModel(_ModelBase, _AsyncQueries):
+    """A fitted model on the server. Queries take array-likes in world units.
+
+    Attributes
+    ----------
+    id : str
+    info : dict
+      The bundle's manifest (normalisation, sigma, Lipschitz bound K, quality, ...).
+    """
+
+    _client: AsyncClient
+
+    async def _query(self, query: str, rows: np.ndarray, **options: Any) -> Any:
+        return await self._client._run_query(self._client._query_plan(self.id, query, rows, options))
+
     async def download_bundle(self, path: str | os.PathLike) -> Path:
         """Save the model's bundle: a ``.zip`` path gets the archive, any other path the bundle directory."""
         response = await self._client._send(self._client._download_bundle_request(self.id))
@@ -374,6 +424,46 @@ class AsyncModel(_ModelBase):
         """Fetch the manifest again (after the model was replaced); returns self."""
         self.info = await self._client._json(self._client._get_model_request(self.id))
         return self
+
+
+class AsyncScene(_SceneBase, _AsyncQueries):
+    """Stored models at poses, queried as one field: ``F_scene(x) = min_k F_k(T_k^-1 x)``.
+
+    Attributes
+    ----------
+    id : str
+    info : dict
+      The server's description: objects (model and pose), version, ``available``
+      (false while one of its models is missing: queries then raise
+      ConflictError) and ``missing_models``.
+    models : list of str
+    poses : (k, 4, 4) float64
+    """
+
+    _client: AsyncClient
+
+    async def _query(self, query: str, rows: np.ndarray, **options: Any) -> Any:
+        return await self._client._run_query(self._client._query_plan(self.id, query, rows, options, scene=True))
+
+    async def set_poses(self, poses: Any) -> AsyncScene:
+        """Move the objects: one pose per object, in the scene's order (nothing is reloaded); returns self.
+
+        Parameters
+        ----------
+        poses : sequence or (k, 4, 4) array
+          Each a (4, 4) rigid transform or a ``(translation, quaternion)`` pair.
+        """
+        await self._client._send(self._client._set_poses_request(self.id, poses))
+        return await self.refresh()
+
+    async def refresh(self) -> AsyncScene:
+        """Fetch the scene's description again; returns self."""
+        self.info = await self._client._json(self._client._get_scene_request(self.id))
+        return self
+
+    async def delete(self) -> None:
+        """Delete the scene (its models stay)."""
+        await self._client._send(self._client._delete_scene_request(self.id))
 
 
 class AsyncJob(_JobBase):
@@ -430,4 +520,4 @@ class AsyncJob(_JobBase):
         return await self._client.model(_base.finished_job_model_id(self.status))
 
 
-__all__ = ["AsyncClient", "AsyncModel", "AsyncJob"]
+__all__ = ["AsyncClient", "AsyncModel", "AsyncJob", "AsyncScene"]

@@ -27,7 +27,23 @@ import httpx
 import numpy as np
 
 from . import errors
-from .models import Clearance, ClosestPoints, Collision, Gradient, Sweep, JobStatus, ModelSummary, RayHits
+from .models import (
+    Clearance,
+    ClosestPoints,
+    Collision,
+    Gradient,
+    JobStatus,
+    ModelSummary,
+    RayHits,
+    SceneClearance,
+    SceneClosestPoints,
+    SceneCollision,
+    SceneDistance,
+    SceneGradient,
+    SceneRayHits,
+    SceneSweep,
+    Sweep,
+)
 
 __version__ = "0.1.0"
 
@@ -221,6 +237,9 @@ def _shape_output(values: Any, kind: str, rows: int, name: str) -> np.ndarray:
     elif kind == "flag":
         array = np.asarray(values).astype(bool)
         shape = (rows,)
+    elif kind == "index":
+        array = np.asarray(values, dtype=np.int64)
+        shape = (rows,)
     else:
         if isinstance(values, list):
             values = [np.nan if v is None else v for v in values]
@@ -242,13 +261,20 @@ class QueryPlan:
     rows: list[int]
     binary: bool
     parts: list[dict] = field(default_factory=list)
+    scene: bool = False
+
+    @property
+    def outputs(self) -> dict[str, str]:
+        """Output name -> kind; a scene's answers add ``object``."""
+        outputs = QUERIES[self.query].outputs
+        return {**outputs, "object": "index"} if self.scene else outputs
 
     def decode(self, index: int, response: httpx.Response) -> dict[str, np.ndarray]:
-        spec = QUERIES[self.query]
+        outputs = self.outputs
         if self.binary:
             try:
                 with np.load(io.BytesIO(response.content), allow_pickle=False) as archive:
-                    raw = {name: archive[name] for name in spec.outputs}
+                    raw = {name: archive[name] for name in outputs}
             except Exception as exc:  # a truncated or foreign body can raise many types
                 raise errors.UnexpectedResponseError(
                     f"could not read the server's .npz answer ({exc.__class__.__name__}: {exc})"
@@ -256,22 +282,21 @@ class QueryPlan:
         else:
             body = decode_json(response)
             try:
-                raw = {name: body[name] for name in spec.outputs}
+                raw = {name: body[name] for name in outputs}
             except (KeyError, TypeError):
                 raise errors.UnexpectedResponseError(
-                    f"server answer lacks one of {list(spec.outputs)}"
+                    f"server answer lacks one of {list(outputs)}"
                 ) from None
-        return {
-            name: _shape_output(raw[name], kind, self.rows[index], name) for name, kind in spec.outputs.items()
-        }
+        return {name: _shape_output(raw[name], kind, self.rows[index], name) for name, kind in outputs.items()}
 
     def combine(self, parts: Sequence[dict[str, np.ndarray]]) -> Any:
         """Concatenate the chunks' outputs in order and wrap them in the query's result type."""
-        spec = QUERIES[self.query]
         merged = {
             name: parts[0][name] if len(parts) == 1 else np.concatenate([p[name] for p in parts])
-            for name in spec.outputs
+            for name in self.outputs
         }
+        if self.scene:
+            return _scene_result(self.query, merged)
         if self.query == "value":
             return merged["distance"]
         if self.query == "gradient":
@@ -285,6 +310,71 @@ class QueryPlan:
         if self.query == "sweep":
             return Sweep(merged["certified_free"], merged["t_contact"], merged["clearance"])
         return Clearance(merged["clearance"], merged["certified_free"])
+
+
+def _scene_result(query: str, merged: dict[str, np.ndarray]) -> Any:
+    """A scene query's outputs in its result type (the model's fields, then ``object``)."""
+    if query == "raycast":
+        return SceneRayHits(merged["hit"], merged["t"], merged["points"], merged["normals"], merged["object"])
+    result_type = {
+        "value": SceneDistance,
+        "gradient": SceneGradient,
+        "closest_point": SceneClosestPoints,
+        "clearance": SceneClearance,
+        "collision": SceneCollision,
+        "sweep": SceneSweep,
+    }[query]
+    return result_type(*(merged[name] for name in result_type._fields))
+
+
+def pose_json(pose: Any, where: str = "pose") -> Any:
+    """A pose for the server: a (4, 4) array-like, a ``(translation, quaternion)`` pair or None (identity).
+
+    The quaternion is ``[w, x, y, z]`` (scalar first). The server checks that
+    the transform is rigid.
+    """
+    if pose is None:
+        return None
+    if isinstance(pose, dict):
+        try:
+            return {key: np.asarray(value, dtype=np.float64).tolist() for key, value in pose.items()}
+        except (TypeError, ValueError):
+            raise errors.InvalidInputError(f"{where}: translation and rotation must be numbers") from None
+    if isinstance(pose, (tuple, list)) and len(pose) == 2:
+        translation, rotation = (np.asarray(part, dtype=np.float64) for part in pose)
+        if translation.shape != (3,) or rotation.shape != (4,):
+            raise errors.InvalidInputError(
+                f"{where} as a pair must be (translation (3,), quaternion [w, x, y, z] (4,)), "
+                f"got shapes {translation.shape} and {rotation.shape}"
+            )
+        return {"translation": translation.tolist(), "rotation": rotation.tolist()}
+    try:
+        matrix = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise errors.InvalidInputError(f"{where} must be a (4, 4) matrix or a (translation, quaternion) pair") from None
+    if matrix.shape != (4, 4):
+        raise errors.InvalidInputError(f"{where} must be a (4, 4) matrix, got shape {matrix.shape}")
+    return matrix.tolist()
+
+
+def scene_objects_json(objects: Any) -> list[dict]:
+    """``objects`` for the server: each a model (id or model object), a ``(model, pose)`` pair or a dict."""
+    if isinstance(objects, (str, bytes)) or not isinstance(objects, Sequence) or not len(objects):
+        raise errors.InvalidInputError("objects must be a non-empty sequence of models or (model, pose) pairs")
+    entries = []
+    for index, entry in enumerate(objects):
+        if isinstance(entry, dict):
+            model, pose = entry.get("model"), entry.get("pose")
+        elif isinstance(entry, (tuple, list)) and len(entry) == 2:
+            model, pose = entry
+        else:
+            model, pose = entry, None
+        model_id = getattr(model, "id", model)
+        if not isinstance(model_id, str):
+            raise errors.InvalidInputError(f"objects[{index}]: the model must be an id or a model, got {model!r}")
+        json_pose = pose_json(pose, f"objects[{index}].pose")
+        entries.append({"model": model_id} if json_pose is None else {"model": model_id, "pose": json_pose})
+    return entries
 
 
 def decode_json(response: httpx.Response) -> Any:
@@ -660,12 +750,50 @@ class BaseClient:
             return model_id
         raise errors.UnexpectedResponseError("upload answer does not name the model's id")
 
+    # -- scenes
+
+    def _list_scenes_request(self) -> RequestSpec:
+        return RequestSpec("GET", "/v1/scenes")
+
+    def _get_scene_request(self, scene_id: str) -> RequestSpec:
+        return RequestSpec("GET", f"/v1/scenes/{_quote(scene_id)}")
+
+    def _delete_scene_request(self, scene_id: str) -> RequestSpec:
+        return RequestSpec("DELETE", f"/v1/scenes/{_quote(scene_id)}")
+
+    def _create_scene_request(self, objects: Any, scene_id: str | None, replace: bool) -> RequestSpec:
+        body: dict[str, Any] = {"objects": scene_objects_json(objects)}
+        if replace:
+            if not scene_id:
+                raise errors.InvalidInputError("replace=True needs the scene_id to replace")
+            # PUT of the same scene again leaves the same store: safe to retry
+            return RequestSpec("PUT", f"/v1/scenes/{_quote(scene_id)}", json=body, idempotent=True)
+        if scene_id:
+            body["id"] = scene_id
+        return RequestSpec("POST", "/v1/scenes", json=body, idempotent=False)
+
+    def _set_poses_request(self, scene_id: str, poses: Any) -> RequestSpec:
+        if isinstance(poses, np.ndarray) and poses.ndim == 3:
+            poses = list(poses)
+        if isinstance(poses, (str, bytes)) or not isinstance(poses, Sequence):
+            raise errors.InvalidInputError("poses must be a sequence of poses, one per object")
+        body = {"poses": [pose_json(pose, f"poses[{index}]") or np.eye(4).tolist() for index, pose in enumerate(poses)]}
+        return RequestSpec("PUT", f"/v1/scenes/{_quote(scene_id)}/poses", json=body, idempotent=True)
+
+    @staticmethod
+    def _parse_scene_list(body: Any) -> list[dict]:
+        entries = body.get("scenes") if isinstance(body, dict) else None
+        if not isinstance(entries, list):
+            raise errors.UnexpectedResponseError("scene listing is not a list")
+        return entries
+
     # -- queries
 
-    def _query_plan(self, model_id: str, query: str, rows: np.ndarray, options: dict) -> QueryPlan:
-        """Split ``rows`` into chunk requests for ``query`` (always at least one request)."""
+    def _query_plan(self, target_id: str, query: str, rows: np.ndarray, options: dict,
+                    scene: bool = False) -> QueryPlan:
+        """Split ``rows`` into chunk requests for ``query`` on a model (or a scene); always at least one request."""
         spec = QUERIES[query]
-        path = f"/v1/models/{_quote(model_id)}/{spec.endpoint}"
+        path = f"/v1/{'scenes' if scene else 'models'}/{_quote(target_id)}/{spec.endpoint}"
         options = {key: value for key, value in options.items() if value is not None}
         binary = self.transport == "binary"
         count = rows.shape[0]
@@ -694,7 +822,7 @@ class BaseClient:
                 requests.append(
                     RequestSpec("POST", path, headers={"Content-Type": "application/json"}, content=body.encode())
                 )
-        return QueryPlan(query=query, requests=requests, rows=sizes, binary=binary)
+        return QueryPlan(query=query, requests=requests, rows=sizes, binary=binary, scene=scene)
 
     # -- jobs
 

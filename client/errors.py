@@ -13,8 +13,8 @@
     └── APIError                 the server answered with an error status
         ├── BadRequestError      400, 415, 422 and other 4xx: the server's message says why
         ├── AuthenticationError  401, 403
-        ├── NotFoundError        404: unknown model or job
-        ├── ConflictError        409
+        ├── NotFoundError        404: unknown model, job or scene
+        ├── ConflictError        409: a scene id taken, a scene whose model is gone, a job state
         ├── PayloadTooLargeError 413: lower chunk_size, or the upload is too big
         ├── RateLimitedError     429: .retry_after in seconds when the server gave one
         └── ServerError          5xx

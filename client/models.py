@@ -124,6 +124,70 @@ class RayHits:
         return int(self.hit.shape[0])
 
 
+class SceneDistance(NamedTuple):
+    """Result of ``Scene.value``; unpacks as ``distance, object = ...``.
+
+    Attributes
+    ----------
+    distance : (n,) float64
+      F of the scene (the least over its objects), negative inside.
+    object : (n,) int64
+      Index of the object that gives it.
+    """
+
+    distance: np.ndarray
+    object: np.ndarray
+
+
+class SceneGradient(NamedTuple):
+    """Result of ``Scene.gradient``: :class:`Gradient` plus ``object`` (the object whose gradient it is)."""
+
+    distance: np.ndarray
+    gradient: np.ndarray
+    object: np.ndarray
+
+
+class SceneClosestPoints(NamedTuple):
+    """Result of ``Scene.closest_point``: :class:`ClosestPoints` plus ``object`` (the object projected onto)."""
+
+    points: np.ndarray
+    distance: np.ndarray
+    converged: np.ndarray
+    object: np.ndarray
+
+
+class SceneClearance(NamedTuple):
+    """Result of ``Scene.clearance``: :class:`Clearance` (free of every object) plus ``object`` (the nearest)."""
+
+    clearance: np.ndarray
+    certified_free: np.ndarray
+    object: np.ndarray
+
+
+class SceneCollision(NamedTuple):
+    """Result of ``Scene.collision``: :class:`Collision` plus ``object`` (-1 where free, else an object it may touch)."""
+
+    certified_free: np.ndarray
+    margin: np.ndarray
+    object: np.ndarray
+
+
+class SceneSweep(NamedTuple):
+    """Result of ``Scene.sweep``: :class:`Sweep` plus ``object`` (of the first contact; -1 where free)."""
+
+    certified_free: np.ndarray
+    t_contact: np.ndarray
+    clearance: np.ndarray
+    object: np.ndarray
+
+
+@dataclass(frozen=True)
+class SceneRayHits(RayHits):
+    """Result of ``Scene.raycast``: :class:`RayHits` plus ``object`` (-1 for a miss)."""
+
+    object: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
 @dataclass(frozen=True)
 class ModelSummary:
     """One entry of ``client.models()``; pass ``.id`` to ``client.model`` to query it.
@@ -236,6 +300,35 @@ class _ModelBase:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(id={self.id!r})"
+
+
+class _SceneBase:
+    """What sync and async scenes share: identity and the last seen description."""
+
+    def __init__(self, client: Any, info: dict) -> None:
+        self._client = client
+        self.info = info
+
+    @property
+    def id(self) -> str:
+        return str(self.info["id"])
+
+    @property
+    def models(self) -> list[str]:
+        """The model id of each object, in the scene's order."""
+        return [entry["model"] for entry in self.info.get("objects", [])]
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(k, 4, 4) float64: each object's model-to-world transform, as last seen."""
+        return np.array([entry["pose"]["matrix"] for entry in self.info.get("objects", [])], dtype=np.float64)
+
+    @property
+    def version(self) -> int:
+        return int(self.info.get("version", 0))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(id={self.id!r}, objects={len(self.models)})"
 
 
 class _JobBase:
