@@ -85,3 +85,24 @@ def test_the_float32_overflow_of_the_report_is_a_clear_422(api):
         assert response.status_code == 422 and "world units" in response.json()["error"]["message"]
     near = {"points": [[CENTER[0] + 0.9e6 * SCALE, 0.0, 0.0]]}
     assert api.post("/v1/models/m/value", json=near).status_code == 200
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(_bodies())
+def test_no_scene_query_answers_5xx(api, case):
+    """The same bodies on a scene of the model twice (once turned and moved): no 5xx, finite answers, clear 422s."""
+    if api.get("/v1/scenes/pair").status_code == 404:
+        turned = {"translation": [0.5, 0.0, 0.0], "rotation": [math.cos(0.4), 0.0, math.sin(0.4), 0.0]}
+        assert api.post("/v1/scenes", json={"id": "pair", "objects": [{"model": "m"},
+                                                                      {"model": "m", "pose": turned}]}).status_code == 201
+    query, body = case
+    response = api.post(f"/v1/scenes/pair/{query}", json=body)
+    assert response.status_code < 500, (query, body, response.text)
+    if response.status_code == 200:
+        values = [v for array in response.json().values() for v in np.ravel(np.array(array, dtype=object))]
+        assert all(v is None or isinstance(v, (bool, int)) or math.isfinite(v) for v in values), response.text
+        assert all(-1 <= k <= 1 for k in response.json()["object"])
+    else:
+        assert response.status_code == 422, response.text
+        message = response.json()["error"]["message"]
+        assert any(word in message for word in ("reach", "direction", "radii")), message

@@ -113,16 +113,21 @@ def _query_route(spec: QuerySpec):
     return query
 
 
-for _spec in QUERIES:
-    router.add_api_route(
-        f"/v1/models/{{model_id}}/{_spec.path}",
-        _query_route(_spec),
-        methods=["POST"],
-        summary=_spec.summary,
-        response_model=None,
-        responses={200: {"content": {JSON_TYPE: {"schema": _spec.response_model.model_json_schema()},
-                                     NPZ_TYPE: BINARY_BODY}}},
-        openapi_extra={"requestBody": {"required": True, "content": {
-            JSON_TYPE: {"schema": _spec.request_model.model_json_schema()},
-            NPY_TYPE: BINARY_BODY}}},
-    )
+def add_query_routes(router: APIRouter, specs, path_template: str, make_route, summary_suffix: str = "") -> None:
+    """One ``POST`` route per query spec at ``path_template.format(path=spec.path)``, documented for both transports."""
+    for spec in specs:
+        router.add_api_route(
+            path_template.format(path=spec.path),
+            make_route(spec),
+            methods=["POST"],
+            summary=spec.summary + summary_suffix,
+            response_model=None,
+            responses={200: {"content": {JSON_TYPE: {"schema": spec.response_model.model_json_schema()},
+                                         NPZ_TYPE: BINARY_BODY}}},
+            openapi_extra={"requestBody": {"required": True, "content": {
+                JSON_TYPE: {"schema": spec.request_model.model_json_schema()},
+                NPY_TYPE: BINARY_BODY}}},
+        )
+
+
+add_query_routes(router, QUERIES, "/v1/models/{{model_id}}/{path}", _query_route)

@@ -13,8 +13,8 @@ from lipsdf.service.core.scenes import MAX_SCENE_OBJECTS
 
 from .metrics import record_points
 from .queries import SCENE_QUERIES, QuerySpec
-from .routes import BINARY_BODY, read_query, run_query
-from .transport import JSON_TYPE, NPY_TYPE, NPZ_TYPE, read_json, respond
+from .routes import add_query_routes, read_query, run_query
+from .transport import JSON_TYPE, read_json, respond
 
 router = APIRouter()
 
@@ -117,16 +117,5 @@ def _scene_query_route(spec: QuerySpec):
     return query
 
 
-for _spec in SCENE_QUERIES:
-    router.add_api_route(
-        f"/v1/scenes/{{scene_id}}/{_spec.path}",
-        _scene_query_route(_spec),
-        methods=["POST"],
-        summary=f"{_spec.summary}, on the union of the scene's objects",
-        response_model=None,
-        responses={200: {"content": {JSON_TYPE: {"schema": _spec.response_model.model_json_schema()},
-                                     NPZ_TYPE: BINARY_BODY}}},
-        openapi_extra={"requestBody": {"required": True, "content": {
-            JSON_TYPE: {"schema": _spec.request_model.model_json_schema()},
-            NPY_TYPE: BINARY_BODY}}},
-    )
+add_query_routes(router, SCENE_QUERIES, "/v1/scenes/{{scene_id}}/{path}", _scene_query_route,
+                 ", on the union of the scene's objects")

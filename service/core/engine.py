@@ -330,7 +330,7 @@ class SdfModel:
         return radius
 
     # -------------------------------------------------------------- helpers
-    def _check_reach(self, points: np.ndarray, name: str) -> np.ndarray:
+    def check_reach(self, points: np.ndarray, name: str) -> np.ndarray:
         """``points`` (world), refused with a clear limit when one lies beyond MAX_REACH_NORMALISED of the model."""
         with np.errstate(over="ignore"):
             offset = np.abs(self._to_normalised(points))
@@ -397,7 +397,7 @@ class SdfModel:
         distance : (n,) float64
           ``scale * F``, world units, negative inside.
         """
-        points = self._check_reach(check_array(points, 3, "points"), "points")
+        points = self.check_reach(check_array(points, 3, "points"), "points")
 
         def run(chunk):
             return (self.field(self._to_normalised(chunk)) * self.scale,)
@@ -419,7 +419,7 @@ class SdfModel:
         gradient : (n, 3) float64
           ``grad F`` (unit-free: the same in world and normalised units).
         """
-        points = self._check_reach(check_array(points, 3, "points"), "points")
+        points = self.check_reach(check_array(points, 3, "points"), "points")
 
         def run(chunk):
             value, grad = self.field(self._to_normalised(chunk), gradient=True)
@@ -455,7 +455,7 @@ class SdfModel:
         converged : (n,) bool
           ``|F(closest)| <= tolerance``.
         """
-        points = self._check_reach(check_array(points, 3, "points"), "points")
+        points = self.check_reach(check_array(points, 3, "points"), "points")
         iterations = _iterations_option(max_iterations)
         tolerance = _positive_option(tolerance, "tolerance")
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
@@ -533,7 +533,7 @@ class SdfModel:
         normals : (n, 3) float64
           Unit ``grad F`` at the hit; NaN rows for misses.
         """
-        origins = self._check_reach(check_array(origins, 3, "origins"), "origins")
+        origins = self.check_reach(check_array(origins, 3, "origins"), "origins")
         directions = check_array(directions, 3, "directions")
         if origins.shape != directions.shape:
             raise InvalidInput(f"origins and directions must have the same shape, got {origins.shape} "
@@ -849,7 +849,7 @@ class SdfModel:
         """(n, columns) rows of centres (3 columns each, world) then a radius: checked shape, reach and radii."""
         rows = check_array(rows, columns, name)
         for start in range(0, columns - 1, 3):
-            self._check_reach(rows[:, start:start + 3], name)
+            self.check_reach(rows[:, start:start + 3], name)
         if (rows[:, -1] < 0.0).any():
             raise InvalidInput("sphere radii must be non-negative")
         return rows

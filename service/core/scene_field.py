@@ -63,7 +63,14 @@ class SceneField:
     # ------------------------------------------------------------ frames
     def to_model(self, k: int, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) in object k's model frame: ``R^T (x - t)``."""
-        return (points - self.translations[k]) @ self.rotations[k]
+        with np.errstate(over="ignore", invalid="ignore"):  # beyond the reach: refused by check_reach
+            return (points - self.translations[k]) @ self.rotations[k]
+
+    def check_reach(self, points: np.ndarray, name: str) -> np.ndarray:
+        """``points`` (world), refused (InvalidInput) where one lies beyond the query reach of some object."""
+        for k, model in enumerate(self.models):
+            model.check_reach(self.to_model(k, points), name)
+        return points
 
     def vectors_to_model(self, k: int, vectors: np.ndarray) -> np.ndarray:
         return vectors @ self.rotations[k]
@@ -139,7 +146,7 @@ class SceneField:
         object : (n,) int64
           The minimising object (the lowest index on ties).
         """
-        points = check_array(points, 3, "points")
+        points = self.check_reach(check_array(points, 3, "points"), "points")
         best, winner, _ = self._minimum(points, lambda k, rows, local: self.models[k].value(local))
         return best, winner
 
@@ -152,7 +159,7 @@ class SceneField:
         gradient : (n, 3) float64
         object : (n,) int64
         """
-        points = check_array(points, 3, "points")
+        points = self.check_reach(check_array(points, 3, "points"), "points")
         gradients: dict[int, list] = {}
 
         def evaluate(k, rows, local):
@@ -208,7 +215,7 @@ class SceneField:
         object : (n,) int64
           -1 for a miss.
         """
-        origins = check_array(origins, 3, "origins")
+        origins = self.check_reach(check_array(origins, 3, "origins"), "origins")
         directions = check_array(directions, 3, "directions")
         if origins.shape != directions.shape:
             raise InvalidInput(f"origins and directions must have the same shape, got {origins.shape} "
@@ -252,7 +259,7 @@ class SceneField:
           The object of least clearance.
         """
         spheres = check_array(spheres, 4, "spheres")
-        centers, radius = spheres[:, :3], spheres[:, 3]
+        centers, radius = self.check_reach(spheres[:, :3], "spheres"), spheres[:, 3]
         if (radius < 0.0).any():
             raise InvalidInput("sphere radii must be non-negative")
         n = len(spheres)
@@ -287,7 +294,7 @@ class SceneField:
           -1 where free, else the first object (by index) the sphere is not proven to miss.
         """
         spheres = check_array(spheres, 4, "spheres")
-        centers, radius = spheres[:, :3], spheres[:, 3]
+        centers, radius = self.check_reach(spheres[:, :3], "spheres"), spheres[:, 3]
         if (radius < 0.0).any():
             raise InvalidInput("sphere radii must be non-negative")
         n = len(spheres)
@@ -323,7 +330,8 @@ class SceneField:
           The object of the first contact; -1 where free.
         """
         segments = check_array(segments, 7, "segments")
-        starts, ends, radius = segments[:, :3], segments[:, 3:6], segments[:, 6]
+        starts, ends, radius = (self.check_reach(segments[:, :3], "segments"),
+                                self.check_reach(segments[:, 3:6], "segments"), segments[:, 6])
         if (radius < 0.0).any():
             raise InvalidInput("sphere radii must be non-negative")
         n = len(segments)
@@ -353,7 +361,7 @@ def _enters_box(model: SdfModel, origins: np.ndarray, units: np.ndarray, max_dis
     """Which rays (model frame, unit directions) meet the model's domain box before ``max_distance``."""
     lo, hi = model.domain_box
     lo, hi = model.center + model.scale * lo, model.center + model.scale * hi
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inverse = 1.0 / units
         t_lo = (lo - origins) * inverse
         t_hi = (hi - origins) * inverse
