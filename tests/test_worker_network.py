@@ -80,14 +80,16 @@ def test_normalisers_are_baked_into_constants():
 
 
 @pytest.mark.skipif(not hasattr(torch.optim, "Muon"), reason="torch.optim.Muon is the reference (torch >= 2.9)")
-def test_batched_muon_takes_the_same_steps_as_torch_muon():
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32, None], ids=["bf16", "float32", "auto"])
+def test_batched_muon_takes_the_same_steps_as_torch_muon(dtype):
     from lipsdf.worker.muon import BatchedMuon
 
     torch.manual_seed(3)
     start = [torch.randn(32, 32) for _ in range(4)]
     mine = [torch.nn.Parameter(w.clone()) for w in start]
     reference = [torch.nn.Parameter(w.clone()) for w in start]
-    ours = BatchedMuon(mine, lr=0.02)
+    ours = BatchedMuon(mine, lr=0.02, dtype=dtype)
+    assert ours.dtype in (torch.bfloat16, torch.float32) and (dtype is None or ours.dtype == dtype)
     theirs = torch.optim.Muon(reference, lr=0.02, weight_decay=0.0)
     for _ in range(5):
         grads = [torch.randn(32, 32) for _ in range(4)]
@@ -98,7 +100,7 @@ def test_batched_muon_takes_the_same_steps_as_torch_muon():
     for p, q, w in zip(mine, reference, start):
         moved = (q - w).norm()
         assert moved > 0.05
-        # bf16 Newton-Schulz: batched and one-by-one kernels round differently
+        # torch's bf16 Newton-Schulz: batched and one-by-one kernels, or float32, round differently
         assert (p - q).norm() < 0.02 * moved
     with pytest.raises(ValueError, match="one shape"):
         BatchedMuon([torch.nn.Parameter(torch.zeros(3, 3)), torch.nn.Parameter(torch.zeros(3, 4))])

@@ -8,11 +8,19 @@ the same quintic Newton-Schulz iteration in bf16, the same learning-rate
 adjustment, no weight decay) to all matrices at once with batched matmuls.
 bench/train_step.py measures both; tests/test_worker_network.py checks that
 its updates match torch's.
+
+The iteration runs in bf16 where bf16 matmuls are fast (CUDA; CPUs with bf16
+instructions, AVX512-BF16 or AMX) and in float32 elsewhere: on a CPU without
+them (AMD EPYC with AVX2, measured) a bf16 128 x 128 matmul is 45x slower than
+float32 and made the Muon step 200 ms instead of 2 (the whole training 8x
+slower). Which one is fast is measured once per device type
+(:func:`orthogonalisation_dtype`); float32 is the more accurate of the two.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import torch
 
@@ -22,10 +30,38 @@ NS_STEPS = 5
 EPS = 1e-7
 
 
-def orthogonalise(stacked: torch.Tensor, steps: int = NS_STEPS, eps: float = EPS) -> torch.Tensor:
-    """Approximate U V^T of each matrix in ``stacked`` ((k, a, b) float), in bf16, as torch's Muon does."""
+_DTYPE_BY_DEVICE: dict[str, torch.dtype] = {}
+
+
+def orthogonalisation_dtype(device: torch.device | str) -> torch.dtype:
+    """bf16 where its batched matmuls are not slower than float32's on ``device`` (always on CUDA), else float32.
+
+    Timed once per device type on a (10, 128, 128) batch, the shape of the
+    network's SLL matrices.
+    """
+    kind = torch.device(device).type
+    if kind not in _DTYPE_BY_DEVICE:
+        if kind == "cuda":
+            _DTYPE_BY_DEVICE[kind] = torch.bfloat16
+        else:
+            seconds = {}
+            for dtype in (torch.bfloat16, torch.float32):
+                x = torch.randn(10, 128, 128, device=device).to(dtype)
+                torch.bmm(x, x)
+                started = time.perf_counter()
+                for _ in range(3):
+                    torch.baddbmm(x, x, x)
+                seconds[dtype] = time.perf_counter() - started
+            _DTYPE_BY_DEVICE[kind] = torch.bfloat16 if seconds[torch.bfloat16] <= seconds[torch.float32] \
+                else torch.float32
+    return _DTYPE_BY_DEVICE[kind]
+
+
+def orthogonalise(stacked: torch.Tensor, steps: int = NS_STEPS, eps: float = EPS,
+                  dtype: torch.dtype = torch.bfloat16) -> torch.Tensor:
+    """Approximate U V^T of each matrix in ``stacked`` ((k, a, b) float), in ``dtype`` (torch's Muon: bf16)."""
     a, b, c = NS_COEFFICIENTS
-    x = stacked.bfloat16()
+    x = stacked.to(dtype)
     tall = x.shape[1] > x.shape[2]
     if tall:
         x = x.transpose(1, 2)
@@ -46,13 +82,18 @@ class BatchedMuon(torch.optim.Optimizer):
     lr : float
     momentum : float
     nesterov : bool
+    dtype : torch.dtype, optional
+      Of the Newton-Schulz iteration; default: :func:`orthogonalisation_dtype` of the parameters' device.
     """
 
-    def __init__(self, params, lr: float = 1e-3, momentum: float = 0.95, nesterov: bool = True) -> None:
+    def __init__(self, params, lr: float = 1e-3, momentum: float = 0.95, nesterov: bool = True,
+                 dtype: torch.dtype | None = None) -> None:
         super().__init__(params, {"lr": lr, "momentum": momentum, "nesterov": nesterov})
         shapes = {tuple(p.shape) for group in self.param_groups for p in group["params"]}
         if len(shapes) != 1 or len(next(iter(shapes))) != 2:
             raise ValueError(f"BatchedMuon needs 2-D parameters of one shape, got {sorted(shapes)}")
+        device = self.param_groups[0]["params"][0].device
+        self.dtype = orthogonalisation_dtype(device) if dtype is None else dtype
 
     @torch.no_grad()
     def step(self, closure=None):
@@ -75,7 +116,7 @@ class BatchedMuon(torch.optim.Optimizer):
             momentum = group["momentum"]
             buffers.mul_(momentum).add_(grads)
             direction = grads.add(buffers, alpha=momentum) if group["nesterov"] else buffers
-            ortho = orthogonalise(direction)
+            ortho = orthogonalise(direction, dtype=self.dtype)
             rows, cols = params[0].shape
             lr = group["lr"] * math.sqrt(max(1.0, rows / cols))
             for index, p in enumerate(params):
