@@ -66,6 +66,27 @@ def test_both_pose_forms_give_the_same_rigid_transform():
     np.testing.assert_allclose(noisy[:3, :3].T @ noisy[:3, :3], np.eye(3), atol=1e-14)
 
 
+def test_a_list_of_poses_reads_as_each_pose_alone_and_names_a_bad_one():
+    from lipsdf.service.core.scenes import parse_objects, parse_poses
+
+    rng = np.random.default_rng(9)
+    pairs = [{"translation": rng.normal(size=3).tolist(), "rotation": (q / np.linalg.norm(q)).tolist()}
+             for q in rng.normal(size=(30, 4))]
+    matrices = [parse_pose(pair).tolist() for pair in pairs]
+    for poses in (pairs, matrices, pairs[:10] + matrices[10:]):
+        np.testing.assert_allclose(parse_poses(poses, 30), np.stack([parse_pose(p) for p in poses]), atol=1e-12)
+    _, from_objects = parse_objects([{"model": "m", "pose": p} for p in matrices[:5]] + [{"model": "m"}])
+    np.testing.assert_allclose(from_objects[5], np.eye(4))
+    bad = [dict(pair) for pair in pairs]
+    bad[17]["rotation"] = [0.0, 0.0, 0.0, 3.0]
+    with pytest.raises(InvalidInput, match=r"poses\[17\]\.rotation must be a unit quaternion"):
+        parse_poses(bad, 30)
+    sheared = [list(map(list, m)) for m in matrices]
+    sheared[4][0][1] += 0.01
+    with pytest.raises(InvalidInput, match=r"poses\[4\] is not rigid"):
+        parse_poses(sheared, 30)
+
+
 @pytest.mark.parametrize("value, message", [
     ((np.diag([2.0, 1.0, 1.0, 1.0])).tolist(), "not orthonormal"),
     ((np.diag([-1.0, 1.0, 1.0, 1.0])).tolist(), "mirrors"),

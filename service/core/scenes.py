@@ -71,16 +71,56 @@ def _numbers(value, shape: tuple[int, ...], where: str) -> np.ndarray:
 
 
 def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation nearest to each (..., 3, 3) matrix (orthonormal polar factor)."""
     u, _, vt = np.linalg.svd(matrix)
     return u @ vt
 
 
+def _uniform_poses(values: list) -> np.ndarray | None:
+    """(k, 4, 4) rigid poses of a list that is all valid matrices or all valid translation-rotation pairs.
+
+    The common case in one vectorised pass; None for anything else (mixed
+    forms, a bad entry), which :func:`parse_pose` then reads one by one and
+    names precisely.
+    """
+    try:
+        if all(isinstance(v, dict) and set(v) == {"translation", "rotation"} for v in values):
+            translation = np.asarray([v["translation"] for v in values], dtype=np.float64)
+            quaternion = np.asarray([v["rotation"] for v in values], dtype=np.float64)
+            if translation.shape != (len(values), 3) or quaternion.shape != (len(values), 4):
+                return None
+            norm = np.linalg.norm(quaternion, axis=1)
+            if not (np.isfinite(translation).all() and np.isfinite(norm).all()
+                    and (np.abs(norm - 1.0) <= QUATERNION_TOLERANCE).all()):
+                return None
+            rotation = quaternion_to_matrix(quaternion / norm[:, None])
+        elif all(isinstance(v, list) for v in values):
+            matrix = np.asarray(values, dtype=np.float64)
+            if matrix.shape != (len(values), 4, 4) or not np.isfinite(matrix).all():
+                return None
+            rotation, translation = matrix[:, :3, :3], matrix[:, :3, 3]
+            gram = np.einsum("kji,kjl->kil", rotation, rotation) - np.eye(3)
+            if (np.abs(matrix[:, 3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOLERANCE
+                    or np.abs(gram).max() > ROTATION_TOLERANCE or (np.linalg.det(rotation) < 0.0).any()):
+                return None
+            rotation = _nearest_rotation(rotation)
+        else:
+            return None
+    except (TypeError, ValueError):
+        return None
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, :3, :3] = rotation
+    poses[:, :3, 3] = translation
+    return poses
+
+
 def quaternion_to_matrix(quaternion) -> np.ndarray:
-    """(3, 3) rotation of a unit quaternion ``[w, x, y, z]`` (scalar first)."""
-    w, x, y, z = quaternion
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    """(3, 3) rotation of a unit quaternion ``[w, x, y, z]`` (scalar first); (k, 3, 3) for (k, 4)."""
+    w, x, y, z = np.moveaxis(np.asarray(quaternion, dtype=np.float64), -1, 0)
+    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    return np.moveaxis(np.array(rows), (0, 1), (-2, -1))
 
 
 def matrix_to_quaternion(rotation: np.ndarray) -> np.ndarray:
@@ -204,7 +244,7 @@ def parse_objects(objects) -> tuple[tuple[str, ...], np.ndarray]:
         raise InvalidInput("objects must be a non-empty list of {\"model\": MODEL_ID, \"pose\": POSE}")
     if len(objects) > MAX_SCENE_OBJECTS:
         raise InvalidInput(f"a scene holds at most {MAX_SCENE_OBJECTS} objects, got {len(objects)}")
-    models, poses = [], []
+    models = []
     for index, entry in enumerate(objects):
         where = f"objects[{index}]"
         if not isinstance(entry, dict):
@@ -216,8 +256,12 @@ def parse_objects(objects) -> tuple[tuple[str, ...], np.ndarray]:
         if not isinstance(model, str) or not model:
             raise InvalidInput(f"{where}.model must be a model id")
         models.append(model)
-        poses.append(parse_pose(entry["pose"], f"{where}.pose") if "pose" in entry else np.eye(4))
-    return tuple(models), np.stack(poses)
+    given = [entry.get("pose") for entry in objects]
+    poses = _uniform_poses(given) if all(pose is not None for pose in given) else None
+    if poses is None:
+        poses = np.stack([np.eye(4) if pose is None else parse_pose(pose, f"objects[{index}].pose")
+                          for index, pose in enumerate(given)])
+    return tuple(models), poses
 
 
 def parse_poses(poses, count: int) -> np.ndarray:
@@ -226,6 +270,9 @@ def parse_poses(poses, count: int) -> np.ndarray:
         raise InvalidInput("poses must be a list of poses, one per object")
     if len(poses) != count:
         raise InvalidInput(f"the scene has {count} objects, got {len(poses)} poses")
+    uniform = _uniform_poses(poses)
+    if uniform is not None:
+        return uniform
     return np.stack([parse_pose(pose, f"poses[{index}]") for index, pose in enumerate(poses)])
 
 
@@ -326,9 +373,18 @@ class SceneStore:
 
     # ------------------------------------------------------------ writing
     def _write(self, scene: Scene) -> Scene:
-        write_atomically(self._path(scene.id), json.dumps(scene.to_json()).encode("utf-8"))
-        self._cache.pop(scene.id, None)
+        path = write_atomically(self._path(scene.id), json.dumps(scene.to_json()).encode("utf-8"))
+        self._remember(scene, path)
         return scene
+
+    def _remember(self, scene: Scene, path: Path) -> None:
+        """Cache what was just written under its file's stamp (no re-read of our own write)."""
+        try:
+            stat = path.stat()
+        except OSError:
+            self._cache.pop(scene.id, None)
+            return
+        self._cache[scene.id] = ((stat.st_ino, stat.st_size, stat.st_mtime_ns), scene)
 
     def _parse_body(self, body) -> tuple[str | None, tuple[str, ...], np.ndarray]:
         if not isinstance(body, dict):
@@ -378,6 +434,7 @@ class SceneStore:
                 raise SceneConflict(f"scene {scene_id!r} exists; PUT /v1/scenes/{scene_id} replaces it") from None
             finally:
                 staged.unlink(missing_ok=True)
+            self._remember(scene, path)
             return scene
 
     def put(self, scene_id: str, body) -> tuple[Scene, bool]:
