@@ -137,7 +137,9 @@ def clearance_section(objects, spheres) -> list[str]:
         f"{relative.max():.2e} (goal 1e-9); objects given = argmin on {np.mean(scene_obj == own.argmin(axis=1)):.2%}",
         f"- far-field skip and every object agree: clearance max |diff| {np.abs(scene_c - every_c).max():.2e}, "
         f"flags equal on {np.mean(scene_free == every_free):.2%}",
-        f"- certified free: {scene_free.mean():.1%} of the spheres; violations (certified free with exact mesh "
+        f"- certified free: {scene_free.mean():.1%} of the spheres (exact mesh clearance > 0: {(exact > 0).mean():.1%}; "
+        f"> 5% of r: {(exact > 0.05 * spheres[:, 3]).mean():.1%}, of which certified "
+        f"{scene_free[exact > 0.05 * spheres[:, 3]].mean():.1%}); violations (certified free with exact mesh "
         f"clearance <= 0): {int((scene_free & (exact <= 0)).sum())}",
         "",
     ]
@@ -179,6 +181,9 @@ def sweep_section(objects, count, rng) -> list[str]:
         values = model.value(points)
         samples += len(points)
         violations += int((values <= 0).any())
+    by_room = [f"| ({lo:g}, {hi:g}] r | {int(sel.sum()):,} | {free[sel].mean():.1%} |"
+               for lo, hi in ((0.05, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, math.inf))
+               for sel in [(least > lo * radius) & (least <= hi * radius)]]
     return [
         "## 2. Sweeps on one model",
         "",
@@ -194,6 +199,12 @@ def sweep_section(objects, count, rng) -> list[str]:
         f"{len(checked)} ({samples:,} samples, 1e-4 steps, centre + 14 points per sphere) | 0 |",
         f"| certified segments with exact mesh clearance <= 0 somewhere (the zero set is not the mesh) | "
         f"{int((free & (least <= 0)).sum())} | |",
+        "",
+        "Certified share by the segment's exact least clearance (in multiples of its radius):",
+        "",
+        "| least clearance | segments | certified free |",
+        "| --- | --- | --- |",
+        *by_room,
         "",
     ]
 
@@ -220,13 +231,20 @@ def pose_section(bundle: Path) -> list[str]:
                 response = http.put(f"{url}/v1/scenes/many/poses", json={"poses": poses})
                 durations.append(time.perf_counter() - started)
                 assert response.status_code == 200, response.text
+            baseline = []
+            for _ in range(50):
+                started = time.perf_counter()
+                http.get(f"{url}/healthz")
+                baseline.append(time.perf_counter() - started)
         durations = np.array(durations) * 1e3
+        baseline = np.array(baseline) * 1e3
         return [
             "## 3. Pose updates over HTTP",
             "",
             f"`PUT /v1/scenes/many/poses` with 100 quaternion poses, 50 updates: median {np.median(durations):.2f} ms, "
             f"p95 {np.percentile(durations, 95):.2f} ms, max {durations.max():.2f} ms (goal < 10 ms; loopback, "
-            "the file written and fsynced).",
+            "the file written and fsynced; client and server share one process). Baseline in the same loop: "
+            f"`GET /healthz` median {np.median(baseline):.2f} ms, p95 {np.percentile(baseline, 95):.2f} ms.",
             "",
         ]
     finally:
