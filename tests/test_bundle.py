@@ -8,8 +8,12 @@ import numpy as np
 import pytest
 
 from lipsdf.service.core.bundle import (
+    CENTER_RANGE,
     FORMAT_VERSION,
     BundleError,
+    encode_detail,
+    quantise_centers,
+    quantise_weights,
     bundle_from_zip,
     bundle_to_zip,
     read_bundle,
@@ -44,7 +48,8 @@ def test_round_trip(bundle_dir):
     assert bundle.scale == 2.5 and np.allclose(bundle.center, [1, 2, 3])
     assert bundle.centers.shape == (50, 3) and bundle.centers.dtype == np.float32
     assert bundle.weights.shape == (50,) and bundle.weights.dtype == np.float32
-    assert bundle.manifest["format_version"] == FORMAT_VERSION == 2
+    assert bundle.manifest["format_version"] == FORMAT_VERSION == 3
+    assert bundle.manifest["detail"]["encoding"] == "float32"
     assert bundle.manifest["detail"]["count"] == 50
     assert [(level.sigma, level.kernel, level.count) for level in bundle.levels] == [(0.1, "quadratic", 50)]
     files = bundle_from_zip(bundle_to_zip(bundle_dir))
@@ -173,3 +178,79 @@ def test_bad_levels_are_refused(tmp_path, levels, sigma, reason):
     with pytest.raises(BundleError, match=reason):
         write_bundle(tmp_path / "b", manifest, sphere_network(), rng.normal(size=(50, 3)), rng.normal(size=50))
     assert not (tmp_path / "b").exists()
+
+
+def _two_levels(rng):
+    centers = np.concatenate([rng.uniform(-1.5, 1.5, size=(40, 3)), rng.uniform(-1, 1, size=(300, 3))])
+    weights = np.concatenate([rng.normal(size=40) * 0.2, rng.normal(size=300) * 0.003])
+    manifest = _manifest()
+    manifest["detail"]["levels"] = [{"sigma_normalised": 0.5, "kernel": "wendland-c2", "count": 40},
+                                    {"sigma_normalised": 0.1, "kernel": "quadratic", "count": 300}]
+    manifest["detail"]["sigma_normalised"] = 0.5
+    return centers, weights, manifest
+
+
+def test_quantised_bundles_store_8_bytes_a_centre_and_decode_to_what_was_bounded(tmp_path):
+    rng = np.random.default_rng(1)
+    centers, weights, manifest = _two_levels(rng)
+    snapped = quantise_centers(centers)
+    rounded = quantise_weights(weights, [40, 300])
+    # the grids: half a step of 2 R / 65535 for centres, half a power-of-two step per level for weights
+    assert np.abs(snapped - centers).max() <= CENTER_RANGE / 65535 + 1e-7
+    assert np.abs(rounded[:40] - weights[:40]).max() <= np.abs(weights[:40]).max() / 32767
+    assert np.abs(rounded[40:] - weights[40:]).max() <= np.abs(weights[40:]).max() / 32767
+    # idempotent: snapping what was snapped changes nothing
+    assert np.array_equal(quantise_centers(snapped), snapped)
+    assert np.array_equal(quantise_weights(rounded, [40, 300]), rounded)
+    bundle = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded, encoding="quantised-16")
+    assert bundle.manifest["detail"]["encoding"] == "quantised-16"
+    again = read_bundle(tmp_path / "q")
+    assert np.array_equal(again.centers, snapped) and np.array_equal(again.weights, rounded)
+    assert again.centers.dtype == np.float32 and again.weights.dtype == np.float32
+    many = quantise_centers(rng.uniform(-1, 1, size=(20000, 3)))
+    many_weights = quantise_weights(rng.normal(size=20000) * 0.003, [20000])
+    quantised_bytes = len(encode_detail(many, many_weights, "quantised-16"))
+    assert quantised_bytes < 8 * 20000 + 2000 and quantised_bytes < 0.51 * len(encode_detail(many, many_weights))
+    # zip round trip keeps the encoding
+    files = bundle_from_zip(bundle_to_zip(tmp_path / "q"))
+    assert np.array_equal(write_bundle_files(tmp_path / "copy", files).weights, rounded)
+
+
+def test_a_quantised_bundle_refuses_arrays_off_its_grid_and_tampered_arrays(tmp_path):
+    rng = np.random.default_rng(2)
+    centers, weights, manifest = _two_levels(rng)
+    with pytest.raises(ValueError, match="not on the quantised grids"):
+        write_bundle(tmp_path / "q", manifest, sphere_network(), centers, weights, encoding="quantised-16")
+    with pytest.raises(ValueError, match="beyond the quantised range"):
+        quantise_centers([[2.5, 0.0, 0.0]])
+    assert not (tmp_path / "q").exists()
+    snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
+    write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded, encoding="quantised-16")
+    stored = json.loads((tmp_path / "q" / "manifest.json").read_text())
+    # arrays of the wrong dtype or shape, with a matching checksum (a crafted bundle), are refused
+    for arrays in ({"centers_q": np.zeros((340, 3), np.float32), "center_range": np.float64(2.0),
+                    "weights_q": np.zeros(340, np.int16), "weight_scales": np.ones(2)},
+                   {"centers_q": np.zeros((340, 3), np.uint16), "center_range": np.float64(-1.0),
+                    "weights_q": np.zeros(340, np.int16), "weight_scales": np.ones(2)},
+                   {"centers_q": np.zeros((340, 3), np.uint16), "center_range": np.float64(2.0),
+                    "weights_q": np.zeros(340, np.int16), "weight_scales": np.ones(3)},
+                   {"centers": np.zeros((340, 3), np.float32), "weights": np.zeros(340, np.float32)}):
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        data = buffer.getvalue()
+        import hashlib
+
+        manifest_copy = json.loads(json.dumps(stored))
+        manifest_copy["detail"]["sha256"] = hashlib.sha256(data).hexdigest()
+        files = {"manifest.json": json.dumps(manifest_copy).encode(), "network.onnx": sphere_network(),
+                 "detail.npz": data}
+        with pytest.raises(BundleError, match="detail.npz"):
+            write_bundle_files(tmp_path / "bad", files)
+    # an unknown encoding name, and quantised in an older format, are refused
+    for version, encoding in ((3, "float8"), (2, "quantised-16")):
+        manifest_copy = json.loads(json.dumps(stored))
+        manifest_copy["format_version"], manifest_copy["detail"]["encoding"] = version, encoding
+        files = {"manifest.json": json.dumps(manifest_copy).encode(), "network.onnx": sphere_network(),
+                 "detail.npz": (tmp_path / "q" / "detail.npz").read_bytes()}
+        with pytest.raises(BundleError, match="encoding"):
+            write_bundle_files(tmp_path / "bad", files)

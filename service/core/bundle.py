@@ -8,9 +8,17 @@ A bundle is a directory::
     network.onnx    the 1-Lipschitz network f: input ``points`` (n, 3) float32 in
                     normalised coordinates; outputs ``value`` (n, 1) and
                     ``gradient`` (n, 3)
-    detail.npz      the detail field d: ``centers`` (N, 3) float32 and
-                    ``weights`` (N,) float32, normalised coordinates, level
-                    after level in the order of ``detail.levels`` (coarse first)
+    detail.npz      the detail field d, N centres in normalised coordinates
+                    and their weights, level after level in the order of
+                    ``detail.levels`` (coarse first), in the encoding named by
+                    ``detail.encoding``:
+                    ``float32``: ``centers`` (N, 3) and ``weights`` (N,) float32;
+                    ``quantised-16`` (8 bytes a centre instead of 16):
+                    ``centers_q`` (N, 3) uint16 on a grid of 65535 steps over
+                    [-R, R] (``center_range`` = R), ``weights_q`` (N,) int16
+                    times a power-of-two scale per level (``weight_scales``).
+                    The field is the decoded one: the worker fits, bounds
+                    and checks it on the decoded centres and weights.
     preview.png     optional picture of the field
 
 Conventions: the field is ``F(x) = f(x) + d(x)``, negative inside. Normalised
@@ -30,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import shutil
@@ -44,9 +53,10 @@ import numpy as np
 
 from .kernels import KERNELS
 
-# 2: the detail field in levels (``detail.levels``); 1: one level, read as such.
-FORMAT_VERSION = 2
-READABLE_FORMAT_VERSIONS = (1, 2)
+# 3: ``detail.encoding`` (float32 or quantised-16); 2: the detail field in levels
+# (``detail.levels``), float32; 1: one level, read as such.
+FORMAT_VERSION = 3
+READABLE_FORMAT_VERSIONS = (1, 2, 3)
 MANIFEST_FILE = "manifest.json"
 NETWORK_FILE = "network.onnx"
 DETAIL_FILE = "detail.npz"
@@ -59,6 +69,15 @@ ONNX_VALUE = "value"
 ONNX_GRADIENT = "gradient"
 DETAIL_CENTERS = "centers"
 DETAIL_WEIGHTS = "weights"
+ENCODING_FLOAT32 = "float32"
+ENCODING_QUANTISED = "quantised-16"
+DETAIL_ENCODINGS = (ENCODING_FLOAT32, ENCODING_QUANTISED)
+QUANTISED_ARRAYS = ("centers_q", "center_range", "weights_q", "weight_scales")
+# quantised centres: 65535 steps over [-CENTER_RANGE, CENTER_RANGE] (normalised, where the mesh spans
+# [-1, 1] on its longest side): 6.1e-5 a step
+CENTER_RANGE = 2.0
+CENTER_STEPS = 65535
+WEIGHT_STEPS = 32767
 
 # Refuse bundles whose parts are larger than this (bytes, uncompressed).
 DEFAULT_MAX_BUNDLE_BYTES = 512 * 1024 * 1024
@@ -204,6 +223,10 @@ def validate_manifest(manifest: Any) -> dict:
         _fail("manifest: detail.count must be a non-negative integer")
     if version >= 2:
         _validate_levels(detail, count)
+    encoding = detail.get("encoding", ENCODING_FLOAT32)
+    if encoding not in (DETAIL_ENCODINGS if version >= 3 else (ENCODING_FLOAT32,)):
+        _fail(f"manifest: detail.encoding {encoding!r} is not one of {list(DETAIL_ENCODINGS)} "
+              f"(format {version})")
     bound = _finite_number(manifest["lipschitz_bound"], "lipschitz_bound")
     if bound < 1.0:
         _fail("manifest: lipschitz_bound must be >= 1")
@@ -253,20 +276,67 @@ def _validate_network(data: bytes) -> None:
         _fail(f"{NETWORK_FILE}: outputs must be {[ONNX_VALUE, ONNX_GRADIENT]}, got {outputs}")
 
 
-def _load_detail(data: bytes, count: int) -> tuple[np.ndarray, np.ndarray]:
+def decode_centers(quantised: np.ndarray, center_range: float) -> np.ndarray:
+    """(N, 3) float32 centres of their 16-bit grid indices."""
+    step = 2.0 * center_range / CENTER_STEPS
+    return (quantised.astype(np.float64) * step - center_range).astype(np.float32)
+
+
+def quantise_centers(centers, center_range: float = CENTER_RANGE) -> np.ndarray:
+    """Centres moved to the nearest point of the 16-bit grid: what a quantised bundle stores, as float32.
+
+    Raises ValueError for a centre outside [-center_range, center_range].
+    """
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    if centers.size and np.abs(centers).max() > center_range:
+        raise ValueError(f"a centre lies beyond the quantised range +-{center_range} (normalised)")
+    step = 2.0 * center_range / CENTER_STEPS
+    return decode_centers(np.clip(np.rint((centers + center_range) / step), 0, CENTER_STEPS).astype(np.uint16),
+                          center_range)
+
+
+def _weight_scale(weights: np.ndarray) -> float:
+    """The power of two that maps the largest |weight| into (WEIGHT_STEPS / 2, WEIGHT_STEPS] steps."""
+    largest = float(np.abs(weights).max()) if weights.size else 0.0
+    return 1.0 if largest == 0.0 else float(2.0 ** math.ceil(math.log2(largest / WEIGHT_STEPS)))
+
+
+def quantise_weights(weights, counts) -> np.ndarray:
+    """Weights rounded to 16-bit multiples of a power of two per level (``counts`` centres each), as float32.
+
+    A power-of-two scale makes the decoded values exact in float32 and the
+    rounding idempotent: quantising decoded weights returns them unchanged.
+    """
+    weights = np.asarray(weights, dtype=np.float64).ravel()
+    decoded = np.empty(len(weights), dtype=np.float32)
+    start = 0
+    for count in counts:
+        part = weights[start:start + count]
+        scale = _weight_scale(part)
+        decoded[start:start + count] = (np.rint(part / scale) * scale).astype(np.float32)
+        start += count
+    return decoded
+
+
+def _load_detail(data: bytes, count: int, encoding: str = ENCODING_FLOAT32,
+                 counts: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    expected = {DETAIL_CENTERS, DETAIL_WEIGHTS} if encoding == ENCODING_FLOAT32 else set(QUANTISED_ARRAYS)
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             keys = set(archive.files)
-            if keys != {DETAIL_CENTERS, DETAIL_WEIGHTS}:
-                _fail(f"{DETAIL_FILE}: expected arrays {{centers, weights}}, got {sorted(keys)}")
-            centers = archive[DETAIL_CENTERS]
-            weights = archive[DETAIL_WEIGHTS]
+            if keys != expected:
+                _fail(f"{DETAIL_FILE}: expected arrays {sorted(expected)} ({encoding}), got {sorted(keys)}")
+            arrays = {key: archive[key] for key in expected}
     except BundleError:
         raise
     except Exception as exc:
         _fail(f"{DETAIL_FILE}: unreadable ({exc.__class__.__name__}: {exc})")
-    if centers.dtype != np.float32 or weights.dtype != np.float32:
-        _fail(f"{DETAIL_FILE}: centers and weights must be float32")
+    if encoding == ENCODING_FLOAT32:
+        centers, weights = arrays[DETAIL_CENTERS], arrays[DETAIL_WEIGHTS]
+        if centers.dtype != np.float32 or weights.dtype != np.float32:
+            _fail(f"{DETAIL_FILE}: centers and weights must be float32")
+    else:
+        centers, weights = _decode_quantised(arrays, counts or [count])
     if centers.ndim != 2 or centers.shape[1] != 3:
         _fail(f"{DETAIL_FILE}: centers must have shape (N, 3), got {centers.shape}")
     if weights.shape != (centers.shape[0],):
@@ -276,6 +346,25 @@ def _load_detail(data: bytes, count: int) -> tuple[np.ndarray, np.ndarray]:
     if not (np.isfinite(centers).all() and np.isfinite(weights).all()):
         _fail(f"{DETAIL_FILE}: centers and weights must be finite")
     return centers, weights
+
+
+def _decode_quantised(arrays: dict, counts: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    quantised, weights_q = arrays["centers_q"], arrays["weights_q"]
+    center_range, scales = arrays["center_range"], arrays["weight_scales"]
+    if quantised.dtype != np.uint16 or quantised.ndim != 2 or quantised.shape[1:] != (3,):
+        _fail(f"{DETAIL_FILE}: centers_q must be (N, 3) uint16")
+    if weights_q.dtype != np.int16 or weights_q.shape != (quantised.shape[0],):
+        _fail(f"{DETAIL_FILE}: weights_q must be (N,) int16")
+    if center_range.shape != () or center_range.dtype != np.float64 or not (np.isfinite(center_range)
+                                                                            and center_range > 0):
+        _fail(f"{DETAIL_FILE}: center_range must be a positive float64 scalar")
+    if scales.dtype != np.float64 or scales.shape != (len(counts),) or not (np.isfinite(scales).all()
+                                                                           and (scales > 0).all()):
+        _fail(f"{DETAIL_FILE}: weight_scales must be one positive float64 per level")
+    if sum(counts) != quantised.shape[0]:
+        _fail(f"{DETAIL_FILE}: holds {quantised.shape[0]} centres, the levels {sum(counts)}")
+    per_centre = np.repeat(scales, counts)
+    return decode_centers(quantised, float(center_range)), (weights_q.astype(np.float64) * per_centre).astype(np.float32)
 
 
 def parse_bundle(files: dict[str, bytes], path: Path | None = None) -> Bundle:
@@ -302,7 +391,10 @@ def parse_bundle(files: dict[str, bytes], path: Path | None = None) -> Bundle:
     if sha256_bytes(files[DETAIL_FILE]) != manifest["detail"]["sha256"]:
         _fail(f"{DETAIL_FILE}: checksum mismatch (truncated or modified)")
     _validate_network(files[NETWORK_FILE])
-    centers, weights = _load_detail(files[DETAIL_FILE], manifest["detail"]["count"])
+    detail = manifest["detail"]
+    counts = [int(level["count"]) for level in detail["levels"]] if "levels" in detail else [detail["count"]]
+    centers, weights = _load_detail(files[DETAIL_FILE], detail["count"], detail.get("encoding", ENCODING_FLOAT32),
+                                    counts)
     return Bundle(path=path, manifest=manifest, network=files[NETWORK_FILE], centers=centers, weights=weights)
 
 
@@ -329,16 +421,38 @@ def read_bundle(path: str | os.PathLike, *, max_bytes: int = DEFAULT_MAX_BUNDLE_
     return parse_bundle(files, path=root)
 
 
-def encode_detail(centers: np.ndarray, weights: np.ndarray) -> bytes:
-    """Serialize the detail field as an uncompressed .npz (float32, no pickle)."""
+def encode_detail(centers: np.ndarray, weights: np.ndarray, encoding: str = ENCODING_FLOAT32,
+                  counts: list[int] | None = None) -> bytes:
+    """Serialize the detail field as an uncompressed .npz (no pickle) in ``encoding``.
+
+    ``quantised-16`` stores the arrays as they are only if they already lie
+    on the grids (:func:`quantise_centers`, :func:`quantise_weights` per level
+    of ``counts`` centres), so that the stored field is the one its bounds were
+    computed for; otherwise ValueError.
+    """
+    centers = np.ascontiguousarray(centers, dtype=np.float32).reshape(-1, 3)
+    weights = np.ascontiguousarray(weights, dtype=np.float32).ravel()
     buffer = io.BytesIO()
-    np.savez(
-        buffer,
-        **{
-            DETAIL_CENTERS: np.ascontiguousarray(centers, dtype=np.float32),
-            DETAIL_WEIGHTS: np.ascontiguousarray(weights, dtype=np.float32),
-        },
-    )
+    if encoding == ENCODING_FLOAT32:
+        np.savez(buffer, **{DETAIL_CENTERS: centers, DETAIL_WEIGHTS: weights})
+        return buffer.getvalue()
+    if encoding != ENCODING_QUANTISED:
+        raise ValueError(f"unknown detail encoding {encoding!r} (one of {DETAIL_ENCODINGS})")
+    counts = [len(weights)] if counts is None else [int(c) for c in counts]
+    if not (np.array_equal(quantise_centers(centers), centers)
+            and np.array_equal(quantise_weights(weights, counts), weights)):
+        raise ValueError("centres or weights are not on the quantised grids: quantise them before the "
+                         "field's bounds are computed (quantise_centers, quantise_weights)")
+    step = 2.0 * CENTER_RANGE / CENTER_STEPS
+    scales, start = [], 0
+    for count in counts:
+        scales.append(_weight_scale(weights[start:start + count].astype(np.float64)))
+        start += count
+    per_centre = np.repeat(np.asarray(scales), counts)
+    np.savez(buffer, centers_q=np.rint((centers.astype(np.float64) + CENTER_RANGE) / step).astype(np.uint16),
+             center_range=np.float64(CENTER_RANGE),
+             weights_q=np.rint(weights.astype(np.float64) / per_centre).astype(np.int16),
+             weight_scales=np.asarray(scales, dtype=np.float64))
     return buffer.getvalue()
 
 
@@ -433,6 +547,7 @@ def write_bundle(
     centers: np.ndarray,
     weights: np.ndarray,
     extra_files: dict[str, bytes] | None = None,
+    encoding: str = ENCODING_FLOAT32,
 ) -> Bundle:
     """Write a bundle atomically and return it as read back.
 
@@ -456,9 +571,16 @@ def write_bundle(
       RBF weights.
     extra_files : dict, optional
       Optional files by name (only ``preview.png``).
+    encoding : str
+      ``float32`` or ``quantised-16`` (the arrays must then already be on its
+      grids: :func:`quantise_centers`, :func:`quantise_weights`).
     """
-    detail = encode_detail(centers, weights)
     manifest = json.loads(json.dumps(manifest))
+    levels = manifest["detail"].get("levels")
+    # malformed levels are refused by the validation below, not here
+    well_formed = isinstance(levels, list) and levels and all(
+        isinstance(level, dict) and isinstance(level.get("count"), int) for level in levels)
+    detail = encode_detail(centers, weights, encoding, [level["count"] for level in levels] if well_formed else None)
     manifest["format_version"] = FORMAT_VERSION
     manifest["network"]["sha256"] = sha256_bytes(network)
     manifest["network"]["file"] = NETWORK_FILE
@@ -466,6 +588,7 @@ def write_bundle(
     manifest["detail"]["sha256"] = sha256_bytes(detail)
     manifest["detail"]["file"] = DETAIL_FILE
     manifest["detail"]["bytes"] = len(detail)
+    manifest["detail"]["encoding"] = encoding
     manifest["detail"]["count"] = int(np.asarray(weights).shape[0])
     if "levels" not in manifest["detail"]:
         # one level: the whole field shares the manifest's sigma and kernel
