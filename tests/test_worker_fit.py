@@ -1,5 +1,6 @@
 """End-to-end tiny fits of procedural meshes: the detail field, K, pruning, partial fields."""
 
+import math
 import re
 
 import numpy as np
@@ -227,7 +228,8 @@ def test_pruning_keeps_accuracy(tmp_path, torus_fit):
     error_network = np.abs(_fields(pruned)[0](surface)[0]).mean()
     assert error_pruned < 3 * error_full
     assert error_pruned < 0.5 * error_network
-    assert np.abs(mesh_distance(mesh.trimesh, pruned.centers)).max() < 1e-5
+    # on the surface, up to the quantised grid's half-diagonal (sqrt(3) R / 65535)
+    assert np.abs(mesh_distance(mesh.trimesh, pruned.centers)).max() < 1e-5 + math.sqrt(3) * 2.0 / 65535
 
 
 @pytest.mark.parametrize("refine", [False, True])
@@ -437,7 +439,8 @@ def test_zero_set_refinement_adds_centres_where_F_strays_from_the_mesh(torus_fit
     assert len(refined.centers) == len(plain.centers) + added
     assert record["added"][0]["max_deviation_normalised"] > ZERO_SET_DEVIATION
     new = refined.centers[len(plain.centers):]
-    assert mesh_distance(mesh.trimesh, new).max() < 1e-5  # the new centres lie on the mesh
+    # the new centres lie on the mesh (up to the quantised grid's half-diagonal)
+    assert mesh_distance(mesh.trimesh, new).max() < 1e-5 + math.sqrt(3) * 2.0 / 65535
     assert refined.solve.relative_residual <= TINY.solver_tolerance
     values, _ = network(new)
     at_new = values + DetailField(refined.centers, refined.weights, refined.sigma, TINY.kernel).evaluate(new)
@@ -461,3 +464,28 @@ def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
                                      step_bound=_step_bound(detail, fit.lipschitz_bound))
         deviations.append(mesh_distance(mesh.trimesh, landed.points[landed.converged]))
     assert np.quantile(deviations[1], 0.99) < 0.9 * np.quantile(deviations[0], 0.99)
+
+
+def test_a_quantised_bundle_is_half_the_detail_bytes_and_as_accurate(torus_fit, tmp_path):
+    """The default quantised-16 encoding against float32, same fit otherwise: the field is solved and bounded
+    where it is stored, so it interpolates as well and K bounds the decoded field."""
+    mesh, quantised, _ = torus_fit
+    plain = fit_mesh(mesh, tmp_path / "plain", TINY.replace(detail_encoding="float32")).bundle
+    assert quantised.manifest["detail"]["encoding"] == "quantised-16"
+    assert plain.manifest["detail"]["encoding"] == "float32"
+    q_bytes, p_bytes = quantised.manifest["detail"]["bytes"], plain.manifest["detail"]["bytes"]
+    assert q_bytes < 0.52 * p_bytes and quantised.manifest["detail"]["bytes_per_center"] < 8.3
+    # what was read back is what was bounded: K recomputed from the decoded arrays equals the manifest's
+    from lipsdf.worker.detail import lipschitz_bound
+
+    levels = quantised.levels
+    start, recomputed = 0, 1.0
+    for level in levels:
+        stop = start + level.count
+        recomputed += lipschitz_bound(quantised.centers[start:stop], quantised.weights[start:stop], level.sigma,
+                                      level.kernel) - 1.0
+        start = stop
+    assert recomputed == pytest.approx(quantised.lipschitz_bound, rel=1e-9)
+    q_quality, p_quality = quantised.manifest["quality"], plain.manifest["quality"]
+    assert q_quality["surface_abs_F"]["mean"] <= p_quality["surface_abs_F"]["mean"] * 1.1 + 2e-6
+    assert quantised.manifest["fit"]["max_abs_F_at_centers_normalised"] < 2e-5

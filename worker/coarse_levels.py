@@ -43,7 +43,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from lipsdf.service.core.bundle import Level
+from lipsdf.service.core.bundle import ENCODING_QUANTISED, Level, quantise_weights
 from lipsdf.service.core.fit_config import FitConfig
 from lipsdf.service.core.multilevel import MultilevelDetail
 
@@ -174,10 +174,13 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
         kernel, kernel_rule = choose_kernel(level_spacing, sigma, config)
         if progress is not None:
             progress(f"coarse level {number + 1}: {len(level_centers)} centres, sigma {sigma:.4g}")
+        if config.detail_encoding == ENCODING_QUANTISED:
+            level_centers = detail_fit.stored_centers(level_centers)  # solved where the bundle will put them
         system = detail_fit.RbfSystem(level_centers, sigma, kernel)
         solve = system.solve(target - field.values(level_centers), tolerance=config.solver_tolerance)
-        weights32 = solve.weights.astype(np.float32)
         centers32 = level_centers.astype(np.float32)
+        weights32 = (quantise_weights(solve.weights, [len(centers32)])
+                     if config.detail_encoding == ENCODING_QUANTISED else solve.weights.astype(np.float32))
         record = {
             "sigma_normalised": sigma, "kernel": kernel, "kernel_rule": kernel_rule, "count": int(len(level_centers)),
             "surface_centers": int(len(on_surface)), "offset_normalised": offset,

@@ -25,6 +25,7 @@ import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
 from lipsdf.service.core.detail import KERNEL_CODES, DetailField, kernel_terms
+from lipsdf.service.core.bundle import quantise_centers
 from lipsdf.service.core.kernels import MAX_ABS_DPHI, check_kernel, phi
 
 from .sampling import cell_keys
@@ -530,6 +531,18 @@ def prune_mask(centers: np.ndarray, weights: np.ndarray, sigma: float, threshold
     elif len(index) == 1:
         keep[index] = False
     return keep
+
+
+def stored_centers(centers: np.ndarray) -> np.ndarray:
+    """Centres (float64) moved to where a quantised-16 bundle stores them, so that they are solved there.
+
+    Beyond the grid's range they stay as they are; the bundle is then written
+    in float32 (see ``fit_mesh``).
+    """
+    try:
+        return quantise_centers(centers).astype(np.float64)
+    except ValueError:
+        return np.asarray(centers, dtype=np.float64)
 
 
 def lipschitz_bound(centers: np.ndarray, weights: np.ndarray, sigma: float, kernel: str) -> float:

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from lipsdf.service.core.bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle, encode_detail, write_bundle
+from lipsdf.service.core.bundle import (ENCODING_FLOAT32, ENCODING_QUANTISED, ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE,
+                                        Bundle, encode_detail, quantise_weights, write_bundle)
 from lipsdf.service.core.detail import DetailField
 from lipsdf.service.core.engine import build_value_only_network
 from lipsdf.service.core.fit_config import FitConfig
@@ -487,7 +488,13 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
              "separation_normalised": separation},
             limit=max(memory_max, len(centers)))
     neighbours = system.mean_neighbours
-    if round_tolerance > config.solver_tolerance:
+    quantised = config.detail_encoding == ENCODING_QUANTISED
+    if quantised:
+        # the final system is solved at the centres the bundle stores (moved by <= 3.1e-5)
+        centers = detail_fit.stored_centers(centers)
+        network_at_centers = network_field.values(centers)
+        system = detail_fit.RbfSystem(centers, sigma, kernel)
+    if round_tolerance > config.solver_tolerance or quantised:
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
         solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=solve.weights,
                              on_iteration=lambda f, m: reporter.update("detail", 0.85 + 0.05 * f, m))
@@ -510,9 +517,9 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                    "mean_neighbours": pruned_neighbours}
         weights = resolve.weights
     reporter.update("detail", 0.95, "Lipschitz bound")
-    # Stored arrays are float32: bound the field the service evaluates, the rounded one.
+    # Bound the field the service evaluates: the stored (float32 or quantised) one.
     centers32 = centers.astype(np.float32)
-    weights32 = weights.astype(np.float32)
+    weights32 = quantise_weights(weights, [len(weights)]) if quantised else weights.astype(np.float32)
     bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel)
     bound += sum(level.record["lipschitz_term"] for level in coarse.levels)
 
@@ -627,7 +634,14 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
 
     reporter.update("writing", 0.0, "bundle")
     timer.stop()
-    bundle_bytes = len(network) + len(encode_detail(all_centers, all_weights))
+    level_counts = [level["count"] for level in levels]
+    encoding = config.detail_encoding
+    try:
+        detail_bytes = len(encode_detail(all_centers, all_weights, encoding, level_counts))
+    except ValueError:  # a centre beyond the quantised grid's range: the same field, stored in float32
+        encoding = ENCODING_FLOAT32
+        detail_bytes = len(encode_detail(all_centers, all_weights))
+    bundle_bytes = len(network) + detail_bytes
     quality["bundle_bytes"] = bundle_bytes
     quality["mesh_bytes"] = mesh.source["bytes"]
     quality["compression_ratio"] = mesh.source["bytes"] / bundle_bytes
@@ -657,6 +671,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "sigma_rule": detail_result.sigma_rule,
             "region_box_world": None if config.region_box is None else list(config.region_box),
             "mean_neighbours": detail_result.mean_neighbours,
+            "encoding_requested": config.detail_encoding,
+            "bytes_per_center": detail_bytes / max(len(all_weights), 1),
         },
         "lipschitz_bound": detail_result.lipschitz_bound,
         "fit": {
@@ -700,7 +716,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
 
         in_memory = Bundle(None, json.loads(json.dumps(manifest)), network, all_centers, all_weights)
         extra_files[PREVIEW_FILE] = render_preview_png(in_memory, model_id=manifest["name"])
-    bundle = write_bundle(destination, manifest, network, all_centers, all_weights, extra_files=extra_files)
+    bundle = write_bundle(destination, manifest, network, all_centers, all_weights, extra_files=extra_files,
+                          encoding=encoding)
     timer.stop()
     reporter.update("writing", 1.0, "done")
     return FitResult(bundle=bundle, summary={"timings_s": {k: round(v, 3) for k, v in timer.seconds.items()}},

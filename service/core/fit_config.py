@@ -48,6 +48,7 @@ class FitConfig:
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
     max_matrix_entries: int = 40_000_000  # memory cap on A's non-zeros (~0.5 GB); beyond it centres are thinned
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
+    detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (8 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
     preview: bool = True  # render preview.png (cutting plane, support, |grad F|, shaded surface) into the bundle
@@ -68,6 +69,8 @@ class FitConfig:
             raise ValueError("width must be >= 3, and even with groupsort")
         if self.kernel not in FIT_KERNELS:
             raise ValueError(f"kernel must be one of {', '.join(FIT_KERNELS)}, got {self.kernel!r}")
+        if self.detail_encoding not in ("float32", "quantised-16"):
+            raise ValueError(f"detail_encoding must be float32 or quantised-16, got {self.detail_encoding!r}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         positive_floats = ("muon_lr", "adam_lr", "margin", "support_scale", "solver_tolerance", "surface_noise")
@@ -180,7 +183,7 @@ USER_OPTIONS = {
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
     "zero_set_rounds": int, "coarse_levels": int, "surface_weight": float, "region_box": list, "bf16": bool,
-    "seed": int, "device": str, "threads": int, "preview": bool,
+    "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
 
