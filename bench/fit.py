@@ -58,6 +58,10 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         return {"mesh": mesh_name, "preset": preset_name, "variant": label or "-", "refused": str(exc)}
     wall = time.perf_counter() - started
     manifest = result.bundle.manifest
+    import trimesh
+
+    # the size the bundle is to beat: the same mesh as binary PLY (trimesh's export)
+    ply_bytes = len(trimesh.load(SHARED_MESHES / f"{mesh_name}.obj", force="mesh").export(file_type="ply"))
     fit, quality, detail = manifest["fit"], manifest["quality"], manifest["detail"]
     levels = detail.get("levels", [])
     return {
@@ -80,11 +84,16 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         "zero_set": quality["zero_set_to_mesh"], "sign": quality["sign_agreement"],
         "far": quality["far_field_relative_error"], "K": manifest["lipschitz_bound"],
         "bundle_bytes": quality["bundle_bytes"], "ratio": quality["compression_ratio"],
+        "ply_bytes": ply_bytes, "encoding": detail.get("encoding", "float32"),
     }
 
 
 def _g(value) -> str:
     return "-" if value is None else f"{value:.2g}"
+
+
+def _ply_ratio(row: dict) -> str:
+    return f"{row['bundle_bytes'] / row['ply_bytes']:.2f}x" if row.get("ply_bytes") else "-"
 
 
 def _met(row: dict) -> dict[str, bool]:
@@ -114,13 +123,13 @@ def write_report(rows: list[dict], path: Path) -> None:
         "| mesh | preset | variant | wall s | train s | detail s | quality s | max dist | sigma fine / largest | "
         "levels (coarse centres) | neigh. per centre | neigh. near surface mean / p99 | CG it. | "
         "|F| mean / p99 / max | |F|/|grad F| mean / p99 | zero set mean / p99 / max | sign | overest. | "
-        "far rel. err mean | K | bundle KB | B per centre | goals met |",
-        "|" + "---|" * 23,
+        "far rel. err mean | K | bundle KB | B per centre | network KB | bundle / binary PLY | goals met |",
+        "|" + "---|" * 25,
     ]
     for r in rows:
         if "refused" in r:
             lines.append(f"| {r['mesh']} | {r['preset']} | {r['variant']} | refused: {r['refused']} |"
-                         + " |" * 19)
+                         + " |" * 21)
             continue
         t = r["timings_s"]
         near = r.get("neighbours_near_surface") or {}
@@ -139,7 +148,8 @@ def write_report(rows: list[dict], path: Path) -> None:
             f"{_g(r['zero_set']['mean'])} / {_g(r['zero_set']['p99'])} / {_g(r['zero_set']['max'])} | "
             f"{100 * r['sign']:.2f}% | {overestimation} | "
             f"{_g(r['far']['mean'])} | {r['K']:.3g} | {r['bundle_bytes'] / 1024:.0f} | "
-            f"{r.get('detail_bytes', 0) / max(r['centres'], 1):.1f} | {goals if r['preset'] == 'default' else '-'} |"
+            f"{r.get('detail_bytes', 0) / max(r['centres'], 1):.1f} | {r.get('network_bytes', 0) / 1024:.0f} | "
+            f"{_ply_ratio(r)} | {goals if r['preset'] == 'default' else '-'} |"
         )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
