@@ -137,7 +137,8 @@ def clearance_section(objects, spheres) -> list[str]:
         f"{relative.max():.2e} (goal 1e-9); objects given = argmin on {np.mean(scene_obj == own.argmin(axis=1)):.2%}",
         f"- far-field skip and every object agree: clearance max |diff| {np.abs(scene_c - every_c).max():.2e}, "
         f"flags equal on {np.mean(scene_free == every_free):.2%}",
-        f"- certified free: {scene_free.mean():.1%} of the spheres (exact mesh clearance > 0: {(exact > 0).mean():.1%}; "
+        f"- certified free: {scene_free.mean():.1%} of the spheres (exact mesh clearance > 0: "
+        f"{(exact > 0).mean():.1%}; "
         f"> 5% of r: {(exact > 0.05 * spheres[:, 3]).mean():.1%}, of which certified "
         f"{scene_free[exact > 0.05 * spheres[:, 3]].mean():.1%}); violations (certified free with exact mesh "
         f"clearance <= 0): {int((scene_free & (exact <= 0)).sum())}",

@@ -21,7 +21,8 @@ from ._base import (
     RequestSpec,
     Transport,
 )
-from .models import Clearance, ClosestPoints, Collision, Gradient, Sweep, ModelSummary, RayHits, _JobBase, _ModelBase, _SceneBase
+from .models import (Clearance, ClosestPoints, Collision, Gradient, ModelSummary, RayHits, Sweep, _JobBase,
+                     _ModelBase, _SceneBase)
 
 # Indirection so that tests can observe backoff without waiting.
 _sleep = time.sleep
@@ -228,7 +229,8 @@ class Client(BaseClient):
           so a retried upload never queues a second job.
         **options
           ``lipsdf fit`` options: preset, centers, epochs, kernel,
-          support_scale, prune, refine_rounds, refine_target, refine_cap, zero_set_rounds, coarse_levels, detail_encoding,
+          support_scale, prune, refine_rounds, refine_target, refine_cap, zero_set_rounds, coarse_levels,
+          detail_encoding,
           region_box, seed (validated by the server).
         """
         spec = self._fit_request(

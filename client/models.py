@@ -165,7 +165,8 @@ class SceneClearance(NamedTuple):
 
 
 class SceneCollision(NamedTuple):
-    """Result of ``Scene.collision``: :class:`Collision` plus ``object`` (-1 where free, else an object it may touch)."""
+    """Result of ``Scene.collision``: :class:`Collision` plus ``object`` (-1 where free, else an object it may
+    touch)."""
 
     certified_free: np.ndarray
     margin: np.ndarray

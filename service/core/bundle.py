@@ -363,8 +363,8 @@ def _decode_quantised(arrays: dict, counts: list[int]) -> tuple[np.ndarray, np.n
         _fail(f"{DETAIL_FILE}: weight_scales must be one positive float64 per level")
     if sum(counts) != quantised.shape[0]:
         _fail(f"{DETAIL_FILE}: holds {quantised.shape[0]} centres, the levels {sum(counts)}")
-    per_centre = np.repeat(scales, counts)
-    return decode_centers(quantised, float(center_range)), (weights_q.astype(np.float64) * per_centre).astype(np.float32)
+    weights = (weights_q.astype(np.float64) * np.repeat(scales, counts)).astype(np.float32)
+    return decode_centers(quantised, float(center_range)), weights
 
 
 def parse_bundle(files: dict[str, bytes], path: Path | None = None) -> Bundle:
