@@ -200,14 +200,14 @@ def fit_main(argv: list[str]) -> int:
         parser.error(str(exc))
     out = Path(args.out)
     from .fit import FitError, Reporter, fit_file
-    from lipsdf.service.core.errors import FeatureUnavailable
+    from lipsdf.service.core.errors import FeatureUnavailable, StorageFull
     from lipsdf.service.core.mesh_input import MeshError
 
     bars = _Bars(enabled=not args.quiet)
     try:
         _check_destination(out)
         result = fit_file(args.mesh, out, config, name=args.name, reporter=Reporter(bars))
-    except (MeshError, FitError, ValueError, RuntimeError) as exc:
+    except (MeshError, FitError, ValueError, RuntimeError, StorageFull) as exc:
         bars.close()
         print(f"lipsdf fit: error: {exc}", file=sys.stderr)
         return EXIT_FAILED

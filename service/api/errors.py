@@ -17,7 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from lipsdf.service.core.load_limits import DeadlineExceeded, Overloaded
 from lipsdf.service.core.errors import (FeatureUnavailable, InvalidBundle, InvalidInput, InvalidModelId, JobConflict,
                                  JobNotFound, LipsdfError, ModelNotFound, ModelUnavailable, PayloadTooLarge,
-                                 QueueFull, SceneConflict, SceneNotFound, UnsupportedMediaType)
+                                 QueueFull, SceneConflict, SceneNotFound, StorageFull, UnsupportedMediaType)
 
 logger = logging.getLogger("lipsdf.service")
 
@@ -34,6 +34,7 @@ STATUS_BY_ERROR: dict[type[LipsdfError], int] = {
     InvalidBundle: 422,
     QueueFull: 429,
     ModelUnavailable: 500,
+    StorageFull: 507,
     FeatureUnavailable: 503,
     Overloaded: 503,
     DeadlineExceeded: 503,

@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import storage_guard
 from .kernels import KERNELS
 
 # 3: ``detail.encoding`` (float32 or quantised-16); 2: the detail field in levels
@@ -663,13 +664,14 @@ def write_bundle_files(destination: str | os.PathLike, files: dict[str, bytes]) 
     """Validate ``{file name: bytes}`` (e.g. from :func:`bundle_from_zip`) and install it atomically."""
     bundle = parse_bundle(files)
     destination = Path(destination)
-    staged = staging_directory(destination)
-    try:
-        for name, data in files.items():
-            _write_file(staged / name, data)
-        install_directory(staged, destination)
-    except BaseException:
-        shutil.rmtree(staged, ignore_errors=True)
-        raise
+    with storage_guard(f"the bundle {destination.name!r}"):
+        staged = staging_directory(destination)
+        try:
+            for name, data in files.items():
+                _write_file(staged / name, data)
+            install_directory(staged, destination)
+        except BaseException:
+            shutil.rmtree(staged, ignore_errors=True)
+            raise
     return Bundle(path=destination, manifest=bundle.manifest, network=bundle.network,
                   centers=bundle.centers, weights=bundle.weights)

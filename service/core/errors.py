@@ -7,6 +7,9 @@ what was wrong with the request, never dump internals.
 
 from __future__ import annotations
 
+import contextlib
+import errno
+
 
 class LipsdfError(Exception):
     """Base class: ``code`` is a stable machine-readable identifier."""
@@ -86,3 +89,24 @@ class SceneConflict(LipsdfError):
     """The scene cannot answer as stored (one of its models is gone), or its id is taken."""
 
     code = "scene_conflict"
+
+
+class StorageFull(LipsdfError):
+    """The store's disk or quota is full: the write was undone and nothing stored changed."""
+
+    code = "insufficient_storage"
+
+
+@contextlib.contextmanager
+def storage_guard(what: str):
+    """Turn a full disk or quota (ENOSPC, EDQUOT) while writing ``what`` into :class:`StorageFull`.
+
+    Callers clean up their partial files before the error leaves this block.
+    """
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise StorageFull(f"no space left on the store's disk to write {what}: free space and retry "
+                              "(nothing stored was changed)") from None
+        raise

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInput, LipsdfError, ModelNotFound, SceneConflict, SceneNotFound
+from .errors import InvalidInput, LipsdfError, ModelNotFound, SceneConflict, SceneNotFound, storage_guard
 from .extract import write_atomically
 
 SCENES_DIRECTORY = ".scenes"
@@ -373,7 +373,8 @@ class SceneStore:
 
     # ------------------------------------------------------------ writing
     def _write(self, scene: Scene) -> Scene:
-        path = write_atomically(self._path(scene.id), json.dumps(scene.to_json()).encode("utf-8"))
+        with storage_guard(f"the scene {scene.id!r}"):
+            path = write_atomically(self._path(scene.id), json.dumps(scene.to_json()).encode("utf-8"))
         self._remember(scene, path)
         return scene
 
@@ -424,8 +425,9 @@ class SceneStore:
                 scene_id = f"scene-{uuid.uuid4().hex[:12]}"
             scene = Scene(scene_id, models, poses, now, now)
             path = self._path(scene_id)
-            staged = write_atomically(path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp"),
-                                      json.dumps(scene.to_json()).encode("utf-8"))
+            with storage_guard(f"the scene {scene_id!r}"):
+                staged = write_atomically(path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp"),
+                                          json.dumps(scene.to_json()).encode("utf-8"))
             # a hard link fails if the name exists: two creations of one id, on any replica, cannot both
             # succeed, and readers never see a partial file
             try:

@@ -19,6 +19,8 @@ import time
 import uuid
 from pathlib import Path
 
+from lipsdf.service.core.errors import storage_guard
+
 from .model import QUEUED, RUNNING
 from .queue import JobQueue
 
@@ -44,14 +46,19 @@ class JobFiles:
 
     def save_upload(self, data: bytes, file_name: str) -> str:
         """Write an uploaded mesh atomically; return its stored name (keeps the format's suffix)."""
-        self.uploads.mkdir(parents=True, exist_ok=True)
         name = uuid.uuid4().hex + Path(file_name).suffix.lower()
         partial = self.uploads / f".{name}.partial"
-        with open(partial, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.rename(partial, self.uploads / name)
+        with storage_guard("the uploaded mesh"):
+            self.uploads.mkdir(parents=True, exist_ok=True)
+            try:
+                with open(partial, "wb") as handle:
+                    handle.write(data)
+                    handle.flush()
+                    os.fsync(handle.fileno())
+                os.rename(partial, self.uploads / name)
+            except BaseException:
+                partial.unlink(missing_ok=True)
+                raise
         return name
 
     def upload_path(self, name: str) -> Path:
