@@ -92,8 +92,11 @@ def place(objects, rng):
 
 
 def robot_spheres(objects, count, rng):
-    """Spheres near the objects' surfaces (a third each), outside by 0-0.1 normalised, radii 0.005-0.05."""
-    parts = []
+    """Spheres near the objects' surfaces (a third each), off by 0-0.1 normalised, radii 0.005-0.05.
+
+    Returns the spheres (shuffled) and, per sphere, the object it was placed near.
+    """
+    parts, owners = [], []
     for posed in objects:
         n = count // len(objects)
         base = surface_samples(posed.vertices, posed.triangles, n, rng)
@@ -102,11 +105,12 @@ def robot_spheres(objects, count, rng):
         points = base + offset * rng.uniform(0.0, 0.1, size=(n, 1)) * posed.model.scale
         radius = rng.uniform(0.005, 0.05, size=n) * posed.model.scale
         parts.append(np.column_stack([posed.to_world(points), radius]))
-    spheres = np.concatenate(parts)
-    return spheres[rng.permutation(len(spheres))]
+        owners.append(np.full(n, len(owners)))
+    order = rng.permutation(sum(len(part) for part in parts))
+    return np.concatenate(parts)[order], np.concatenate(owners)[order]
 
 
-def clearance_section(objects, spheres) -> list[str]:
+def clearance_section(objects, spheres, owners) -> list[str]:
     field = SceneField([o.model for o in objects], np.stack([o.pose for o in objects]))
     every = SceneField([o.model for o in objects], np.stack([o.pose for o in objects]), far_field=False)
     base = objects[0]
@@ -117,6 +121,9 @@ def clearance_section(objects, spheres) -> list[str]:
     (single, _), single_s = timed(base.model.clearance, local0)
     (scene_c, scene_free, scene_obj), scene_s = timed(field.clearance, spheres)
     (every_c, every_free, _), every_s = timed(every.clearance, spheres)
+    own_spheres = [np.column_stack([o.to_model(spheres[owners == k, :3]), spheres[owners == k, 3]])
+                   for k, o in enumerate(objects)]
+    _, each_s = timed(lambda: [o.model.clearance(part) for o, part in zip(objects, own_spheres)])
     own = np.stack([o.model.clearance(np.column_stack([o.to_model(spheres[:, :3]), spheres[:, 3]]))[0]
                     for o in objects], axis=1)
     relative = np.abs(scene_c - own.min(axis=1)) / np.maximum(np.abs(own.min(axis=1)), 1e-30)
@@ -129,7 +136,9 @@ def clearance_section(objects, spheres) -> list[str]:
         "",
         "| run | spheres/s | ratio to one model |",
         "| --- | --- | --- |",
-        f"| object 0 alone (its own model) | {n / single_s:,.0f} | 1.00 |",
+        f"| object 0 alone (its own model) on every sphere | {n / single_s:,.0f} | 1.00 |",
+        f"| each object alone on the spheres placed near it (by hand, no union) | {n / each_s:,.0f} | "
+        f"{single_s / each_s:.2f} |",
         f"| scene, far-field skip (default) | {n / scene_s:,.0f} | {single_s / scene_s:.2f} |",
         f"| scene, every object evaluated | {n / every_s:,.0f} | {single_s / every_s:.2f} |",
         "",
@@ -268,7 +277,7 @@ def main(argv=None) -> int:
                  f"`python bench/scenes.py {' '.join(args.pairs)} --spheres {args.spheres} --segments "
                  f"{args.segments}` (objects: {', '.join(Path(args.pairs[i]).name for i in (0, 2, 4))}), 2 cores.",
                  ""]
-        lines += clearance_section(objects, robot_spheres(objects, args.spheres, rng))
+        lines += clearance_section(objects, *robot_spheres(objects, args.spheres, rng))
         lines += sweep_section(objects, args.segments, rng)
     lines += pose_section(Path(args.pairs[0]))
     text = "\n".join(lines)
