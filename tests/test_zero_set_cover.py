@@ -184,3 +184,37 @@ def test_build_cover_on_an_exact_sphere_certifies_all_but_a_shell():
     assert leaves.free[np.abs(exact) > 4 * finest_half_diagonal + 1e-4].all()
     with pytest.raises(ValueError):
         build_cover(-np.ones(3), np.ones(3), value, lambda x, v: v, levels=0)
+
+
+def test_queries_arriving_during_the_build_run_without_the_cover_instead_of_waiting(tmp_path, executor,
+                                                                                    monkeypatch):
+    """The first query builds the cover (it waits); one arriving meanwhile answers at once, as the reference does."""
+    import threading
+
+    from lipsdf.service.core import engine as engine_module
+
+    model, _ = bumpy_model("quadratic", tmp_path / "m", executor, CENTER, SCALE, cover_levels=3)
+    reference, _ = bumpy_model("quadratic", tmp_path / "r", executor, CENTER, SCALE, zero_set_cover=False)
+    started, release = threading.Event(), threading.Event()
+    real_build = engine_module.build_cover
+
+    def slow_build(*args, **kwargs):
+        started.set()
+        assert release.wait(30)
+        return real_build(*args, **kwargs)
+
+    monkeypatch.setattr(engine_module, "build_cover", slow_build)
+    rng = np.random.default_rng(6)
+    spheres = np.column_stack([to_world(rng.uniform(-1, 1, size=(500, 3))), np.full(500, 0.05)])
+    first = threading.Thread(target=model.clearance, args=(spheres,))
+    first.start()
+    assert started.wait(30)
+    # the build is held: this call must not wait for it, and it answers as the reference does
+    clearance, free = model.clearance(spheres)
+    ref_clearance, ref_free = reference.clearance(spheres)
+    np.testing.assert_allclose(clearance, ref_clearance, rtol=1e-12)
+    np.testing.assert_array_equal(free, ref_free)
+    assert model._cover is None and model.zero_set_cover(wait=False) is None
+    release.set()
+    first.join(30)
+    assert model.zero_set_cover(wait=False) is not None

@@ -241,6 +241,7 @@ class SdfModel:
         self._cover = None  # ZeroSetCover, built by the first query that needs it
         self._cover_lock = threading.Lock()
         self._far_bound = None  # FarFieldBound, built by the first scene query that needs it
+        self._far_bound_lock = threading.Lock()
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -549,7 +550,7 @@ class SdfModel:
         t_max = math.inf if max_distance is None else max_distance / self.scale
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
         units = directions / lengths[:, None]
-        cover = self.zero_set_cover() if self._use_cover else None
+        cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(o, u):
             hit, t, x = self._raycast_normalised(self._to_normalised(o), u, t_max, tol, cover)
@@ -577,13 +578,21 @@ class SdfModel:
         t_exit = np.minimum(far.min(axis=1), t_max)
         return t_enter, t_exit
 
-    def zero_set_cover(self) -> ZeroSetCover:
+    def zero_set_cover(self, wait: bool = True) -> ZeroSetCover | None:
         """The model's :class:`ZeroSetCover`, built on first use (once per loaded model, on the executor).
 
-        Call it from a thread that is not one of the executor's (the queries
-        do, before they split into chunks).
+        With ``wait=False`` (what the queries pass) a call that finds another
+        thread building it returns None at once: queries arriving during the
+        build run without the cover (the same answers, the reference path)
+        instead of queueing behind it; the call that starts the build waits
+        for it. Call it from a thread that is not one of the executor's (the
+        queries do, before they split into chunks).
         """
-        with self._cover_lock:
+        if self._cover is not None:
+            return self._cover
+        if not self._cover_lock.acquire(blocking=wait):
+            return None
+        try:
             if self._cover is None:
                 def value(x):
                     return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
@@ -595,18 +604,25 @@ class SdfModel:
                     self._cover = build_cover(self._domain_lo, self._domain_hi, value, radius,
                                               levels=self._cover_levels)
             return self._cover
+        finally:
+            self._cover_lock.release()
 
     @property
     def domain_box(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi), (3,) float64 each, normalised: the box outside which F is the network alone and no hit lies."""
         return self._domain_lo.copy(), self._domain_hi.copy()
 
-    def far_field_bound(self) -> FarFieldBound:
+    def far_field_bound(self, wait: bool = True) -> FarFieldBound | None:
         """The model's :class:`FarFieldBound`, built on first use (once per loaded model, on the executor).
 
-        Call it from a thread that is not one of the executor's, as :meth:`zero_set_cover`.
+        ``wait`` as in :meth:`zero_set_cover`: without it, None while another
+        thread builds the bound.
         """
-        with self._cover_lock:
+        if self._far_bound is not None:
+            return self._far_bound
+        if not self._far_bound_lock.acquire(blocking=wait):
+            return None
+        try:
             if self._far_bound is None:
                 def network_value(x):
                     return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
@@ -615,6 +631,8 @@ class SdfModel:
                     self._far_bound = build_far_field_bound(self._domain_lo, self._domain_hi, network_value,
                                                             MAX_REACH_NORMALISED)
             return self._far_bound
+        finally:
+            self._far_bound_lock.release()
 
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float,
                             cover: ZeroSetCover | None = None):
@@ -737,7 +755,7 @@ class SdfModel:
           a sphere free where ``F(c) <= r``: F underestimates the distance.
         """
         spheres = self._check_spheres(spheres)
-        cover = self.zero_set_cover() if self._use_cover else None
+        cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
@@ -770,7 +788,7 @@ class SdfModel:
           there, when the proof leaves no room to spare), 0 elsewhere.
         """
         spheres = self._check_spheres(spheres)
-        cover = self.zero_set_cover() if self._use_cover else None
+        cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
@@ -814,7 +832,7 @@ class SdfModel:
           moving sphere to the surface (world units, >= 0); NaN elsewhere.
         """
         segments = self._check_spheres(segments, 7, "segments")
-        cover = self.zero_set_cover() if self._use_cover else None
+        cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(chunk):
             free, contact, clearance = sweep_segments(

@@ -54,7 +54,8 @@ class SceneField:
         self.models = list(models)
         self.rotations = poses[:, :3, :3].copy()
         self.translations = poses[:, :3, 3].copy()
-        self._bounds = [model.far_field_bound() for model in self.models] if far_field else None
+        # an object whose bound another query is building meanwhile is simply never skipped
+        self._bounds = [model.far_field_bound(wait=False) for model in self.models] if far_field else None
 
     @property
     def count(self) -> int:
@@ -89,14 +90,16 @@ class SceneField:
         """(n, k) lower bounds on each object's F (world units) at world points; -inf where none."""
         lower = np.full((len(world), self.count), -np.inf)
         for k, (model, bound) in enumerate(zip(self.models, self._bounds or ())):
-            lower[:, k] = bound.lower_bound(self._normalised(k, world)) * model.scale
+            if bound is not None:
+                lower[:, k] = bound.lower_bound(self._normalised(k, world)) * model.scale
         return lower
 
     def _free_radii(self, world: np.ndarray) -> np.ndarray:
         """(n, k) radii (world units) of balls around world points on which each object's F > 0 is proven."""
         radii = np.zeros((len(world), self.count))
         for k, (model, bound) in enumerate(zip(self.models, self._bounds or ())):
-            radii[:, k] = bound.free_radius(self._normalised(k, world)) * model.scale
+            if bound is not None:
+                radii[:, k] = bound.free_radius(self._normalised(k, world)) * model.scale
         return radii
 
     # ------------------------------------------------------------ the union's minimum
