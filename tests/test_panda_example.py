@@ -53,11 +53,17 @@ def test_the_panda_example_finds_every_contact_pybullet_finds(obstacles, capsys)
     assert contacts >= 4 and missed == 0 and flagged >= contacts and agree >= 80
     rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+\s", line)]
     assert len(rows) == 24
-    # where pybullet measures a distance, lipsdf's sphere clearance is at most it (spheres enclose the links)
-    # and within 0.1 m of it
+    # where pybullet measures a separation, lipsdf's sphere clearance is at most it (the spheres enclose the
+    # links) and within 0.1 m of it; where pybullet penetrates, lipsdf's clearance is not positive either
+    # (penetration depths are measured differently, so only the sign is compared)
     for row in rows:
-        if not row[1].startswith(">"):
-            assert float(row[2]) <= float(row[1]) + 1e-3 and float(row[1]) - float(row[2]) < 0.1
+        if row[1].startswith(">"):
+            continue
+        pybullet_distance, clearance = float(row[1]), float(row[2])
+        if pybullet_distance > 0:
+            assert clearance <= pybullet_distance + 1e-3 and pybullet_distance - clearance < 0.1
+        else:
+            assert clearance <= 1e-3
 
 
 def test_the_example_refuses_bad_obstacles_and_writes_meshes(tmp_path, capsys):
