@@ -91,7 +91,7 @@ def fit_spheres(mesh_file: str, scale, count: int, rng: np.random.Generator) -> 
     mesh.apply_scale(np.asarray(scale, dtype=np.float64))
     surface = mesh.sample(3000, seed=int(rng.integers(1 << 31)))
     hull = mesh.convex_hull
-    inside = trimesh.sample.volume_mesh(hull, 3000)
+    inside = trimesh.sample.volume_mesh(hull, 3000, seed=int(rng.integers(1 << 31)))
     points = np.concatenate([surface, hull.vertices, inside])
     centers, labels = kmeans2(points, count, seed=int(rng.integers(1 << 31)), minit="++")
     radii = np.array([np.linalg.norm(points[labels == k] - centers[k], axis=1).max(initial=0.0)
