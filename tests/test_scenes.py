@@ -11,9 +11,8 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-import onnx
 import pytest
-from onnx import TensorProto, helper, numpy_helper
+from onnx import helper, numpy_helper
 
 from lipsdf.service.core.bundle import write_bundle
 from lipsdf.service.core.engine import EngineConfig, SdfModel
