@@ -123,6 +123,22 @@ def check_array(values, columns: int, name: str) -> np.ndarray:
     return array
 
 
+def unit_directions(directions, shape: tuple) -> np.ndarray:
+    """Ray directions (n, 3), checked against the origins' ``shape``, as unit vectors.
+
+    Scaled by their largest component first, so that a direction of huge
+    components has a finite length; a zero direction is refused.
+    """
+    directions = check_array(directions, 3, "directions")
+    if directions.shape != shape:
+        raise InvalidInput(f"origins and directions must have the same shape, got {shape} and {directions.shape}")
+    largest = np.abs(directions).max(axis=1, initial=0.0)
+    if (largest == 0.0).any():
+        raise InvalidInput("directions must have non-zero length")
+    directions = directions / largest[:, None]
+    return directions / np.linalg.norm(directions, axis=1)[:, None]
+
+
 def _positive_option(value, name: str, *, allow_none: bool = True) -> float | None:
     if value is None and allow_none:
         return None
@@ -535,21 +551,11 @@ class SdfModel:
           Unit ``grad F`` at the hit; NaN rows for misses.
         """
         origins = self.check_reach(check_array(origins, 3, "origins"), "origins")
-        directions = check_array(directions, 3, "directions")
-        if origins.shape != directions.shape:
-            raise InvalidInput(f"origins and directions must have the same shape, got {origins.shape} "
-                               f"and {directions.shape}")
-        # scaled first, so that a direction of huge components has a finite length
-        largest = np.abs(directions).max(axis=1, initial=0.0)
-        if (largest == 0.0).any():
-            raise InvalidInput("directions must have non-zero length")
-        directions = directions / largest[:, None]
-        lengths = np.linalg.norm(directions, axis=1)
+        units = unit_directions(directions, origins.shape)
         max_distance = _positive_option(max_distance, "max_distance")
         tolerance = _positive_option(tolerance, "tolerance")
         t_max = math.inf if max_distance is None else max_distance / self.scale
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
-        units = directions / lengths[:, None]
         cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(o, u):

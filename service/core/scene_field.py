@@ -29,7 +29,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .engine import SdfModel, check_array
+from .engine import SdfModel, check_array, unit_directions
 from .errors import InvalidInput
 
 
@@ -219,15 +219,7 @@ class SceneField:
           -1 for a miss.
         """
         origins = self.check_reach(check_array(origins, 3, "origins"), "origins")
-        directions = check_array(directions, 3, "directions")
-        if origins.shape != directions.shape:
-            raise InvalidInput(f"origins and directions must have the same shape, got {origins.shape} "
-                               f"and {directions.shape}")
-        largest = np.abs(directions).max(axis=1, initial=0.0)
-        if (largest == 0.0).any():
-            raise InvalidInput("directions must have non-zero length")
-        units = directions / largest[:, None]
-        units /= np.linalg.norm(units, axis=1)[:, None]
+        units = unit_directions(directions, origins.shape)
         n = len(origins)
         t = np.full(n, np.inf)
         points = np.full((n, 3), np.nan)
