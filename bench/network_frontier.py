@@ -1,6 +1,7 @@
 """The network's cost frontier: accuracy against query cost over a grid of network sizes, detail field on top.
 
     python bench/network_frontier.py [--preset default] [--widths 32 48 64 96 128] [--depths 4 6 8 10]
+                                     [--networks 32x4 64x6 128x10]
                                      [--meshes spot fandisk ...] [--output bench/results/network.md]
 
 Each (mesh, width, depth) is fitted with the preset (everything else as the preset has it) into
@@ -154,6 +155,8 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--widths", type=int, nargs="+", default=[32, 48, 64, 96, 128])
     parser.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10])
+    parser.add_argument("--networks", nargs="+", metavar="WIDTHxDEPTH",
+                        help="explicit networks (e.g. 32x4 64x6 128x10) instead of --widths x --depths")
     parser.add_argument("--meshes", nargs="+", default=sorted(p.stem for p in SHARED_MESHES.glob("*.obj")))
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "network")
@@ -162,7 +165,8 @@ def main(argv=None) -> int:
     rows = []
     with ThreadPoolExecutor(2) as executor:
         for mesh in args.meshes:
-            grid = [(width, depth) for width in args.widths for depth in args.depths]
+            grid = ([tuple(int(n) for n in network.split("x")) for network in args.networks] if args.networks
+                    else [(width, depth) for width in args.widths for depth in args.depths])
             for width, depth in grid:
                 try:
                     rows.append(run(mesh, width, depth, args.preset, args.out, executor, args.points))

@@ -466,6 +466,48 @@ def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
     assert np.quantile(deviations[1], 0.99) < 0.9 * np.quantile(deviations[0], 0.99)
 
 
+def test_zero_set_anchors_pin_F_to_the_signed_distance_off_the_surface(torus_fit):
+    """Anchors: the stray zero-set points themselves become centres, pinned to the mesh's exact signed distance
+    (negative inside); they keep their distance from every centre, F still vanishes at the surface centres, and
+    the worst stray of the zero set shrinks."""
+    from scipy.spatial import cKDTree
+
+    from lipsdf.worker.detail import plus_detail
+    from lipsdf.worker.fit import ZERO_SET_DEVIATION, ZERO_SET_SEPARATION, _median_spacing, _onnx_field, _step_bound
+    from lipsdf.worker.fit import fit_detail_field
+    from lipsdf.worker.quality import mesh_distance, signed_mesh_distance
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    fits = {anchors: fit_detail_field(mesh, network, TINY.replace(zero_set_rounds=1, zero_set_anchors=anchors),
+                                      np.random.default_rng(0), Reporter())
+            for anchors in (False, True)}
+    plain, anchored = fits[False], fits[True]
+    record = anchored.zero_set_refinement["added"][0]
+    assert plain.zero_set_refinement["added"][0]["anchors"] == 0 and record["anchors"] > 0
+    is_anchor = anchored.targets != 0.0
+    assert is_anchor.sum() == record["anchors"]
+    anchors = anchored.centers[is_anchor].astype(np.float64)
+    assert mesh_distance(mesh.trimesh, anchors).min() > ZERO_SET_DEVIATION
+    # the target is the exact signed distance at the stored (quantised) anchor, negative inside
+    assert np.allclose(anchored.targets[is_anchor], signed_mesh_distance(mesh.trimesh, anchors), atol=1e-9)
+    others = anchored.centers[~is_anchor].astype(np.float64)
+    separation = ZERO_SET_SEPARATION * _median_spacing(plain.centers.astype(np.float64))
+    assert cKDTree(others).query(anchors)[0].min() >= 0.99 * separation
+    detail = DetailField(anchored.centers, anchored.weights, anchored.sigma, TINY.kernel)
+    values = network(anchored.centers)[0] + detail.evaluate(anchored.centers)
+    assert np.abs(values - anchored.targets).max() < 2e-5
+    rng = np.random.default_rng(40)
+    starts = random_surface_points(mesh, 6000, seed=41) + rng.normal(0.0, 0.02, size=(6000, 3))
+    worst = []
+    for fit in (plain, anchored):
+        field = DetailField(fit.centers, fit.weights, fit.sigma, TINY.kernel)
+        landed = project_to_zero_set(plus_detail(network, field), starts, tolerance=1e-6, max_steps=120,
+                                     step_bound=_step_bound(field, fit.lipschitz_bound))
+        worst.append(mesh_distance(mesh.trimesh, landed.points[landed.converged]).max())
+    assert worst[1] < 0.7 * worst[0]
+
+
 def test_a_quantised_bundle_is_half_the_detail_bytes_and_as_accurate(torus_fit, tmp_path):
     """The default quantised-16 encoding against float32, same fit otherwise: the field is solved and bounded
     where it is stored, so it interpolates as well and K bounds the decoded field."""

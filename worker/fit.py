@@ -32,7 +32,7 @@ from lipsdf.service.core.multilevel import MultilevelDetail
 from . import detail as detail_fit
 from .coarse_levels import fit_coarse_levels, levels_detail
 from .export import build_onnx, onnx_session, verify_export
-from .quality import mesh_closest_points, quality_report
+from .quality import mesh_closest_points, quality_report, signed_mesh_distance
 from .sampling import (BOX_PADDING, balance_classes, blue_noise_centers, draw_training_points, sample_surface,
                        separating_surface_points, winding_inside)
 from .train import evaluate_network, lambda_phase, resolve_device, train_network
@@ -224,6 +224,7 @@ class DetailFit:
 
     centers: np.ndarray  # (N, 3) float32, normalised
     weights: np.ndarray  # (N,) float32
+    targets: np.ndarray  # (N,) float64: F at each centre as fitted (0 on the mesh, the signed distance at anchors)
     sigma: float  # normalised
     sigma_rule: str
     kernel: str  # the kernel used ("auto" resolved)
@@ -273,6 +274,8 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
       New centres, k <= count.
     network_at_added : (k,) float64
       f at them (the right-hand side of their rows).
+    targets : None
+      Every new centre lies on the mesh (F pinned to 0).
     record : dict
       ``centers``, ``mean_abs_F_normalised`` (over all candidates: an estimate
       of the current field's mean |F| on the surface), ``min_abs_F_normalised``
@@ -286,7 +289,7 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
     chosen = detail_fit.select_refinement(candidates, errors, centers, separation, count)
     near = _within_support_rule(network_field, candidates[chosen], max_distance, config)
     chosen = chosen[near]
-    return candidates[chosen], values[chosen], {
+    return candidates[chosen], values[chosen], None, {
         "centers": int(len(chosen)),
         "mean_abs_F_normalised": float(errors.mean()),
         "min_abs_F_normalised": float(errors[chosen].min()) if len(chosen) else None,
@@ -302,12 +305,23 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
     Points are projected onto F = 0 with the service's safe steps; where one
     lands away from the mesh (a sharp edge the field rounds, a bubble), the
     mesh point closest to it becomes a centre, so F = 0 is enforced there.
+    With ``config.zero_set_anchors`` the stray point itself becomes a centre
+    too (an *anchor*), pinned to the mesh's exact signed distance there: a
+    surface centre alone cannot lift a spurious zero inside a thin part whose
+    two sides are both pinned to 0, an anchor between them can. Anchors keep
+    ``separation`` from every centre, so the system stays well conditioned.
 
     Returns
     -------
-    added, network_at_added, record
-      As :func:`_refinement_round`; ``record`` has ``centers``,
-      ``max_deviation_normalised`` and ``dropped_far_from_zero_set``.
+    added : (k, 3) float64
+    network_at_added : (k,) float64
+      The right-hand side's ``f - target`` at them.
+    targets : (k,) float64 or None
+      The value F is pinned to at each (0 on the mesh, the signed distance
+      at anchors); None when every centre lies on the mesh.
+    record : dict
+      ``centers``, ``anchors``, ``max_deviation_normalised`` and
+      ``dropped_far_from_zero_set``.
     """
     c32, w32 = centers.astype(np.float32), weights.astype(np.float32)
     detail = DetailField(c32, w32, sigma, kernel)
@@ -319,16 +333,30 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
     landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, detail), starts,
                                             tolerance=config.solver_tolerance, max_steps=120,
                                             step_bound=_step_bound(detail, bound, under=network_field))
-    deviation, closest = mesh_closest_points(mesh.trimesh, landed.points[landed.converged])
+    stray = landed.points[landed.converged]
+    deviation, closest = mesh_closest_points(mesh.trimesh, stray)
     if region is not None:
         inside = np.all((closest >= region[0]) & (closest <= region[1]), axis=1)
-        deviation, closest = deviation[inside], closest[inside]
+        stray, deviation, closest = stray[inside], deviation[inside], closest[inside]
     chosen = detail_fit.select_refinement(closest, deviation, centers, separation, count)
     chosen = chosen[deviation[chosen] > ZERO_SET_DEVIATION]
     near = _within_support_rule(network_field, closest[chosen], max_distance, config)
-    values = network_field.values(closest[chosen][near])
-    return closest[chosen][near], values, {
-        "centers": int(near.sum()),
+    added = closest[chosen][near]
+    values = network_field.values(added)
+    targets = None
+    anchors = np.zeros((0, 3))
+    if config.zero_set_anchors and len(added):
+        candidates = stray[chosen][near]
+        picked = detail_fit.select_refinement(candidates, deviation[chosen][near], np.concatenate([centers, added]),
+                                              separation, count)
+        anchors = candidates[picked]
+        anchor_targets = signed_mesh_distance(mesh.trimesh, anchors)
+        targets = np.concatenate([np.zeros(len(added)), anchor_targets])
+        values = np.concatenate([values, network_field.values(anchors) - anchor_targets])
+        added = np.concatenate([added, anchors])
+    return added, values, targets, {
+        "centers": int(len(added)),
+        "anchors": int(len(anchors)),
         "max_deviation_normalised": float(deviation.max()) if len(deviation) else None,
         "dropped_far_from_zero_set": int((~near).sum()),
     }
@@ -397,6 +425,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                              f"{int(planned_count) - memory_max} fewer than planned, uniform ones first"}
         centers = centers[chosen]
     network_at_centers = network_field.values(centers)
+    # the value F is pinned to at each centre: 0 on the mesh, the exact signed distance at zero-set anchors
+    targets = np.zeros(len(centers))
     reporter.update("detail", 0.25, f"sparse matrix, sigma {sigma:.4g}")
 
     rounds = config.refine_rounds if refining else 0
@@ -427,12 +457,12 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     done = 0
 
     def add_rounds(propose, count: int, record: dict, *, keep_going=None, limit: int | None = None) -> dict:
-        """Rounds of ``propose(centers, weights) -> (added, f at added, round record)``, re-solving after each.
+        """Rounds of ``propose(centers, weights) -> (added, f - target at added, targets, round record)``, re-solving after each.
 
         ``count`` rounds; then, with ``keep_going(round record) -> bool``, more
         while it says so and the centres stay within ``limit``.
         """
-        nonlocal centers, network_at_centers, done
+        nonlocal centers, network_at_centers, targets, done
         number = 0
         while True:
             extra = number >= count
@@ -442,20 +472,24 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                 break
             start, share = progress(done)
             reporter.update("detail", start, f"{record['kind']} {number + 1}")
-            added, added_values, round_record = propose(centers, solve.weights)
+            added, added_values, added_targets, round_record = propose(centers, solve.weights)
+            if added_targets is None:
+                added_targets = np.zeros(len(added))
             record["dropped_far_from_zero_set"] += round_record.pop("dropped_far_from_zero_set")
             if extra and not keep_going(round_record):
                 record["stopped"] = "target met"
                 record["final_estimate"] = round_record
                 break
             if limit is not None and len(centers) + len(added) > limit:
-                added, added_values = added[: limit - len(centers)], added_values[: limit - len(centers)]
+                room = limit - len(centers)
+                added, added_values, added_targets = added[:room], added_values[:room], added_targets[:room]
                 round_record["centers"] = int(len(added))
             record["added"].append(round_record)
             if len(added) == 0:
                 break
             centers = np.concatenate([centers, added])
             network_at_centers = np.concatenate([network_at_centers, added_values])
+            targets = np.concatenate([targets, added_targets])
             solve_for(round_tolerance, np.concatenate([solve.weights, np.zeros(len(added))]), start, share)
             round_record["iterations"] = solve.iterations
             number += 1
@@ -492,7 +526,10 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     if quantised:
         # the final system is solved at the centres the bundle stores (moved by <= 3.1e-5)
         centers = detail_fit.stored_centers(centers)
-        network_at_centers = network_field.values(centers)
+        anchored = targets != 0.0
+        if anchored.any():
+            targets[anchored] = signed_mesh_distance(tm, centers[anchored])
+        network_at_centers = network_field.values(centers) - targets
         system = detail_fit.RbfSystem(centers, sigma, kernel)
     if round_tolerance > config.solver_tolerance or quantised:
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
@@ -505,7 +542,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         keep = detail_fit.prune_mask(centers, weights, sigma, config.prune)
         if keep.sum() < 2:
             raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
-        centers, network_at_centers = centers[keep], network_at_centers[keep]
+        centers, network_at_centers, targets = centers[keep], network_at_centers[keep], targets[keep]
         reporter.update("detail", 0.9, f"re-solving with {len(centers)} centres")
         pruned = detail_fit.RbfSystem(centers, sigma, kernel)
         resolve = pruned.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights[keep],
@@ -523,7 +560,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel)
     bound += sum(level.record["lipschitz_term"] for level in coarse.levels)
 
-    return DetailFit(centers=centers32, weights=weights32, sigma=sigma, sigma_rule=sigma_rule, kernel=kernel,
+    return DetailFit(centers=centers32, weights=weights32, targets=targets, sigma=sigma, sigma_rule=sigma_rule,
+                     kernel=kernel,
                      kernel_rule=kernel_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
                      pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set,
@@ -620,7 +658,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     step_bound = _step_bound(detail, detail_result.lipschitz_bound)
     quality = quality_report(tm, full_field, network_field, detail, step_bound, rng,
                              samples=config.quality_samples, tolerance=config.solver_tolerance)
-    residual_at_centers = np.abs(full_field(centers32)[0])
+    residual_at_centers = np.abs(full_field(centers32)[0] - detail_result.targets)
     # every level's centres and weights, coarse first, in the bundle's order
     all_centers = np.concatenate([level.centers for level in detail_result.coarse_levels] + [centers32])
     all_weights = np.concatenate([level.weights for level in detail_result.coarse_levels] + [weights32])

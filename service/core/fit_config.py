@@ -38,6 +38,7 @@ class FitConfig:
     refine_target: float = 0.0  # then more rounds of the same size while mean |F| on the surface exceeds this (normalised; 0 = off)
     refine_cap: float = 1.5  # ...until the centres reach this x `centers`
     zero_set_rounds: int = 0  # then rounds that add centres where F's zero set strays from the mesh (0 = off)
+    zero_set_anchors: bool = False  # ...and also pin F to the mesh's exact signed distance at the stray zero-set points themselves (off-surface centres)
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
@@ -182,7 +183,7 @@ USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "coarse_levels": int, "surface_weight": float, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
