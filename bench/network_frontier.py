@@ -56,7 +56,7 @@ def throughput(bundle_dir: Path, mesh_path: Path, executor, points: int, rng) ->
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     origins = base + 0.3 * bundle.scale * direction
     spheres = np.column_stack([near, np.full(len(near), 0.02 * bundle.scale)])
-    model.raycast(origins[:100], -direction[:100])  # builds the cover
+    model.zero_set_cover(wait=True)
     rates = {}
     for name, call, rows in (("value", lambda: model.value(near), len(near)),
                              ("gradient", lambda: model.gradient(near), len(near)),

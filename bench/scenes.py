@@ -65,6 +65,7 @@ class Posed:
 
     def __init__(self, bundle: Path, mesh: Path, executor):
         self.model = SdfModel(read_bundle(bundle), executor, EngineConfig())
+        self.model.warm(timeout=None)  # cover and far-field bound built before anything is timed
         self.o3d, self.raycasting, self.vertices, self.triangles = load_scene(mesh)
         self.pose = np.eye(4)
 
@@ -115,7 +116,7 @@ def clearance_section(objects, spheres, owners) -> list[str]:
     every = SceneField([o.model for o in objects], np.stack([o.pose for o in objects]), far_field=False)
     base = objects[0]
     local0 = np.column_stack([base.to_model(spheres[:, :3]), spheres[:, 3]])
-    field.clearance(spheres[:1000])  # bounds and covers built before timing
+    field.clearance(spheres[:1000])  # warm-up (numba, onnxruntime)
     every.clearance(spheres[:1000])
     base.model.clearance(local0[:1000])
     (single, _), single_s = timed(base.model.clearance, local0)

@@ -246,8 +246,7 @@ def main(argv=None) -> int:
             httpx.post(f"{url}/v1/scenes", json={"id": "cell", "objects": [
                 {"model": "a"}, {"model": "b", "pose": {"translation": [3.0 * bundle.scale, 0, 0]}}]}, timeout=30)
             for model in ("a", "b"):  # load, build the covers and far-field bounds before timing
-                httpx.post(f"{url}/v1/models/{model}/raycast", json={"origins": [[0, 0, 0]],
-                                                                    "directions": [[1, 0, 0]]}, timeout=120)
+                httpx.post(f"{url}/v1/models/{model}/warm", params={"wait_s": 120}, timeout=130)
             httpx.post(f"{url}/v1/scenes/cell/value", json={"points": [[0, 0, 0]]}, timeout=120)
             recorder, samples = Recorder(), []
             started = time.monotonic()

@@ -418,6 +418,24 @@ class AsyncModel(_ModelBase, _AsyncQueries):
         response = await self._client._send(self._client._download_bundle_request(self.id))
         return _base.save_bundle(response.content, path)
 
+    async def certificates(self) -> dict:
+        """Whether the server (the replica that answers) holds the model loaded, with its certificates built.
+
+        Returns ``{"model", "loaded", "ready", "certificates": {"zero_set_cover": {"state", ...},
+        "far_field_bound": {...}}}``; states are ``not started``, ``building``, ``ready``, ``failed``
+        (``disabled`` for a cover the server does not use). Loads and builds nothing.
+        """
+        return await self._client._json(self._client._certificates_request(self.id))
+
+    async def warm(self, wait_s: float = 0.0) -> dict:
+        """Load the model on the server and start building its certificates; wait up to ``wait_s`` seconds.
+
+        Queries never wait for a build (they run the slower reference path until it is ready): warm a
+        model after uploading it so the first queries are fast. Keep ``wait_s`` below the client's
+        timeout. Returns what :meth:`certificates` returns.
+        """
+        return await self._client._json(self._client._warm_request(self.id, wait_s))
+
     async def delete(self) -> None:
         """Delete the model from the store."""
         await self._client._send(self._client._delete_model_request(self.id))

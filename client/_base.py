@@ -12,6 +12,7 @@ from __future__ import annotations
 import email.utils
 import io
 import json
+import math
 import os
 import random
 import sys
@@ -717,6 +718,15 @@ class BaseClient:
 
     def _get_model_request(self, model_id: str) -> RequestSpec:
         return RequestSpec("GET", f"/v1/models/{_quote(model_id)}")
+
+    def _certificates_request(self, model_id: str) -> RequestSpec:
+        return RequestSpec("GET", f"/v1/models/{_quote(model_id)}/certificates")
+
+    def _warm_request(self, model_id: str, wait_s: float) -> RequestSpec:
+        wait_s = float(wait_s)
+        if not (math.isfinite(wait_s) and wait_s >= 0.0):
+            raise ValueError(f"wait_s must be a non-negative number of seconds, got {wait_s!r}")
+        return RequestSpec("POST", f"/v1/models/{_quote(model_id)}/warm", params={"wait_s": wait_s})
 
     def _delete_model_request(self, model_id: str) -> RequestSpec:
         return RequestSpec("DELETE", f"/v1/models/{_quote(model_id)}")

@@ -61,7 +61,12 @@ def server(tmp_path_factory):
         if not thread.is_alive() or time.monotonic() > deadline:
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
-    yield f"http://127.0.0.1:{port}"
+    url = f"http://127.0.0.1:{port}"
+    # certificates built up front, so that two calls compared below are marched with the same ones
+    with lipsdf_client.Client(url) as lipsdf:
+        for model_id in ("sphere", "bumpy"):
+            assert lipsdf.model(model_id).warm(wait_s=60)["ready"]
+    yield url
     uvicorn_server.should_exit = True
     thread.join(timeout=10)
 
@@ -332,3 +337,38 @@ def test_collision_example_prints_one_line_on_a_client_error(server, case):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("collision_check: error:"), result.stderr
     assert ("nope" in lines[0]) if case == "unknown model" else True
+
+
+def test_warm_builds_the_certificates_that_queries_never_wait_for(server, tmp_path):
+    """A freshly uploaded model is not loaded; warm loads it and builds its cover and far-field bound (sync and
+    async report the same states); bad waits and unknown ids are refused."""
+    import httpx
+
+    centers, weights, sigma = bumpy_detail(count=120)
+    make_sphere_bundle(tmp_path / "warm", name="warm", center=CENTER, scale=SCALE, centers=centers, weights=weights,
+                       sigma=sigma)
+    with lipsdf_client.Client(server) as lipsdf:
+        model = lipsdf.upload_bundle(tmp_path / "warm", model_id="warm-me")
+        cold = model.certificates()
+        assert cold == {"model": "warm-me", "loaded": False, "ready": False, "certificates": None}
+        warm = model.warm(wait_s=60)
+        assert warm["loaded"] and warm["ready"]
+        cover, bound = warm["certificates"]["zero_set_cover"], warm["certificates"]["far_field_bound"]
+        assert cover["state"] == "ready" and cover["nodes"] > 0 and cover["bytes"] > 0
+        assert bound["state"] == "ready" and bound["cells"] > 0
+        assert model.certificates() == warm
+        with pytest.raises(ValueError):
+            model.warm(wait_s=-1.0)
+    assert asyncio.run(_async_certificates(server, "warm-me")) == warm
+    for wait in ("nan", "-1", "601", "soon"):
+        response = httpx.post(f"{server}/v1/models/warm-me/warm", params={"wait_s": wait})
+        assert response.status_code == 422, wait
+    assert httpx.get(f"{server}/v1/models/no-such-model/certificates").status_code == 404
+    assert httpx.post(f"{server}/v1/models/no-such-model/warm").status_code == 404
+
+
+async def _async_certificates(server: str, model_id: str) -> dict:
+    async with lipsdf_client.AsyncClient(server) as lipsdf:
+        model = await lipsdf.model(model_id)
+        await model.warm()
+        return await model.certificates()

@@ -159,6 +159,8 @@ def scene(tmp_path_factory, executor):
     oracles.append(bumpy_oracle)
     poses = np.stack([pose(random_rotation(rng), translation)
                       for translation in ([0.0, 0.0, 0.0], [3.0, 1.0, 0.0], [0.0, 2.5, 1.0])])
+    for model in models:  # the scene's answers and each object's own are then marched with the same certificates
+        model.warm(timeout=None)
     return models, oracles, poses
 
 

@@ -188,7 +188,8 @@ def test_build_cover_on_an_exact_sphere_certifies_all_but_a_shell():
 
 def test_queries_arriving_during_the_build_run_without_the_cover_instead_of_waiting(tmp_path, executor,
                                                                                     monkeypatch):
-    """The first query builds the cover (it waits); one arriving meanwhile answers at once, as the reference does."""
+    """The first query starts the cover's build in the background; neither it nor one arriving meanwhile waits,
+    and both answer as the reference does."""
     import threading
 
     from lipsdf.service.core import engine as engine_module
@@ -214,7 +215,39 @@ def test_queries_arriving_during_the_build_run_without_the_cover_instead_of_wait
     ref_clearance, ref_free = reference.clearance(spheres)
     np.testing.assert_allclose(clearance, ref_clearance, rtol=1e-12)
     np.testing.assert_array_equal(free, ref_free)
-    assert model._cover is None and model.zero_set_cover(wait=False) is None
-    release.set()
+    assert model.zero_set_cover(wait=False) is None
+    assert model.certificates()["zero_set_cover"]["state"] == "building"
+    # the query that started the build did not wait for it either
     first.join(30)
-    assert model.zero_set_cover(wait=False) is not None
+    assert not first.is_alive()
+    release.set()
+    assert model.zero_set_cover(wait=True) is not None
+    state = model.certificates()["zero_set_cover"]
+    assert state["state"] == "ready" and state["nodes"] > 0 and state["seconds"] > 0
+
+
+def test_a_failed_build_is_reported_and_queries_go_on_without_the_cover(tmp_path, executor, monkeypatch):
+    from lipsdf.service.core import engine as engine_module
+
+    model, _ = bumpy_model("quadratic", tmp_path / "m", executor, CENTER, SCALE, cover_levels=3)
+    reference, _ = bumpy_model("quadratic", tmp_path / "r", executor, CENTER, SCALE, zero_set_cover=False)
+
+    def failing_build(*args, **kwargs):
+        raise MemoryError("no room for the cover")
+
+    monkeypatch.setattr(engine_module, "build_cover", failing_build)
+    assert model.certificates()["zero_set_cover"] == {"state": "not started"}
+    states = model.warm(timeout=30)
+    assert states["zero_set_cover"]["state"] == "failed"
+    assert "MemoryError: no room for the cover" in states["zero_set_cover"]["error"]
+    assert states["far_field_bound"]["state"] == "ready"
+    assert model.zero_set_cover(wait=False) is None
+    with pytest.raises(MemoryError):
+        model.zero_set_cover(wait=True)
+    rng = np.random.default_rng(8)
+    spheres = np.column_stack([to_world(rng.uniform(-1, 1, size=(300, 3))), np.full(300, 0.05)])
+    clearance, free = model.clearance(spheres)
+    ref_clearance, ref_free = reference.clearance(spheres)
+    np.testing.assert_allclose(clearance, ref_clearance, rtol=1e-12)
+    np.testing.assert_array_equal(free, ref_free)
+    assert reference.certificates()["zero_set_cover"] == {"state": "disabled"}

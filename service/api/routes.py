@@ -6,6 +6,8 @@ event loop.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
@@ -21,6 +23,14 @@ from .transport import JSON_TYPE, NPY_TYPE, NPZ_TYPE, media_type, read_json, rea
 router = APIRouter()
 
 BINARY_BODY = {"schema": {"type": "string", "format": "binary"}}
+MAX_WARM_WAIT_S = 600.0
+
+
+def certificates_body(model_id: str, model, states: dict | None) -> dict:
+    """``{"model", "loaded", "ready", "certificates"}``: ready once every certificate is built (or disabled)."""
+    settled = ("ready", "disabled")
+    return {"model": model_id, "loaded": model is not None, "certificates": states,
+            "ready": states is not None and all(state["state"] in settled for state in states.values())}
 
 
 @router.get("/healthz", summary="The process is alive")
@@ -56,6 +66,22 @@ async def upload_model(request: Request) -> JSONResponse:
 @router.get("/v1/models/{model_id}", summary="The model's manifest")
 async def get_manifest(model_id: str, request: Request) -> dict:
     return await run_in_threadpool(request.app.state.store.manifest, model_id)
+
+
+@router.get("/v1/models/{model_id}/certificates",
+            summary="Whether this replica holds the model loaded, with its zero-set cover and far-field bound built")
+async def get_certificates(model_id: str, request: Request) -> dict:
+    model = await run_in_threadpool(request.app.state.store.loaded_model, model_id)
+    return certificates_body(model_id, model, model.certificates() if model is not None else None)
+
+
+@router.post("/v1/models/{model_id}/warm",
+             summary="Load the model and build its certificates, waiting up to wait_s seconds for them")
+async def warm_model(model_id: str, request: Request, wait_s: float = 0.0) -> dict:
+    if not (math.isfinite(wait_s) and 0.0 <= wait_s <= MAX_WARM_WAIT_S):
+        raise InvalidInput(f"wait_s must be a number of seconds in [0, {MAX_WARM_WAIT_S:g}], got {wait_s!r}")
+    model = await run_in_threadpool(request.app.state.store.get_model, model_id)
+    return certificates_body(model_id, model, await run_in_threadpool(model.warm, wait_s))
 
 
 @router.delete("/v1/models/{model_id}", status_code=204, summary="Delete a model")

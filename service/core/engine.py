@@ -23,12 +23,13 @@ configured number of cores.
 from __future__ import annotations
 
 import math
-import threading
+import time
 from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
 
+from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import check_deadline, no_deadline
 from .multilevel import MultilevelDetail
@@ -254,10 +255,9 @@ class SdfModel:
         self._use_cover = bool(config.zero_set_cover)
         self._cover_levels = max(1, int(config.cover_levels))
         self._chunks_per_request = max(1, int(config.chunks_per_request))
-        self._cover = None  # ZeroSetCover, built by the first query that needs it
-        self._cover_lock = threading.Lock()
-        self._far_bound = None  # FarFieldBound, built by the first scene query that needs it
-        self._far_bound_lock = threading.Lock()
+        # built off the request path, started by the first query that needs them (or a warm-up)
+        self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
+        self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -585,33 +585,49 @@ class SdfModel:
         return t_enter, t_exit
 
     def zero_set_cover(self, wait: bool = True) -> ZeroSetCover | None:
-        """The model's :class:`ZeroSetCover`, built on first use (once per loaded model, on the executor).
+        """The model's :class:`ZeroSetCover`, built once per loaded model (on the executor, from its own thread).
 
-        With ``wait=False`` (what the queries pass) a call that finds another
-        thread building it returns None at once: queries arriving during the
-        build run without the cover (the same answers, the reference path)
-        instead of queueing behind it; the call that starts the build waits
-        for it. Call it from a thread that is not one of the executor's (the
-        queries do, before they split into chunks).
+        With ``wait=False`` (what the queries pass) the call starts the build
+        if need be and returns None until it is ready: queries run without
+        the cover meanwhile (the same answers, the reference path) instead of
+        queueing behind a build that under load can take minutes.
         """
-        if self._cover is not None:
-            return self._cover
-        if not self._cover_lock.acquire(blocking=wait):
-            return None
-        try:
-            if self._cover is None:
-                def value(x):
-                    return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
+        return self._cover.get(wait=wait)
 
-                def radius(x, abs_value):
-                    return self._map_chunks(lambda chunk, v: (self.zero_free_radius(chunk, v),), x, abs_value)[0]
+    def _build_cover(self) -> ZeroSetCover:
+        def value(x):
+            return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
 
-                with no_deadline():  # shared by every later query: not cut short by this one's deadline
-                    self._cover = build_cover(self._domain_lo, self._domain_hi, value, radius,
-                                              levels=self._cover_levels)
-            return self._cover
-        finally:
-            self._cover_lock.release()
+        def radius(x, abs_value):
+            return self._map_chunks(lambda chunk, v: (self.zero_free_radius(chunk, v),), x, abs_value)[0]
+
+        with no_deadline():  # shared by every later query: not cut short by one query's deadline
+            return build_cover(self._domain_lo, self._domain_hi, value, radius, levels=self._cover_levels)
+
+    def warm(self, timeout: float | None = 0.0) -> dict:
+        """Start building the cover (if the engine uses it) and the far-field bound; wait up to ``timeout`` s.
+
+        Returns
+        -------
+        states : dict
+          ``{"zero_set_cover": {...}, "far_field_bound": {...}}`` as :meth:`certificates`.
+        """
+        builds = ([self._cover] if self._use_cover else []) + [self._far_bound]
+        for build in builds:
+            build.start()
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        for build in builds:
+            build.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return self.certificates()
+
+    def certificates(self) -> dict:
+        """State of the per-model certificates: ``{name: {"state": "not started" | "building" | "ready" | "failed", ...}}``.
+
+        A ready one also says its build time in seconds and its size; the cover is
+        ``"disabled"`` when the engine is configured without it.
+        """
+        cover = self._cover.describe() if self._use_cover else {"state": "disabled"}
+        return {"zero_set_cover": cover, "far_field_bound": self._far_bound.describe()}
 
     @property
     def domain_box(self) -> tuple[np.ndarray, np.ndarray]:
@@ -619,26 +635,15 @@ class SdfModel:
         return self._domain_lo.copy(), self._domain_hi.copy()
 
     def far_field_bound(self, wait: bool = True) -> FarFieldBound | None:
-        """The model's :class:`FarFieldBound`, built on first use (once per loaded model, on the executor).
+        """The model's :class:`FarFieldBound`, built once per loaded model; ``wait`` as in :meth:`zero_set_cover`."""
+        return self._far_bound.get(wait=wait)
 
-        ``wait`` as in :meth:`zero_set_cover`: without it, None while another
-        thread builds the bound.
-        """
-        if self._far_bound is not None:
-            return self._far_bound
-        if not self._far_bound_lock.acquire(blocking=wait):
-            return None
-        try:
-            if self._far_bound is None:
-                def network_value(x):
-                    return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
+    def _build_far_field_bound(self) -> FarFieldBound:
+        def network_value(x):
+            return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
 
-                with no_deadline():
-                    self._far_bound = build_far_field_bound(self._domain_lo, self._domain_hi, network_value,
-                                                            MAX_REACH_NORMALISED)
-            return self._far_bound
-        finally:
-            self._far_bound_lock.release()
+        with no_deadline():
+            return build_far_field_bound(self._domain_lo, self._domain_hi, network_value, MAX_REACH_NORMALISED)
 
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float,
                             cover: ZeroSetCover | None = None):

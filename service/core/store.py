@@ -236,6 +236,22 @@ class ModelStore:
                     self._loaded.popitem(last=False)
             return model
 
+    def loaded_model(self, model_id: str) -> SdfModel | None:
+        """The model if this process holds its current version loaded, else None; loads nothing.
+
+        Raises
+        ------
+        ModelNotFound
+          No such model.
+        """
+        directory = self._directory(model_id)
+        if not directory.is_dir():
+            raise ModelNotFound(f"no model {model_id!r}")
+        stamp = _stamp(directory)
+        with self._lock:
+            cached = self._loaded.get(model_id)
+        return cached[1] if cached is not None and cached[0] == stamp else None
+
     def loaded_ids(self) -> list[str]:
         """Ids currently held in the LRU, least recently used first."""
         with self._lock:
