@@ -33,6 +33,7 @@ from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import check_deadline, no_deadline
 from .multilevel import MultilevelDetail
+from .spatial_order import morton_order
 from .sweeps import sweep_segments
 from .errors import InvalidInput
 from .far_field_bound import FarFieldBound, build_far_field_bound
@@ -66,6 +67,9 @@ DOMAIN_PADDING = 0.1
 # Safe steps look for the local bound on balls at most this many sigmas
 # beyond the support-free radius, keeping grid lookups small.
 BOUND_REACH_SIGMAS = 2.0
+# requests with fewer rows run in the caller's order: there the sort costs more than it saves
+# (value near the surface: +7-20% time at 32-128 rows, -16% at 512, -32% at 8192; spot, 2 threads)
+MIN_ORDERED_ROWS = 256
 
 
 def build_value_only_network(network: bytes) -> bytes:
@@ -364,7 +368,7 @@ class SdfModel:
     def _to_world(self, x: np.ndarray) -> np.ndarray:
         return self.center + self.scale * x
 
-    def _map_chunks(self, function, *arrays, rows: int | None = None):
+    def _map_chunks(self, function, *arrays, rows: int | None = None, locality: np.ndarray | None = None):
         """Run ``function`` on row chunks of ``arrays`` on the executor; concatenate results.
 
         ``function`` returns a tuple of arrays whose first axis matches the
@@ -373,7 +377,21 @@ class SdfModel:
         small request's chunks queue behind a few of a large one's, not behind
         all of them; the calling context's deadline (:mod:`.load_limits`) is
         checked before each submission.
+
+        With ``locality`` ((n, 3) positions of the rows), rows run in Morton
+        order of those positions and come back in the caller's order: rows
+        near each other in space then read the same detail centres from cache
+        (2.5x faster detail lookups on random near-surface points,
+        bench/results/query.md). Every row's answer is computed on its own,
+        so the order changes no result.
         """
+        order = morton_order(locality) if locality is not None and len(locality) >= MIN_ORDERED_ROWS else None
+        if order is not None:
+            arrays = tuple(array[order] for array in arrays)
+            parts = self._map_chunks(function, *arrays, rows=rows)
+            inverse = np.empty_like(order)
+            inverse[order] = np.arange(len(order))
+            return tuple(part[inverse] for part in parts)
         n = arrays[0].shape[0]
         rows = rows or self._chunk_points
         bounds = [(start, min(start + rows, n)) for start in range(0, n, rows)]
@@ -419,7 +437,7 @@ class SdfModel:
         def run(chunk):
             return (self.field(self._to_normalised(chunk)) * self.scale,)
 
-        return self._map_chunks(run, points)[0]
+        return self._map_chunks(run, points, locality=points)[0]
 
     def gradient(self, points):
         """F and its gradient.
@@ -442,7 +460,7 @@ class SdfModel:
             value, grad = self.field(self._to_normalised(chunk), gradient=True)
             return value * self.scale, grad
 
-        return self._map_chunks(run, points)
+        return self._map_chunks(run, points, locality=points)
 
     def closest_point(self, points, max_iterations: int | None = None, tolerance: float | None = None):
         """Project points onto the zero set of F.
@@ -481,7 +499,7 @@ class SdfModel:
             x, value, converged = self._closest_normalised(self._to_normalised(chunk), iterations, tol)
             return self._to_world(x), value * self.scale, converged
 
-        return self._map_chunks(run, points, rows=self._march_chunk_points)
+        return self._map_chunks(run, points, rows=self._march_chunk_points, locality=points)
 
     def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float):
         x = x0.copy()
@@ -774,7 +792,7 @@ class SdfModel:
             value = self.field(c)
             return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, cover)
 
-        return self._map_chunks(run, spheres)
+        return self._map_chunks(run, spheres, locality=spheres[:, :3])
 
     def collision(self, spheres):
         """Certified collision flags of spheres, without the exact clearance (for planners).
@@ -820,7 +838,7 @@ class SdfModel:
                                                               with_margin=True)
             return free, margin * self.scale
 
-        return self._map_chunks(run, spheres)
+        return self._map_chunks(run, spheres, locality=spheres[:, :3])
 
     def sweep(self, segments):
         """Spheres moving along straight segments: certified free over the whole motion, or where they may touch.
@@ -851,7 +869,7 @@ class SdfModel:
                 lambda p, r: self._positive_free_radius(p, r, cover))
             return free, contact, clearance * self.scale
 
-        return self._map_chunks(run, segments, rows=self._march_chunk_points)
+        return self._map_chunks(run, segments, rows=self._march_chunk_points, locality=segments[:, :3])
 
     def _positive_free_radius(self, x: np.ndarray, sphere: np.ndarray, cover: ZeroSetCover | None) -> np.ndarray:
         """Radius of a ball around each point on which F > 0 is proven; 0 where F(x) <= 0 (normalised).
