@@ -1,7 +1,7 @@
 """The network's cost frontier: accuracy against query cost over a grid of network sizes, detail field on top.
 
     python bench/network_frontier.py [--preset default] [--widths 32 48 64 96 128] [--depths 4 6 8 10]
-                                     [--networks 32x4 64x6 128x10]
+                                     [--networks 32x4 64x6 128x10] [--rows RUN.jsonl ...]
                                      [--meshes spot fandisk ...] [--output bench/results/network.md]
 
 Each (mesh, width, depth) is fitted with the preset (everything else as the preset has it) into
@@ -14,7 +14,8 @@ bench/out/network/<mesh>-<width>x<depth>, then measured in one process:
   normalised noise) of value, gradient, closest point, raycast (rays aimed at surface points from 0.3 away)
   and clearance (radius 0.02).
 
-One table per preset, and one plot per mesh (mean |F| against the time of a value query near the surface)
+Each row is also printed as a JSON line; ``--rows`` renders the table and plot from such lines (runs split
+over several processes) without fitting. One table per preset, and one plot per mesh (mean |F| against the time of a value query near the surface)
 in bench/results/network.png. Lengths normalised.
 """
 
@@ -129,22 +130,25 @@ def report(rows: list[dict], preset_name: str, path: Path) -> None:
 
 
 def plot(rows: list[dict], path: Path) -> None:
+    """Per mesh, mean |F| (top) and zero set p99 (bottom) against the time of a value query near the surface."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     meshes = sorted({r["mesh"] for r in rows})
-    figure, axes = plt.subplots(1, len(meshes), figsize=(4 * len(meshes), 3.4), dpi=100, squeeze=False)
-    for axis, mesh in zip(axes[0], meshes):
-        for r in (r for r in rows if r["mesh"] == mesh):
-            axis.scatter(1e6 / r["value"], r["mean"], color="tab:blue")
-            axis.annotate(f"{r['width']}x{r['depth']}", (1e6 / r["value"], r["mean"]), fontsize=7)
-        axis.axhline(GOALS["mean"], color="grey", linestyle=":")
-        axis.set_title(mesh)
-        axis.set_xlabel("µs per value query near the surface")
-        axis.set_ylabel("mean |F| on the surface")
-        axis.set_yscale("log")
+    figure, axes = plt.subplots(2, len(meshes), figsize=(3.6 * len(meshes), 6.4), dpi=100, squeeze=False)
+    for column, mesh in enumerate(meshes):
+        for axis, key, label in ((axes[0, column], "mean", "mean |F| on the surface"),
+                                 (axes[1, column], "zero_set_p99", "zero set to mesh, p99")):
+            for r in (r for r in rows if r["mesh"] == mesh):
+                axis.scatter(1e6 / r["value"], r[key], color="tab:blue")
+                axis.annotate(f"{r['width']}x{r['depth']}", (1e6 / r["value"], r[key]), fontsize=7)
+            axis.axhline(GOALS[key], color="grey", linestyle=":")
+            axis.set_yscale("log")
+            axis.set_ylabel(label)
+            axis.set_xlabel("µs per value query near the surface")
+        axes[0, column].set_title(mesh)
     figure.tight_layout()
     figure.savefig(path)
     plt.close(figure)
@@ -161,7 +165,15 @@ def main(argv=None) -> int:
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "network")
     parser.add_argument("--output", type=Path, default=ROOT / "bench" / "results" / "network.md")
+    parser.add_argument("--rows", type=Path, nargs="+",
+                        help="JSON-lines files of rows printed by earlier runs: render their table and plot, fit nothing")
     args = parser.parse_args(argv)
+    if args.rows:
+        rows = [json.loads(line) for path in args.rows for line in path.read_text().splitlines()
+                if line.startswith("{")]
+        report(rows, args.preset, args.output)
+        plot(rows, args.output.with_suffix(".png"))
+        return 0
     rows = []
     with ThreadPoolExecutor(2) as executor:
         for mesh in args.meshes:
