@@ -65,6 +65,9 @@ def test_bad_mesh_exits_1_with_one_line_and_writes_nothing(tmp_path, capsys, cas
         ["--epochs", "many"],
         ["--coarse-levels", "-1"],
         ["--coarse-levels", "9"],
+        ["--network-fallback", "big"],
+        ["--network-fallback", "128x0"],
+        ["--network-fallback-above", "-1"],
     ],
 )
 def test_bad_options_exit_2(tmp_path, capsys, sphere_file, options):
@@ -125,3 +128,24 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
     assert config_from_options({"preset": "paper"}).surface_weight == 0.0
     with pytest.raises(ValueError, match="surface_weight"):
         config_from_options({"surface_weight": -1.0})
+
+
+def test_the_network_and_its_fallback_reach_the_config_from_the_cli_and_a_job():
+    from lipsdf.service.core.fit_config import config_from_options
+    from lipsdf.worker.fit_cli import build_parser, config_from_args
+
+    default = config_from_options({"preset": "default"})
+    assert (default.width, default.layers, default.network_fallback) == (64, 6, ((128, 10),))
+    parse = build_parser().parse_args
+    assert config_from_args(parse(["m.obj", "--out", "x", "--network-fallback", "96x8", "128x10"])).network_fallback \
+        == ((96, 8), (128, 10))
+    assert config_from_args(parse(["m.obj", "--out", "x", "--network-fallback"])).network_fallback == ()
+    # a size asked for is the size trained, unless a fallback is asked for too
+    sized = config_from_args(parse(["m.obj", "--out", "x", "--width", "32"]))
+    assert (sized.width, sized.layers, sized.network_fallback) == (32, 6, ())
+    assert config_from_options({"layers": 4, "network_fallback": ["64x8"]}).network_fallback == ((64, 8),)
+    assert config_from_options({"network_fallback": [[96, 8]], "network_fallback_above": 2e-3}).network_fallback_above \
+        == 2e-3
+    for bad in ("128x10", ["128by10"], [[3, 0]], [[2, 4]], [["a", 4]]):
+        with pytest.raises(ValueError, match="network_fallback"):
+            config_from_options({"network_fallback": bad})

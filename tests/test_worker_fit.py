@@ -531,3 +531,30 @@ def test_a_quantised_bundle_is_half_the_detail_bytes_and_as_accurate(torus_fit, 
     q_quality, p_quality = quantised.manifest["quality"], plain.manifest["quality"]
     assert q_quality["surface_abs_F"]["mean"] <= p_quality["surface_abs_F"]["mean"] * 1.1 + 2e-6
     assert quantised.manifest["fit"]["max_abs_F_at_centers_normalised"] < 2e-5
+
+
+@pytest.mark.parametrize("above, kept", [(0.0, (16, 3)), (10.0, (8, 2))])
+def test_a_larger_network_is_trained_when_the_first_is_far_off_the_surface(tmp_path, above, kept):
+    """network_fallback: the next size is trained while the last one's mean |f| on the surface exceeds the
+    threshold (0: always; 10: never, a normalised |f| is at most ~2); the manifest says what was tried and why,
+    the bundle holds the kept network, and progress never goes back."""
+    mesh = procedural_mesh("torus")
+    stages = []
+    reporter = Reporter(lambda stage, fraction, overall, message: stages.append((stage, overall, message)))
+    config = TINY.replace(width=8, layers=2, epochs=2, centers=1500, quality_samples=1000,
+                          network_fallback=((16, 3),), network_fallback_above=above)
+    bundle = fit_mesh(mesh, tmp_path / "m", config, reporter=reporter).bundle
+    network = bundle.manifest["network"]
+    assert (network["width"], network["layers"]) == kept
+    # SLL layers: W (H x H), b (H) and q (H) each, then the output layer (H weights + bias)
+    width, layers = kept
+    assert network["parameters"] == layers * (width * width + 2 * width) + width + 1
+    choice = network["choice"]
+    assert choice["kept"] == {"width": kept[0], "layers": kept[1]}
+    assert [(t["width"], t["layers"]) for t in choice["tried"]] == ([(8, 2), (16, 3)] if above == 0.0 else [(8, 2)])
+    assert all(t["surface_abs_f_mean"] > above for t in choice["tried"][:-1])
+    assert "2 x 8, then 3 x 16 (layers x width) while the mean |f|" in choice["rule"]
+    overall = [value for _, value, _ in stages]
+    assert overall == sorted(overall)
+    messages = [message for stage, _, message in stages if stage == "training"]
+    assert any(message.startswith("3 x 16: epoch") for message in messages) == (above == 0.0)

@@ -67,6 +67,8 @@ AUTO_WENDLAND_MAX_SPACINGS = 10.0
 # separation of the new centres (x median spacing) and their cap (share of
 # `centers`).
 ZERO_SET_STARTS = 40_000
+# Fresh separating surface samples on which a trained network's mean |f| decides whether a larger one is trained.
+NETWORK_CHECK_SAMPLES = 20_000
 ZERO_SET_DEVIATION = 2e-4
 ZERO_SET_SEPARATION = 0.5
 ZERO_SET_MAX_SHARE = 0.05
@@ -569,6 +571,63 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                      fine_distances=distances)
 
 
+def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np.ndarray | None,
+                         config: FitConfig, device, rng: np.random.Generator, reporter: Reporter):
+    """Train the configured network, then each of ``config.network_fallback`` in turn while the last one's
+    mean |f| on fresh separating surface samples exceeds ``config.network_fallback_above``.
+
+    A smaller network answers every query several times faster (bench/results/network-default.md), and
+    on most meshes the detail field makes up the difference; where the network is far off the surface
+    (a scan's fine detail, thin parts), a larger one is what keeps the zero set and |F| / |grad F| within
+    the goals. The criterion is measured before the detail field, the costly part after training.
+
+    Returns
+    -------
+    model, history
+      The network kept and its training history.
+    trained : FitConfig
+      ``config`` with that network's width and layers.
+    choice : dict
+      For the manifest: the rule, every network trained (size, seconds, the criterion) and the one kept.
+    """
+    sizes = [(config.width, config.layers), *config.network_fallback]
+    tried = []
+    for number, (width, layers) in enumerate(sizes):
+        trained = config.replace(width=width, layers=layers)
+        label = f"{layers} x {width}: " if len(sizes) > 1 else ""
+
+        def on_epoch(epoch: int, loss: float) -> None:
+            # the loss steps up when lambda does: say which phase it is in, so a jump does not read as divergence
+            phase = lambda_phase(config, epoch)
+            reporter.update("training", (number + (epoch + 1) / config.epochs) / len(sizes),
+                            f"{label}epoch {epoch + 1}/{config.epochs} loss {loss:.5f} "
+                            f"(lambda {config.lambdas[phase]:g}, phase {phase + 1}/{len(config.lambdas)})")
+
+        started = time.perf_counter()
+        model, history = train_network(points, labels, trained, device=device, surface=surface, on_epoch=on_epoch,
+                                       should_stop=reporter.stopping)
+        if reporter.stopping():
+            raise FitCancelled("fit cancelled")
+        record = {"width": width, "layers": layers, "training_s": round(time.perf_counter() - started, 3)}
+        tried.append(record)
+        if len(sizes) == 1:
+            break
+        check = separating_surface_points(tm, NETWORK_CHECK_SAMPLES, rng)
+        values, _ = evaluate_network(model, check)
+        record["surface_abs_f_mean"] = float(np.abs(values).mean())
+        if record["surface_abs_f_mean"] <= config.network_fallback_above or number == len(sizes) - 1:
+            break
+        reporter.update("training", (number + 1) / len(sizes),
+                        f"{layers} x {width}: mean |f| on the surface {record['surface_abs_f_mean']:.2g} > "
+                        f"{config.network_fallback_above:g}; training {sizes[number + 1][1]} x {sizes[number + 1][0]}")
+    rule = (f"{config.layers} x {config.width} (layers x width)" if len(sizes) == 1 else
+            f"{config.layers} x {config.width}, then " + ", ".join(f"{l} x {w}" for w, l in config.network_fallback)
+            + f" (layers x width) while the mean |f| on the separating surface exceeds "
+              f"{config.network_fallback_above:g} (normalised)")
+    return model, history, trained, {"rule": rule, "tried": tried,
+                                     "kept": {"width": trained.width, "layers": trained.layers}}
+
+
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
              name: str | None = None, reporter: Reporter | None = None,
              timings: dict[str, float] | None = None) -> FitResult:
@@ -619,21 +678,11 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
 
     timer.start("training")
     reporter.update("training", 0.0, f"{config.epochs} epochs on {device.type}")
-
-    def on_epoch(epoch: int, loss: float) -> None:
-        # the loss steps up when lambda does: say which phase it is in, so a jump does not read as divergence
-        phase = lambda_phase(config, epoch)
-        reporter.update("training", (epoch + 1) / config.epochs,
-                        f"epoch {epoch + 1}/{config.epochs} loss {loss:.5f} "
-                        f"(lambda {config.lambdas[phase]:g}, phase {phase + 1}/{len(config.lambdas)})")
-
     # drawn only when used, so that a fit without the surface term keeps its random stream
     surface = (separating_surface_points(tm, config.samples, rng).astype(np.float32)
                if config.surface_weight > 0.0 else None)
-    model, history = train_network(points, labels, config, device=device, surface=surface, on_epoch=on_epoch,
-                                   should_stop=reporter.stopping)
-    if reporter.stopping():
-        raise FitCancelled("fit cancelled")
+    model, history, trained, network_choice = _train_sized_network(tm, points, labels, surface, config, device,
+                                                                   rng, reporter)
     surface_check = sample_surface(tm, 20_000, rng)
     _, surface_gradients = evaluate_network(model, surface_check)
     surface_grad_norm = np.linalg.norm(surface_gradients, axis=1)
@@ -693,7 +742,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                           "convention": "world = center + scale * normalised"},
         "network": {
             "input": ONNX_INPUT, "outputs": [ONNX_VALUE, ONNX_GRADIENT],
-            "architecture": "SLL", "layers": config.layers, "width": config.width, "groupsort": config.groupsort,
+            "architecture": "SLL", "layers": trained.layers, "width": trained.width, "groupsort": config.groupsort,
+            "choice": network_choice,
             "parameters": int(sum(p.numel() for p in model.parameters())),
             "lipschitz": 1.0,
             "export_check": export_check,

@@ -31,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--epochs", type=int, help="training epochs")
     parser.add_argument("--layers", type=int, help="SLL layers")
     parser.add_argument("--width", type=int, help="hidden width")
+    parser.add_argument("--network-fallback", nargs="*", metavar="WIDTHxLAYERS",
+                        help="larger networks to train instead, in turn, while the last one's mean |f| on the surface "
+                             "exceeds --network-fallback-above (default preset: 128x10; none: off; --width or --layers "
+                             "alone turn it off)")
+    parser.add_argument("--network-fallback-above", type=float,
+                        help="mean |f| on the separating surface above which the next network is trained (1.2e-3)")
     parser.add_argument("--groupsort", action=argparse.BooleanOptionalAction, default=None,
                         help="GroupSort2 between layers")
     parser.add_argument("--kernel", choices=FIT_KERNELS,
@@ -111,6 +117,17 @@ def _fmt(value, digits: int = 3) -> str:
     return str(value)
 
 
+def _network_line(network: dict) -> str:
+    """``64 x 6 SLL`` and, when a fallback rule chose it, what each tried network measured."""
+    line = f"{network['layers']} x {network['width']} SLL ({network['parameters']:,} parameters)"
+    tried = (network.get("choice") or {}).get("tried") or []
+    measured = [t for t in tried if "surface_abs_f_mean" in t]
+    if measured:
+        line += "; mean |f| on the surface " + ", ".join(
+            f"{t['layers']} x {t['width']} {_fmt(t['surface_abs_f_mean'])}" for t in measured)
+    return line
+
+
 def summary_lines(manifest: dict) -> list[str]:
     """The human summary table printed at the end of a fit."""
     fit, detail, quality, source = manifest["fit"], manifest["detail"], manifest["quality"], manifest["source"]
@@ -121,6 +138,7 @@ def summary_lines(manifest: dict) -> list[str]:
     rows += [
         ("time total", f"{sum(fit['timings_s'].values()):.2f} s"),
         ("device", f"{fit['device']} ({fit['threads']} threads)"),
+        ("network", _network_line(manifest["network"])),
         ("|grad f| on surface", f"mean {_fmt(fit['training']['surface_grad_norm']['mean'])}, "
                                 f"min {_fmt(fit['training']['surface_grad_norm']['min'])}"),
         ("projection", f"{fit['projection']['steps']} steps, {100 * fit['projection']['converged_fraction']:.2f}% converged, "

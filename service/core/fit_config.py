@@ -20,6 +20,8 @@ class FitConfig:
     layers: int = 10  # SLL layers
     width: int = 128  # hidden width H; inputs are zero-padded to H
     groupsort: bool = False  # GroupSort2 between layers (the paper's code); plain SLL otherwise
+    network_fallback: tuple[tuple[int, int], ...] = ()  # larger (width, layers) networks trained instead, in turn, while the last one's mean |f| on the mesh's separating surface exceeds network_fallback_above
+    network_fallback_above: float = 1.2e-3  # ...this, normalised units
     # --- training ---
     epochs: int = 300  # passes over the samples
     batch_size: int = 1000  # points per optimiser step
@@ -68,6 +70,14 @@ class FitConfig:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.width < 3 or (self.groupsort and self.width % 2):
             raise ValueError("width must be >= 3, and even with groupsort")
+        for size in self.network_fallback:
+            if not (isinstance(size, tuple) and len(size) == 2
+                    and all(isinstance(v, int) and not isinstance(v, bool) for v in size)
+                    and size[0] >= 3 and size[1] >= 1 and not (self.groupsort and size[0] % 2)):
+                raise ValueError(f"network_fallback must hold (width >= 3, layers >= 1) pairs, got {size!r}")
+        if not (isinstance(self.network_fallback_above, (int, float)) and not isinstance(self.network_fallback_above, bool)
+                and 0.0 <= self.network_fallback_above < float("inf")):
+            raise ValueError(f"network_fallback_above must be a non-negative number, got {self.network_fallback_above!r}")
         if self.kernel not in FIT_KERNELS:
             raise ValueError(f"kernel must be one of {', '.join(FIT_KERNELS)}, got {self.kernel!r}")
         if self.detail_encoding not in ("float32", "quantised-16"):
@@ -154,13 +164,20 @@ PAPER = FitConfig()
 # onto the mesh: overestimation 0.26-0.68% -> 0-0.16% of box points on every
 # shared mesh, mean |F| and K lower everywhere, at a slightly flatter network
 # (bench/results/fit.md, session 5).
+# The network: 6 x 64 (6.7x fewer FLOPs a point than 10 x 128) where its mean |f| on the surface is at most
+# 1.2e-3 after training, 10 x 128 trained instead where it is not: on spot, fandisk and rocker-arm 6 x 64
+# meets the goals 10 x 128 meets and answers near-surface values 3-4x faster; on the bunny (a scan) and the
+# thin or open meshes it leaves the zero set (beast p99 1.0e-2 against 3.3e-3) and |F| / |grad F| worse, and
+# its |f| on the surface is 1.6-1.8e-3 against 0.4-0.85e-3 (bench/results/network-default.md, session 7).
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
+                        width=64, layers=6, network_fallback=((128, 10),), network_fallback_above=1.2e-3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
-                        coarse_levels=3, surface_weight=0.3, surface_phases=1)
-# Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds.
+                        zero_set_anchors=True, coarse_levels=3, surface_weight=0.3, surface_phases=1)
+# Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds; the 10 x 128 network
+# (smaller ones were not measured with 12 epochs beyond a first cut: bench/results/network.md).
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
-                       zero_set_rounds=0)
+                       zero_set_rounds=0, width=128, layers=10, network_fallback=())
 
 PRESETS: dict[str, FitConfig] = {
     # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, batch 1000, Muon lr 1e-4,
@@ -181,6 +198,7 @@ def preset(name: str) -> FitConfig:
 # Options a user may set, by the CLI or in a fit job's JSON, with their types.
 USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
+    "network_fallback": list, "network_fallback_above": float,
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
     "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "surface_weight": float, "region_box": list, "bf16": bool,
@@ -206,7 +224,9 @@ def config_from_options(options: dict | None) -> FitConfig:
         kind = USER_OPTIONS[name]
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if kind is list:
+        if name == "network_fallback":
+            value = parse_network_sizes(value)
+        elif kind is list:
             if not isinstance(value, (list, tuple)) or len(value) != 6 or not all(
                     isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
                 raise ValueError("region_box must be 6 numbers XMIN YMIN ZMIN XMAX YMAX ZMAX")
@@ -214,4 +234,25 @@ def config_from_options(options: dict | None) -> FitConfig:
         elif not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
             raise ValueError(f"{name} must be of type {kind.__name__}, got {value!r}")
         changes[name] = value
+    if ("width" in changes or "layers" in changes) and "network_fallback" not in changes:
+        changes["network_fallback"] = ()  # a size asked for is the size trained
     return base.replace(**changes).validate()
+
+
+def parse_network_sizes(value) -> tuple[tuple[int, int], ...]:
+    """``["128x10", ...]`` (or ``[[128, 10], ...]``) -> ``((128, 10), ...)``; ValueError naming the option."""
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        raise ValueError(f"network_fallback must be a list of WIDTHxLAYERS sizes such as 128x10, got {value!r}")
+    sizes = []
+    for item in value:
+        if isinstance(item, str):
+            parts = item.lower().split("x")
+            if len(parts) != 2 or not all(part.isdigit() for part in parts):
+                raise ValueError(f"network_fallback sizes are WIDTHxLAYERS such as 128x10, got {item!r}")
+            sizes.append((int(parts[0]), int(parts[1])))
+        elif isinstance(item, (list, tuple)) and len(item) == 2 and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in item):
+            sizes.append((int(item[0]), int(item[1])))
+        else:
+            raise ValueError(f"network_fallback sizes are WIDTHxLAYERS such as 128x10, got {item!r}")
+    return tuple(sizes)

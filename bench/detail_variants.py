@@ -1,0 +1,96 @@
+"""Refit only the detail field of fitted bundles, under config variants, on each bundle's own network.
+
+    python bench/detail_variants.py --preset default --bundles bench/out/network/beast-default-64x6:beast ... \
+        --variant '{}' --variant '{"zero_set_anchors": true}' [--output bench/results/detail-variants.md]
+
+Each BUNDLE:MESH pairs a bundle directory with a mesh of ../shared/meshes. The network is read from the bundle
+and kept; the detail field is fitted again with the preset plus each variant (same seed), then measured with
+the fit's quality report. Training is the costly part of a fit, so this isolates what a detail-field setting
+buys in a fraction of the time. Prints one JSON line per (bundle, variant) and writes a table.
+Normalised units (longest bbox side = 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.engine import build_value_only_network  # noqa: E402
+from lipsdf.service.core.fit_config import preset  # noqa: E402
+from lipsdf.service.core.mesh_input import load_mesh  # noqa: E402
+from lipsdf.worker import detail as detail_fit  # noqa: E402
+from lipsdf.worker.export import onnx_session  # noqa: E402
+from lipsdf.worker.fit import Reporter, _onnx_field, _step_bound, fit_detail_field  # noqa: E402
+from lipsdf.worker.quality import quality_report  # noqa: E402
+
+
+def measure(bundle_dir: Path, mesh_name: str, preset_name: str, variant: dict) -> dict:
+    mesh = load_mesh(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj")
+    network = read_bundle(bundle_dir).network
+    field = _onnx_field(onnx_session(network, threads=2), onnx_session(build_value_only_network(network), threads=2))
+    config = preset(preset_name).replace(**variant)
+    rng = np.random.default_rng(config.seed)
+    started = time.perf_counter()
+    fit = fit_detail_field(mesh, field, config, rng, Reporter())
+    detail_s = time.perf_counter() - started
+    detail = fit.detail()
+    quality = quality_report(mesh.trimesh, detail_fit.plus_detail(field, detail), field, detail,
+                             _step_bound(detail, fit.lipschitz_bound), rng, samples=config.quality_samples,
+                             tolerance=config.solver_tolerance)
+    rounds = (fit.zero_set_refinement or {}).get("added", [])
+    return {
+        "bundle": str(bundle_dir), "mesh": mesh_name, "variant": variant, "detail_s": detail_s,
+        "centres": int(len(fit.centers)), "anchors": int(sum(r.get("anchors", 0) for r in rounds)),
+        "mean": quality["surface_abs_F"]["mean"], "p99": quality["surface_abs_F"]["p99"],
+        "zero_set_p99": quality["zero_set_to_mesh"]["p99"], "zero_set_max": quality["zero_set_to_mesh"]["max"],
+        "distance": quality["surface_distance_estimate"]["mean"],
+        "overestimation": quality["overestimation"]["fraction"], "sign": quality["sign_agreement"],
+        "neighbours": quality["neighbours_near_surface"]["mean"], "K": fit.lipschitz_bound,
+    }
+
+
+def report(rows: list[dict], preset_name: str, path: Path) -> None:
+    lines = [
+        "| mesh | bundle | variant | detail s | centres | anchors | mean / p99 \\|F\\| | zero set p99 / max | "
+        "\\|F\\|/\\|grad F\\| | overest. | neigh. near | K |",
+        "|" + "---|" * 12,
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['mesh']} | {Path(r['bundle']).name} | `{json.dumps(r['variant'])}` | {r['detail_s']:.0f} | "
+            f"{r['centres']:,} | {r['anchors']} | {r['mean']:.2g} / {r['p99']:.2g} | "
+            f"{r['zero_set_p99']:.2g} / {r['zero_set_max']:.2g} | {r['distance']:.2g} | "
+            f"{100 * r['overestimation']:.3f}% | {r['neighbours']:.0f} | {r['K']:.0f} |")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"`python bench/detail_variants.py --preset {preset_name}` (detail field refitted on each "
+                    "bundle's network; normalised units)\n\n" + "\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--bundles", nargs="+", required=True, metavar="BUNDLE_DIR:MESH")
+    parser.add_argument("--variant", action="append", type=json.loads, default=[],
+                        help="JSON object of config changes; repeat (default: the preset alone)")
+    parser.add_argument("--output", type=Path, default=ROOT / "bench" / "results" / "detail-variants.md")
+    args = parser.parse_args(argv)
+    rows = []
+    for item in args.bundles:
+        bundle_dir, mesh_name = item.rsplit(":", 1)
+        for variant in args.variant or [{}]:
+            rows.append(measure(Path(bundle_dir), mesh_name, args.preset, variant))
+            print(json.dumps(rows[-1]), flush=True)
+            report(rows, args.preset, args.output)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
