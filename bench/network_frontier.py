@@ -110,7 +110,7 @@ def report(rows: list[dict], preset_name: str, path: Path) -> None:
         "Goals (issue 12's, for `default`): mean |F| <= 3e-5, p99 <= 3e-4, zero set p99 <= 1e-3, |F|/|grad F| "
         "<= 4e-5.",
         "",
-        "| mesh | width x depth | parameters | fit s | network mean \\|f\\| | mean / p99 \\|F\\| | zero set p99 | "
+        "| mesh | layers x width | parameters | fit s | network mean \\|f\\| | mean / p99 \\|F\\| | zero set p99 | "
         "\\|F\\|/\\|grad F\\| | overest. | far rel. err | sigma | neigh. near | K | network KB | bundle KB | "
         "value | gradient | closest | raycast | clearance | goals |",
         "|" + "---|" * 21,
@@ -118,7 +118,7 @@ def report(rows: list[dict], preset_name: str, path: Path) -> None:
     for r in rows:
         overestimation = "-" if r["overestimation"] is None else f"{100 * r['overestimation']:.2f}%"
         lines.append(
-            f"| {r['mesh']} | {r['width']} x {r['depth']} | {r['parameters']:,} | {r['wall_s']:.0f} | "
+            f"| {r['mesh']} | {r['depth']} x {r['width']} | {r['parameters']:,} | {r['wall_s']:.0f} | "
             f"{r['network_f_mean']:.2g} | {r['mean']:.2g} / {r['p99']:.2g} | {r['zero_set_p99']:.2g} | "
             f"{r['distance']:.2g} | {overestimation} | {r['far']:.2g} | {r['sigma']:.3g} | "
             f"{r['neighbours'] or 0:.0f} | {r['K']:.3g} | {r['network_bytes'] / 1024:.0f} | "
@@ -143,7 +143,7 @@ def plot(rows: list[dict], path: Path) -> None:
                                  (axes[1, column], "zero_set_p99", "zero set to mesh, p99")):
             for r in (r for r in rows if r["mesh"] == mesh):
                 axis.scatter(1e6 / r["value"], r[key], color="tab:blue")
-                axis.annotate(f"{r['width']}x{r['depth']}", (1e6 / r["value"], r[key]), fontsize=7)
+                axis.annotate(f"{r['depth']}x{r['width']}", (1e6 / r["value"], r[key]), fontsize=7)
             axis.axhline(GOALS[key], color="grey", linestyle=":")
             axis.set_yscale("log")
             axis.set_ylabel(label)
