@@ -276,8 +276,9 @@ def test_scene_raycast_returns_the_nearest_object_hit(scene):
         own.append(np.where(own_hit, own_t, np.inf))
     own = np.stack(own, axis=1)
     np.testing.assert_array_equal(hit, np.isfinite(own).any(axis=1))
-    # the same marches up to the rounding of the transformed rays (the hit tolerance is 1e-5)
-    np.testing.assert_allclose(t[hit], own.min(axis=1)[hit], atol=1e-5)
+    # the same marches up to the rounding of the transformed rays: both land where |F| <= the hit tolerance,
+    # 1e-5 normalised, so up to 2e-5 world on the larger object
+    np.testing.assert_allclose(t[hit], own.min(axis=1)[hit], atol=2e-5)
     np.testing.assert_array_equal(objects, np.where(hit, own.argmin(axis=1), -1))
     # against the exact spheres: never beyond the first crossing, and on the surface to the hit tolerance
     plain = hit & (objects < 2)

@@ -672,8 +672,11 @@ class SdfModel:
         around ``t`` and around the candidate overlap (so they cover the
         segment) and F keeps its sign; a plain step (``omega = 1``) lies in the
         first ball and is always safe. With a ``cover``, rays cross its
-        certified-free leaves without evaluating F (:func:`.zero_set_cover.skip_free_leaves`), at
-        the start and after every step that lands in one.
+        certified-free leaves from the domain entry without evaluating F
+        (:func:`.zero_set_cover.skip_free_leaves`); only there: skipping again
+        after every step cost more leaf lookups than it saved evaluations (on
+        spot's default bundle, same process: 4.1-4.8k rays/s at entry only,
+        3.4-3.9k after every step, 3.8-4.1k without the cover; session 7).
         """
         n = len(o)
         t, t_exit = self._ray_domain(o, u, t_max)
@@ -685,28 +688,16 @@ class SdfModel:
         radius = np.zeros(n)
         relax = np.full(n, RAY_OVERRELAXATION)
         start_sign = np.zeros(n)
-        # rays whose value and radius at t are still to be computed (at the start, after a skip)
-        fresh = active.copy()
-        behind = t.copy()  # the last t whose F was seen, for a skip that rounding carried across
+        idx = np.flatnonzero(active)
+        if idx.size:
+            x = o[idx] + t[idx, None] * u[idx]
+            value[idx] = self.field(x)
+            radius[idx] = self.zero_free_radius(x, np.abs(value[idx]))
+            start_sign[idx] = np.sign(value[idx])
+            close = np.abs(value[idx]) <= tol
+            hit[idx[close]] = True
+            active[idx[close]] = False
         for _ in range(MAX_RAY_STEPS):
-            idx = np.flatnonzero(fresh & active)
-            if idx.size:
-                x = o[idx] + t[idx, None] * u[idx]
-                value[idx] = self.field(x)
-                radius[idx] = self.zero_free_radius(x, np.abs(value[idx]))
-                relax[idx] = RAY_OVERRELAXATION
-                first = start_sign[idx] == 0.0
-                start_sign[idx[first]] = np.sign(value[idx[first]])
-                flipped = ~first & (np.sign(value[idx]) != start_sign[idx])
-                if flipped.any():
-                    rays = idx[flipped]
-                    t[rays] = self._bisect_crossing(o[rays], u[rays], behind[rays], t[rays], start_sign[rays])
-                    hit[rays] = True
-                    active[rays] = False
-                close = np.abs(value[idx]) <= tol
-                hit[idx[close]] = True
-                active[idx[close]] = False
-                fresh[idx] = False
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 break
@@ -745,12 +736,6 @@ class SdfModel:
             landed = np.abs(new_value[accept]) <= tol
             hit[rays[landed]] = True
             active[rays[landed]] = False
-            if cover is not None:
-                onward = rays[~landed]
-                behind[onward] = t[onward]
-                skipped = onward[skip_free_leaves(cover, o, u, t, t_exit, onward)[onward]]
-                fresh[skipped] = True
-                active[skipped] &= t[skipped] <= t_exit[skipped]
         return hit, t, o + t[:, None] * u
 
     def _bisect_crossing(self, o, u, t_near, t_far, start_sign):
