@@ -67,13 +67,13 @@ AUTO_WENDLAND_MAX_SPACINGS = 10.0
 # separation of the new centres (x median spacing) and their cap (share of
 # `centers`).
 ZERO_SET_STARTS = 40_000
-# Fresh separating surface samples on which a trained network's mean |f| decides whether a larger one is trained.
-NETWORK_CHECK_SAMPLES = 20_000
 ZERO_SET_DEVIATION = 2e-4
 ZERO_SET_SEPARATION = 0.5
 ZERO_SET_MAX_SHARE = 0.05
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
+# Fresh separating surface samples on which a trained network's mean |f| decides whether a larger one is trained.
+NETWORK_CHECK_SAMPLES = 20_000
 # Rows per onnxruntime call in the worker: the activations of 4096 rows stay
 # in cache (200k points with gradients: 1.18 s, against 1.90 s in 65536-row calls).
 FIELD_CHUNK_POINTS = 4096
