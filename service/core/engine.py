@@ -381,8 +381,8 @@ class SdfModel:
         With ``locality`` ((n, 3) positions of the rows), rows run in Morton
         order of those positions and come back in the caller's order: rows
         near each other in space then read the same detail centres from cache
-        (2.5x faster detail lookups on random near-surface points,
-        bench/results/query.md). Every row's answer is computed on its own,
+        (near the surface of spot: value 1.37x, gradient 1.57x, closest point
+        1.38x; bench/results/query.md, session 7). Every row's answer is computed on its own,
         so the order changes no result.
         """
         order = morton_order(locality) if locality is not None and len(locality) >= MIN_ORDERED_ROWS else None
