@@ -12,9 +12,9 @@ from lipsdf.worker.export import ExportError, build_onnx, onnx_session, verify_e
 from lipsdf.worker.network import LipschitzSDF
 
 
-def _random_network(groupsort: bool, seed: int = 0) -> LipschitzSDF:
+def _random_network(groupsort: bool, seed: int = 0, layers: int = 5) -> LipschitzSDF:
     torch.manual_seed(seed)
-    model = LipschitzSDF(layers=5, width=24, groupsort=groupsort)
+    model = LipschitzSDF(layers=layers, width=24, groupsort=groupsort)
     with torch.no_grad():  # move away from the near-identity initialisation
         for layer in model.layers:
             layer.weight.mul_(3.0)
@@ -48,9 +48,11 @@ def test_network_is_one_lipschitz(groupsort):
     assert ratio.max() > 0.05
 
 
+@pytest.mark.parametrize("layers", [1, 2, 5])
 @pytest.mark.parametrize("groupsort", [False, True])
-def test_onnx_matches_torch(groupsort):
-    model = _random_network(groupsort, seed=2)
+def test_onnx_matches_torch(groupsort, layers):
+    """Also with one layer (first and last at once) and two (no middle one): the graph's folded ends."""
+    model = _random_network(groupsort, seed=2, layers=layers)
     network = build_onnx(model.export_arrays())
     report = verify_export(model, network, np.random.default_rng(0), count=20000)
     assert report["max_value_error"] <= 1e-5
@@ -126,3 +128,28 @@ def test_onnx_stores_each_weight_matrix_once():
     constants = {t.name for t in folded.initializer}
     assert not any(node.input and all(i in constants for i in node.input) for node in folded.node)
     assert sum(node.op_type in ("MatMul", "Gemm", "FusedGemm", "FusedMatMul") for node in folded.node) >= 6
+
+
+def _square_products(network: bytes, width: int) -> int:
+    """Products of the session's optimised graph by a constant (width, width) matrix."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    optimised = Path(tempfile.mkdtemp()) / "optimised.onnx"
+    options.optimized_model_filepath = str(optimised)
+    ort.InferenceSession(network, options, providers=["CPUExecutionProvider"])
+    graph = onnx.load(str(optimised)).graph
+    square = {t.name for t in graph.initializer if list(t.dims) == [width, width]}
+    return sum(node.op_type in ("MatMul", "Gemm", "FusedGemm", "FusedMatMul") and bool(square.intersection(node.input))
+               for node in graph.node)
+
+
+def test_onnx_graph_skips_the_products_the_function_does_not_need():
+    """6 layers: 10 full products a value (not 12: the first layer meets 3 input columns, the last folds
+    into the head) and 20 with the gradient (not 23)."""
+    from lipsdf.service.core.engine import build_value_only_network
+
+    model = LipschitzSDF(layers=6, width=64)
+    network = build_onnx(model.export_arrays())
+    assert _square_products(network, 64) == 20
+    assert _square_products(build_value_only_network(network), 64) == 10

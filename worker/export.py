@@ -8,6 +8,14 @@ not traced from autograd. Per SLL layer, with the normaliser t baked in
     forward:   h = relu(z A^T + a);          z <- z - h B
     backward:  g <- g - ((g A^T) * [h > 0]) B
 
+Each ``z - h B`` is one Gemm that accumulates into z. Three products shrink
+without changing the function: the first layer meets only the 3 real input
+columns (the padding is zero), the last layer's ``- h B`` is folded into the
+linear head (``- h (B head)``, a matrix-vector product), and the backward
+sweep's last step computes only the 3 gradient columns it outputs. For 6 x 64
+that is 10 full products a value instead of 12 and 20 a gradient instead of
+23 (bench/results/query.md, session 8).
+
 Each W is stored once (with t); A and B are graph nodes over initializers only,
 folded into constants by onnxruntime when a session loads the graph, so the
 file holds about 4 bytes per parameter and runs as fast as with A and B stored.
@@ -80,6 +88,14 @@ def _groupsort_backward(graph: _Graph, grad: str, in_order: str, half: int) -> s
     return graph.op1("Reshape", [joined, graph.const("flat_shape", np.array([-1, 2 * half], dtype=np.int64))])
 
 
+def _first_columns(graph: _Graph, tensor: str, count: int) -> str:
+    """``tensor[:, :count]`` (a graph node; over a constant, folded when a session loads the graph)."""
+    starts = graph.const("starts", np.array([0], dtype=np.int64))
+    ends = graph.const("ends", np.array([count], dtype=np.int64))
+    axes = graph.const("axes", np.array([1], dtype=np.int64))
+    return graph.op1("Slice", [tensor, starts, ends, axes])
+
+
 def build_onnx(arrays: dict) -> bytes:
     """Serialize the network given by :meth:`LipschitzSDF.export_arrays`.
 
@@ -90,47 +106,60 @@ def build_onnx(arrays: dict) -> bytes:
     """
     width = int(arrays["width"])
     groupsort = bool(arrays["groupsort"])
+    head = arrays["head"].astype(np.float32)
+    layer_count = len(arrays["weights"])
     graph = _Graph()
-    z = graph.op1("Pad", [ONNX_INPUT, graph.const("pads", np.array([0, 0, 0, width - 3], dtype=np.int64))], "padded")
+    padded = graph.op1("Pad", [ONNX_INPUT, graph.const("pads", np.array([0, 0, 0, width - 3], dtype=np.int64))],
+                       "padded")
+    z = padded
+    value = None
     saved = []
     for index, (weight, bias, t) in enumerate(zip(arrays["weights"], arrays["biases"], arrays["normalisers"])):
         in_order = None
         if index and groupsort:
             z, in_order = _groupsort_forward(graph, z, width // 2)
-        # W is stored once; A and B are computed from it by nodes whose inputs are all initializers, which
+        # W is stored once; A and -B are computed from it by nodes whose inputs are all initializers, which
         # onnxruntime folds into constants when it loads the graph (same float32 products as numpy's)
         stored = graph.const(f"W{index}", weight.astype(np.float32))
         scaled = graph.op1("Mul", [graph.const(f"t{index}", t[:, None].astype(np.float32)), stored], f"A{index}")
         shift = graph.const(f"a{index}", (t * bias).astype(np.float32))
-        expand = graph.op1("Add", [stored, stored], f"B{index}")
-        pre = graph.op1("Gemm", [z, scaled, shift], f"pre{index}", transB=1)
+        negated = graph.op1("Mul", [stored, graph.const("minus_two", np.float32(-2.0))], f"minusB{index}")
+        if index == 0:
+            # the padded input is zero beyond its 3 coordinates: only A's first 3 columns meet it
+            pre = graph.op1("Gemm", [ONNX_INPUT, _first_columns(graph, scaled, 3), shift], f"pre{index}", transB=1)
+        else:
+            pre = graph.op1("Gemm", [z, scaled, shift], f"pre{index}", transB=1)
         hidden = graph.op1("Relu", [pre], f"h{index}")
         active = graph.op1("Cast", [graph.op1("Greater", [pre, graph.const("zero", np.float32(0.0))])],
                            f"active{index}", to=TensorProto.FLOAT)
-        z = graph.op1("Sub", [z, graph.op1("MatMul", [hidden, expand])], f"z{index}")
-        saved.append((scaled, expand, active, in_order, t[:, None].astype(np.float32) * weight.astype(np.float32)))
-    head = arrays["head"].astype(np.float32)
-    value = graph.op1("Add", [graph.op1("MatMul", [z, graph.const("head", head[:, None])]),
-                              graph.const("head_bias", np.array([arrays["head_bias"]], dtype=np.float32))])
-    graph.nodes.append(helper.make_node("Identity", [value], [ONNX_VALUE]))
-    # The backward sweep starts from the (constant) head vector; the first
-    # layer's product g A^T is then a constant too and needs no matmul.
-    grad = None
-    for scaled, expand, active, in_order, scaled_array in reversed(saved):
-        if grad is None:
-            scaled_head = graph.const("head_A", (scaled_array @ head).astype(np.float32))
-            masked = graph.op1("Mul", [active, scaled_head])
-            grad = graph.op1("Sub", [graph.const("head_row", head[None, :]), graph.op1("MatMul", [masked, expand])])
+        if index == layer_count - 1:
+            # the head is linear: (z - h B) . head = z . head - h (B head), a matrix-vector product
+            # instead of the last layer's full one
+            partial = graph.op1("Gemm", [z, graph.const("head", head[:, None]),
+                                         graph.const("head_bias", np.array([arrays["head_bias"]], dtype=np.float32))])
+            head_B = graph.const("minus_B_head", (-2.0 * weight.astype(np.float32) @ head)[:, None].astype(np.float32))
+            value = graph.op1("Gemm", [hidden, head_B, partial], "value_sum")
         else:
-            projected = graph.op1("Gemm", [grad, scaled], transB=1)
-            masked = graph.op1("Mul", [projected, active])
-            grad = graph.op1("Sub", [grad, graph.op1("MatMul", [masked, expand])])
+            z = graph.op1("Gemm", [hidden, negated, z], f"z{index}")  # z - h B, accumulated in place
+        saved.append((scaled, negated, active, in_order, t[:, None].astype(np.float32) * weight.astype(np.float32)))
+    graph.nodes.append(helper.make_node("Identity", [value], [ONNX_VALUE]))
+    # The backward sweep starts from the (constant) head vector; the last layer's product g A^T is then a
+    # constant too and needs no matmul. Only 3 coordinates of the first layer's result are an output.
+    grad = None
+    for index in reversed(range(layer_count)):
+        scaled, negated, active, in_order, scaled_array = saved[index]
+        if index == 0:
+            negated = _first_columns(graph, negated, 3)
+        if grad is None:
+            masked = graph.op1("Mul", [active, graph.const("head_A", (scaled_array @ head).astype(np.float32))])
+            base = graph.const("head_row", head[None, :3] if index == 0 else head[None, :])
+        else:
+            masked = graph.op1("Mul", [graph.op1("Gemm", [grad, scaled], transB=1), active])
+            base = _first_columns(graph, grad, 3) if index == 0 else grad
+        grad = graph.op1("Gemm", [masked, negated, base], f"grad{index}")
         if in_order is not None:
             grad = _groupsort_backward(graph, grad, in_order, width // 2)
-    starts = graph.const("starts", np.array([0], dtype=np.int64))
-    ends = graph.const("ends", np.array([3], dtype=np.int64))
-    axes = graph.const("axes", np.array([1], dtype=np.int64))
-    graph.nodes.append(helper.make_node("Slice", [grad, starts, ends, axes], [ONNX_GRADIENT]))
+    graph.nodes.append(helper.make_node("Identity", [grad], [ONNX_GRADIENT]))
     model = helper.make_model(
         helper.make_graph(
             graph.nodes,

@@ -68,14 +68,70 @@ def _cell_range(coordinate, radius, origin, cell_size, dim):
     return int(max(lo, 0.0)), int(min(hi, dim - 1.0))
 
 
+# Reassociation lets LLVM vectorise the sums over a cell span (4 float64 lanes on AVX2); the
+# evaluation is then 1.5x faster near the surface than a loop that branches on each centre
+# (bench/results/query.md, session 8). Only the field's value and gradient use it: the rigorous
+# bounds keep strict float semantics.
+SPAN_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=SPAN_FASTMATH)
+def _span_value(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code):
+    """sum_k w_k phi(|p - c_k| / sigma) over centres start..stop-1, branch-free (phi = 0 beyond sigma)."""
+    value = 0.0
+    for k in range(start, stop):
+        dx = px - cx[k]
+        dy = py - cy[k]
+        dz = pz - cz[k]
+        r = math.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
+        s = max(1.0 - r, 0.0)
+        if kernel_code == 0:
+            value += weights[k] * (s * s)
+        else:
+            s2 = s * s
+            value += weights[k] * (s2 * s2 * (4.0 * r + 1.0))
+    return value
+
+
+@numba.njit(cache=True, nogil=True, fastmath=SPAN_FASTMATH)
+def _span_value_gradient(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code):
+    """The span's value and gradient sums; a quadratic cone's apex (r = 0) adds 0 to the gradient."""
+    value = 0.0
+    gx = 0.0
+    gy = 0.0
+    gz = 0.0
+    inv_sigma2 = inv_sigma * inv_sigma
+    for k in range(start, stop):
+        dx = px - cx[k]
+        dy = py - cy[k]
+        dz = pz - cz[k]
+        r = math.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
+        s = max(1.0 - r, 0.0)
+        if kernel_code == 0:
+            term = s * s
+            # finite at r = 0, where the offsets it multiplies are 0
+            factor = -2.0 * s / max(r, 1e-12)
+        else:
+            s2 = s * s
+            term = s2 * s2 * (4.0 * r + 1.0)
+            factor = -20.0 * s2 * s
+        value += weights[k] * term
+        scale = weights[k] * factor * inv_sigma2
+        gx += scale * dx
+        gy += scale * dy
+        gz += scale * dz
+    return value, gx, gy, gz
+
+
 @numba.njit(cache=True, nogil=True)
-def _grid_evaluate(points, centers, weights, cell_start, origin, cell_size, dims,
+def _grid_evaluate(points, coordinates, weights, cell_start, origin, cell_size, dims,
                    sigma, kernel_code, want_gradient, values, gradients):
     inv_sigma = 1.0 / sigma
-    inv_sigma2 = inv_sigma * inv_sigma
-    sigma2 = sigma * sigma
     ny = dims[1]
     nz = dims[2]
+    cx = coordinates[0]
+    cy = coordinates[1]
+    cz = coordinates[2]
     for q in range(points.shape[0]):
         px = points[q, 0]
         py = points[q, 1]
@@ -90,20 +146,17 @@ def _grid_evaluate(points, centers, weights, cell_start, origin, cell_size, dims
         for ix in range(x0, x1 + 1):
             for iy in range(y0, y1 + 1):
                 row = (ix * ny + iy) * nz
-                for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
-                    dx = px - centers[k, 0]
-                    dy = py - centers[k, 1]
-                    dz = pz - centers[k, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < sigma2:
-                        r = math.sqrt(d2) * inv_sigma
-                        term, factor = kernel_terms(r, kernel_code)
-                        value += weights[k] * term
-                        if want_gradient:
-                            scale = weights[k] * factor * inv_sigma2
-                            gx += scale * dx
-                            gy += scale * dy
-                            gz += scale * dz
+                start = cell_start[row + z0]
+                stop = cell_start[row + z1 + 1]
+                if want_gradient:
+                    span, sx, sy, sz = _span_value_gradient(px, py, pz, cx, cy, cz, weights, start, stop,
+                                                            inv_sigma, kernel_code)
+                    gx += sx
+                    gy += sy
+                    gz += sz
+                else:
+                    span = _span_value(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code)
+                value += span
         values[q] = value
         if want_gradient:
             gradients[q, 0] = gx
@@ -112,7 +165,7 @@ def _grid_evaluate(points, centers, weights, cell_start, origin, cell_size, dims
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_weight_sum(points, radii, centers, abs_weights, cell_start, origin, cell_size, dims, out):
+def _grid_weight_sum(points, radii, coordinates, abs_weights, cell_start, origin, cell_size, dims, out):
     ny = dims[1]
     nz = dims[2]
     for q in range(points.shape[0]):
@@ -129,9 +182,9 @@ def _grid_weight_sum(points, radii, centers, abs_weights, cell_start, origin, ce
             for iy in range(y0, y1 + 1):
                 row = (ix * ny + iy) * nz
                 for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
-                    dx = px - centers[k, 0]
-                    dy = py - centers[k, 1]
-                    dz = pz - centers[k, 2]
+                    dx = px - coordinates[0, k]
+                    dy = py - coordinates[1, k]
+                    dz = pz - coordinates[2, k]
                     if dx * dx + dy * dy + dz * dz <= r2:
                         total += abs_weights[k]
         out[q] = total
@@ -164,7 +217,7 @@ def _max_hessian_between(r_lo, r_hi, kernel_code):
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_start, origin, cell_size, dims,
+def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, cell_start, origin, cell_size, dims,
                          sigma, kernel_code, out, nearest_out, terms_out):
     inv_sigma = 1.0 / sigma
     inv_sigma2 = inv_sigma * inv_sigma
@@ -191,9 +244,9 @@ def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_star
             for iy in range(y0, y1 + 1):
                 row = (ix * ny + iy) * nz
                 for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
-                    dx = px - centers[k, 0]
-                    dy = py - centers[k, 1]
-                    dz = pz - centers[k, 2]
+                    dx = px - coordinates[0, k]
+                    dy = py - coordinates[1, k]
+                    dz = pz - coordinates[2, k]
                     d2 = dx * dx + dy * dy + dz * dz
                     if d2 < reach2:
                         if d2 < nearest2:
@@ -222,7 +275,7 @@ def _grid_gradient_bound(points, radii, centers, weights, abs_weights, cell_star
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_support(points, centers, cell_start, origin, cell_size, dims, sigma, out):
+def _grid_support(points, coordinates, cell_start, origin, cell_size, dims, sigma, out):
     sigma2 = sigma * sigma
     ny = dims[1]
     nz = dims[2]
@@ -242,9 +295,9 @@ def _grid_support(points, centers, cell_start, origin, cell_size, dims, sigma, o
                     break
                 row = (ix * ny + iy) * nz
                 for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
-                    dx = px - centers[k, 0]
-                    dy = py - centers[k, 1]
-                    dz = pz - centers[k, 2]
+                    dx = px - coordinates[0, k]
+                    dy = py - coordinates[1, k]
+                    dz = pz - coordinates[2, k]
                     if dx * dx + dy * dy + dz * dz < sigma2:
                         inside = True
                         break
@@ -321,7 +374,9 @@ class DetailField:
         linear = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
         order = np.argsort(linear, kind="stable")
         counts = np.bincount(linear, minlength=int(np.prod(dims)))
-        self.centers = np.ascontiguousarray(centers[order])
+        # one row per axis, so a cell span's coordinates are contiguous and its sums vectorise
+        self._coordinates = np.ascontiguousarray(centers[order].T)
+        self.centers = self._coordinates.T
         self.weights = np.ascontiguousarray(weights[order])
         self._abs_weights = np.abs(self.weights)
         self._cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
@@ -382,7 +437,7 @@ class DetailField:
             for start, stop, chunk in self._chunks(points):
                 grad_out = gradients[start:stop] if gradient else gradients
                 if self.index == "grid":
-                    _grid_evaluate(chunk, self.centers, self.weights, *self._grid_args(), self.sigma,
+                    _grid_evaluate(chunk, self._coordinates, self.weights, *self._grid_args(), self.sigma,
                                    KERNEL_CODES[self.kernel], gradient, values[start:stop], grad_out)
                 else:
                     self._kdtree_evaluate(chunk, gradient, values[start:stop], grad_out)
@@ -430,7 +485,7 @@ class DetailField:
             return out
         for start, stop, chunk in self._chunks(points):
             if self.index == "grid":
-                _grid_support(chunk, self.centers, *self._grid_args(), self.sigma, out[start:stop])
+                _grid_support(chunk, self._coordinates, *self._grid_args(), self.sigma, out[start:stop])
             else:
                 nearest, _ = self._tree.query(chunk, k=1)
                 out[start:stop] = nearest < self.sigma
@@ -536,7 +591,7 @@ class DetailField:
         for start, stop, chunk in self._chunks(points):
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
-                _grid_gradient_bound(chunk, chunk_radii, self.centers, self.weights, self._abs_weights,
+                _grid_gradient_bound(chunk, chunk_radii, self._coordinates, self.weights, self._abs_weights,
                                      *self._grid_args(), self.sigma, KERNEL_CODES[self.kernel],
                                      out[start:stop], nearest[start:stop], terms[start:stop])
             else:
@@ -655,7 +710,7 @@ class DetailField:
         for start, stop, chunk in self._chunks(points):
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
-                _grid_weight_sum(chunk, chunk_radii, self.centers, self._abs_weights,
+                _grid_weight_sum(chunk, chunk_radii, self._coordinates, self._abs_weights,
                                  *self._grid_args(), out[start:stop])
             else:
                 query_index, centre_index = self._kdtree_pairs(chunk, chunk_radii)
