@@ -68,6 +68,19 @@ def test_grid_matches_kdtree_baseline(kernel):
 
 
 @pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])
+def test_detail_value_is_the_same_with_and_without_the_gradient(kernel):
+    """Bit for bit: a value query and a gradient query must not give two distances for one point."""
+    rng = np.random.default_rng(3)
+    centers = rng.normal(size=(20000, 3)) * [0.6, 0.4, 0.05]
+    weights = rng.normal(scale=0.01, size=len(centers))
+    field = DetailField(centers, weights, 0.09, kernel)
+    points = np.vstack([centers[:100], centers[:2000] + rng.normal(scale=0.02, size=(2000, 3))])
+    value, _ = field.evaluate(points, gradient=True)
+    assert (value != 0).mean() > 0.9
+    np.testing.assert_array_equal(field.evaluate(points), value)
+
+
+@pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])
 def test_detail_matches_brute_force_and_finite_differences(kernel):
     rng = np.random.default_rng(2)
     centers = rng.uniform(-0.5, 0.5, size=(400, 3))

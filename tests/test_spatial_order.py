@@ -39,6 +39,14 @@ def test_morton_order_is_a_permutation_along_the_z_curve():
     assert np.median(steps) < 0.1 * np.median(np.linalg.norm(positions[1:] - positions[:-1], axis=1))
     assert morton_order(np.zeros((0, 3))).shape == (0,)
     assert np.array_equal(morton_order(np.ones((5, 3))), np.arange(5))  # ties keep the input order
+    # ...also among many codes, low and high halves of the code both in play (the sort runs in two passes)
+    grid_points = rng.integers(0, 1024, size=(20000, 3)).astype(np.float64)
+    grid_points[::3] = grid_points[0]
+    tied = morton_order(grid_points)
+    tied_codes = np.array([morton_code_by_bits(row) for row in grid_points.astype(np.int64)[tied]])
+    assert (np.diff(tied_codes) >= 0).all()
+    same = np.diff(tied_codes) == 0
+    assert same.sum() > 6000 and (np.diff(tied)[same] > 0).all()
     with pytest.raises(ValueError):
         morton_order(np.zeros((4, 2)))
 

@@ -68,34 +68,20 @@ def _cell_range(coordinate, radius, origin, cell_size, dim):
     return int(max(lo, 0.0)), int(min(hi, dim - 1.0))
 
 
-# Reassociation lets LLVM vectorise the sums over a cell span (4 float64 lanes on AVX2); the
-# evaluation is then 1.5x faster near the surface than a loop that branches on each centre
+# Reassociation lets LLVM vectorise the sums over a cell span (4 float64 lanes on AVX2): near the
+# surface the evaluation is then 1.6x faster than a loop that branches on each centre
 # (bench/results/query.md, session 8). Only the field's value and gradient use it: the rigorous
 # bounds keep strict float semantics.
 SPAN_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 
 
 @numba.njit(cache=True, nogil=True, fastmath=SPAN_FASTMATH)
-def _span_value(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code):
-    """sum_k w_k phi(|p - c_k| / sigma) over centres start..stop-1, branch-free (phi = 0 beyond sigma)."""
-    value = 0.0
-    for k in range(start, stop):
-        dx = px - cx[k]
-        dy = py - cy[k]
-        dz = pz - cz[k]
-        r = math.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
-        s = max(1.0 - r, 0.0)
-        if kernel_code == 0:
-            value += weights[k] * (s * s)
-        else:
-            s2 = s * s
-            value += weights[k] * (s2 * s2 * (4.0 * r + 1.0))
-    return value
+def _span_sums(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code):
+    """sum_k w_k phi(|p - c_k| / sigma) and its gradient over centres start..stop-1.
 
-
-@numba.njit(cache=True, nogil=True, fastmath=SPAN_FASTMATH)
-def _span_value_gradient(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code):
-    """The span's value and gradient sums; a quadratic cone's apex (r = 0) adds 0 to the gradient."""
+    Branch-free (phi and phi' vanish beyond sigma, where s = 0); a quadratic cone's apex (r = 0) adds 0 to
+    the gradient.
+    """
     value = 0.0
     gx = 0.0
     gy = 0.0
@@ -109,8 +95,7 @@ def _span_value_gradient(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma
         s = max(1.0 - r, 0.0)
         if kernel_code == 0:
             term = s * s
-            # finite at r = 0, where the offsets it multiplies are 0
-            factor = -2.0 * s / max(r, 1e-12)
+            factor = -2.0 * s / (r if r > 0.0 else 1.0)  # at r = 0 the offsets it multiplies are 0
         else:
             s2 = s * s
             term = s2 * s2 * (4.0 * r + 1.0)
@@ -148,15 +133,13 @@ def _grid_evaluate(points, coordinates, weights, cell_start, origin, cell_size, 
                 row = (ix * ny + iy) * nz
                 start = cell_start[row + z0]
                 stop = cell_start[row + z1 + 1]
-                if want_gradient:
-                    span, sx, sy, sz = _span_value_gradient(px, py, pz, cx, cy, cz, weights, start, stop,
-                                                            inv_sigma, kernel_code)
-                    gx += sx
-                    gy += sy
-                    gz += sz
-                else:
-                    span = _span_value(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code)
+                # the same sums with and without the gradient (a value-only loop is faster but rounds
+                # differently): a value query and a gradient query answer the same distance bit for bit
+                span, sx, sy, sz = _span_sums(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code)
                 value += span
+                gx += sx
+                gy += sy
+                gz += sz
         values[q] = value
         if want_gradient:
             gradients[q, 0] = gx
