@@ -15,6 +15,9 @@ Measures, on the same points in the same run:
   overshoot against Open3D;
 - FLOPs per point of the network against the measured fp32 GEMM rate.
 
+Value and gradient (in process, Open3D and HTTP) are the best of two runs; the HTTP server is warmed
+(``POST .../warm``: its certificates built) before anything is timed, so no background build shares the cores.
+
 Point sets: (a) uniform in the mesh's bounding box padded by 10% of its
 size, (b) near the surface: area-uniform surface samples plus N(0, 0.01^2)
 noise in normalised units. Needs open3d (pip install open3d-cpu; on Debian
@@ -149,6 +152,10 @@ class HttpBench:
 
         self.client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=600)
 
+    def warm(self) -> None:
+        """Load the model and wait for its certificates: a build running beside a timed request steals its cores."""
+        self.client.post("/v1/models/model/warm", params={"wait_s": 600}).raise_for_status()
+
     def query(self, name: str, rows: np.ndarray, request_rows: int = 250_000, **params) -> dict:
         parts = []
         for start in range(0, len(rows), request_rows):
@@ -237,10 +244,10 @@ def main(argv=None) -> int:
     cover, t_cover = timed(model.zero_set_cover)
     report["cover"] = dict(cover.describe(), wall=t_cover)
     for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
-        ours, t_value = timed(model.value, points)
-        theirs, t_o3d = timed(scene.compute_signed_distance, Tensor(points32))
+        ours, t_value = timed(model.value, points, repeat=2)
+        theirs, t_o3d = timed(scene.compute_signed_distance, Tensor(points32), repeat=2)
         theirs = theirs.numpy()
-        (_, _), t_grad = timed(model.gradient, points)
+        (_, _), t_grad = timed(model.gradient, points, repeat=2)
         report[label] = dict(value=rate(len(points), t_value), gradient=rate(len(points), t_grad),
                              o3d_sdf=rate(len(points), t_o3d))
         agree = np.mean(np.sign(ours) == np.sign(theirs))
@@ -317,10 +324,11 @@ def main(argv=None) -> int:
     if not args.no_http:
         server = HttpBench(args.bundle, args.threads, args.chunk_points)
         try:
+            server.warm()
             server.query("value", near32[:20000])
             server.query("raycast", np.hstack([origins[:100], units[:100]]))
             for name, data in (("value", uniform32), ("value_near", near32), ("gradient", near32)):
-                _, seconds = timed(server.query, name.replace("_near", ""), data)
+                _, seconds = timed(server.query, name.replace("_near", ""), data, repeat=2)
                 http[name] = rate(len(data), seconds)
             server.infer_v2(near32[:20000], ("distance",))
             v2_value, seconds = timed(server.infer_v2, near32, ("distance",))
