@@ -47,6 +47,10 @@ def serve_main(argv: list[str]) -> int:
     if problem:
         print(f"lipsdf serve: error: {problem}", file=sys.stderr)
         return EXIT_FAILED
+    from lipsdf.service.allocator import tune_malloc  # noqa: PLC0415
+
+    # before any thread exists: arenas are made per thread as they start allocating
+    tune_malloc(settings.malloc_arena_max, settings.malloc_mmap_threshold_bytes)
     import uvicorn  # noqa: PLC0415
 
     from lipsdf.service.api import create_app  # noqa: PLC0415

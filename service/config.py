@@ -79,6 +79,12 @@ class Settings(BaseSettings):
     max_bundle_bytes: int = Field(512 * 1024 * 1024, ge=1024,
                                   description="Largest uncompressed bundle accepted from an upload.")
     max_loaded_models: int = Field(4, ge=1, description="Models kept loaded in memory (least recently used evicted).")
+    malloc_arena_max: int = Field(2, ge=0, description="glibc malloc arenas of the server process (0: glibc's "
+                                                       "default, 8 per core); few arenas bound fragmentation.")
+    malloc_mmap_threshold_bytes: int = Field(1024 * 1024, ge=0, le=32 * 1024 * 1024,
+                                             description="Blocks this large or larger are mapped by glibc and given "
+                                                         "back to the system when freed; a fixed value stops glibc "
+                                                         "from raising it (0: glibc's dynamic threshold).")
     log_level: str = Field("info", description="uvicorn log level.")
     log_format: Literal["json", "text"] = Field("json", description="Logs as one JSON object per line, or plain text.")
     # --- security and connections (docs/deploy.md) ---
