@@ -6,8 +6,8 @@ For each bundle, the weights are read back from its ONNX graph (the previous exp
 padded input, one for the last layer, a Sub after every product) and written again with today's
 ``lipsdf.worker.export.build_onnx`` (first layer on 3 input columns, last layer folded into the head, each
 ``z - h B`` one accumulating Gemm, 3 gradient columns). Both run on one onnxruntime thread in chunks of
-``--rows`` points near the origin's surface scale (uniform in [-1, 1]^3, normalised), value-only graph (as the
-service derives it) and value + gradient; the largest differences between the two graphs are reported.
+``--rows`` points uniform in [-1, 1]^3 (normalised), the value-only graph (as the service derives it) and value +
+gradient; the largest differences between the two graphs' answers are reported.
 A markdown table goes to stdout.
 """
 

@@ -16,7 +16,7 @@ sweep's last step computes only the 3 gradient columns it outputs. For 6 x 64
 that is 10 full products a value instead of 12 and 20 a gradient instead of
 23 (bench/results/query.md, session 8).
 
-Each W is stored once (with t); A and B are graph nodes over initializers only,
+Each W is stored once (with t); A and -B are graph nodes over initializers only,
 folded into constants by onnxruntime when a session loads the graph, so the
 file holds about 4 bytes per parameter and runs as fast as with A and B stored.
 
