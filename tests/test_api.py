@@ -126,6 +126,9 @@ def test_listing_and_manifest(api, store):
 @pytest.mark.parametrize("query", sorted(QUERIES))
 def test_json_and_binary_agree(api, query):
     arrays, rows, options = QUERIES[query]
+    # certificates built first: one finishing between the requests would move a ray hit or a sweep's contact
+    # within the tolerance, and the answers are compared exactly
+    assert api.post("/v1/models/bumpy/warm", params={"wait_s": 60}).status_code == 200
     as_json = api.post(f"/v1/models/bumpy/{query}", json=json_body(arrays, options))
     assert as_json.status_code == 200, as_json.text
     binary = api.post(f"/v1/models/bumpy/{query}", content=npy_bytes(rows), headers=NPY_NPZ, params=options)

@@ -66,6 +66,9 @@ def binary_query(http, query, rows, model="bumpy", **params):
 
 @pytest.mark.parametrize("query", sorted(ROWS))
 def test_every_query_json_and_binary(http, query):
+    # certificates built first: one finishing between the two requests would move a ray hit or a sweep's
+    # contact within the tolerance, and the answers are compared exactly
+    assert http.post("/v1/models/bumpy/warm", params={"wait_s": 60}).status_code == 200
     binary = binary_query(http, query, ROWS[query])
     body = {name: array.tolist() for name, array in ARRAYS[query].items()}
     as_json = http.post(f"/v1/models/bumpy/{query}", json=body)

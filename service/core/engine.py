@@ -736,7 +736,8 @@ class SdfModel:
             landed = np.abs(new_value[accept]) <= tol
             hit[rays[landed]] = True
             active[rays[landed]] = False
-        return hit, t, o + t[:, None] * u
+        with np.errstate(invalid="ignore"):  # a miss may end at t = inf: its point (inf * 0 = NaN) is not used
+            return hit, t, o + t[:, None] * u
 
     def _bisect_crossing(self, o, u, t_near, t_far, start_sign):
         """Shrink brackets [t_near, t_far] around a sign change; return the near end (never beyond it)."""
