@@ -53,8 +53,10 @@ def test_a_fixed_mmap_threshold_gives_freed_arrays_back_to_the_system():
 
 @glibc_only
 def test_tune_malloc_reports_what_glibc_accepted():
-    assert tune_malloc(0, 0) == {}
-    assert tune_malloc(4, 1 << 20) == {"arena_max": 4, "mmap_threshold_bytes": 1 << 20}
+    """In a subprocess: the settings last for the whole process, and this one runs the rest of the suite."""
+    script = "from lipsdf.service.allocator import tune_malloc; print(tune_malloc(0, 0), tune_malloc(4, 1 << 20))"
+    answer = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout
+    assert answer.split() == ["{}", "{'arena_max':", "4,", "'mmap_threshold_bytes':", "1048576}"]
 
 
 def test_out_of_range_settings_are_refused():

@@ -109,9 +109,7 @@ def build_onnx(arrays: dict) -> bytes:
     head = arrays["head"].astype(np.float32)
     layer_count = len(arrays["weights"])
     graph = _Graph()
-    padded = graph.op1("Pad", [ONNX_INPUT, graph.const("pads", np.array([0, 0, 0, width - 3], dtype=np.int64))],
-                       "padded")
-    z = padded
+    z = graph.op1("Pad", [ONNX_INPUT, graph.const("pads", np.array([0, 0, 0, width - 3], dtype=np.int64))], "padded")
     value = None
     saved = []
     for index, (weight, bias, t) in enumerate(zip(arrays["weights"], arrays["biases"], arrays["normalisers"])):
@@ -141,16 +139,18 @@ def build_onnx(arrays: dict) -> bytes:
             value = graph.op1("Gemm", [hidden, head_B, partial], "value_sum")
         else:
             z = graph.op1("Gemm", [hidden, negated, z], f"z{index}")  # z - h B, accumulated in place
-        saved.append((scaled, negated, active, in_order, t[:, None].astype(np.float32) * weight.astype(np.float32)))
+        saved.append((scaled, negated, active, in_order))
     graph.nodes.append(helper.make_node("Identity", [value], [ONNX_VALUE]))
     # The backward sweep starts from the (constant) head vector; the last layer's product g A^T is then a
     # constant too and needs no matmul. Only 3 coordinates of the first layer's result are an output.
     grad = None
     for index in reversed(range(layer_count)):
-        scaled, negated, active, in_order, scaled_array = saved[index]
+        scaled, negated, active, in_order = saved[index]
         if index == 0:
             negated = _first_columns(graph, negated, 3)
         if grad is None:
+            scaled_array = (arrays["normalisers"][index][:, None].astype(np.float32)
+                            * arrays["weights"][index].astype(np.float32))
             masked = graph.op1("Mul", [active, graph.const("head_A", (scaled_array @ head).astype(np.float32))])
             base = graph.const("head_row", head[None, :3] if index == 0 else head[None, :])
         else:
