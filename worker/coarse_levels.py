@@ -101,12 +101,11 @@ def residual_field(network_field: detail_fit.FieldFunction, levels: list[CoarseL
     return field
 
 
-def levels_detail(levels: list[CoarseLevel], finest: tuple[np.ndarray, np.ndarray, float, str] | None = None
+def levels_detail(levels: list[CoarseLevel], finest: list[tuple[np.ndarray, np.ndarray, float, str]] | None = None
                   ) -> MultilevelDetail:
-    """The levels (and optionally the finest: centers, weights, sigma, kernel) as one MultilevelDetail."""
+    """The levels (and optionally the finest level's parts: centers, weights, sigma, kernel) as one MultilevelDetail."""
     parts = [(level.centers, level.weights, level.sigma, level.kernel) for level in levels]
-    if finest is not None:
-        parts.append(finest)
+    parts += finest or []
     return MultilevelDetail(np.concatenate([np.asarray(c, np.float32).reshape(-1, 3) for c, _, _, _ in parts]),
                             np.concatenate([np.asarray(w, np.float32).reshape(-1) for _, w, _, _ in parts]),
                             [Level(sigma, kernel, len(w)) for _, w, sigma, kernel in parts])

@@ -147,14 +147,12 @@ def _phi(r, kernel_code):
 
 
 @numba.njit(parallel=True, cache=True)
-def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diagonal, upper, fill, indptr,
-               indices, data):
-    """Row i of A: the centres in the 27 cells around centre i's, those within sigma (j >= i only if ``upper``).
+def _grid_rows(centers, cells, order, cell_start, dims, sigmas, inv_sigmas, kernel_code, diagonal, upper, fill,
+               indptr, indices, data):
+    """Row i of A: the centres j in the 27 cells around centre i's within sigmas[j] (j >= i only if ``upper``).
 
     With ``fill`` False only counts them into ``indptr[i + 1]``.
     """
-    sigma2 = sigma * sigma
-    inv_sigma = 1.0 / sigma
     for i in numba.prange(centers.shape[0]):
         cx, cy, cz = cells[i, 0], cells[i, 1], cells[i, 2]
         slot = indptr[i] if fill else 0
@@ -170,10 +168,11 @@ def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diag
                     dy = centers[i, 1] - centers[j, 1]
                     dz = centers[i, 2] - centers[j, 2]
                     d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < sigma2:
+                    if d2 < sigmas[j] * sigmas[j]:
                         if fill:
                             indices[slot + count] = j
-                            data[slot + count] = diagonal if j == i else _phi(math.sqrt(d2) * inv_sigma, kernel_code)
+                            data[slot + count] = diagonal if j == i else _phi(math.sqrt(d2) * inv_sigmas[j],
+                                                                              kernel_code)
                         count += 1
         if not fill:
             indptr[i + 1] = count
@@ -183,8 +182,13 @@ def _grid_rows(centers, cells, order, cell_start, dims, sigma, kernel_code, diag
 MAX_MATRIX_GRID_CELLS = 1 << 24
 
 
-def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = False) -> scipy.sparse.csr_matrix:
+def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = False,
+               column_sigmas: np.ndarray | None = None) -> scipy.sparse.csr_matrix:
     """The sparse SPD interpolation matrix ``A_ij = phi(|x_i - x_j| / sigma)`` (or its upper triangle).
+
+    With ``column_sigmas`` each basis function keeps its own support,
+    ``A_ij = phi(|x_i - x_j| / sigma_j)`` (every ``sigma_j <= sigma``): no longer
+    symmetric, so ``upper`` is refused.
 
     Built on all cores from a uniform grid of cells of side sigma (or more
     when the box would need over MAX_MATRIX_GRID_CELLS cells): one pass
@@ -204,6 +208,13 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = 
     """
     centers = np.ascontiguousarray(centers, dtype=np.float64)
     count = len(centers)
+    if column_sigmas is None:
+        sigmas = np.full(count, float(sigma))
+    else:
+        sigmas = np.ascontiguousarray(column_sigmas, dtype=np.float64).ravel()
+        if upper or sigmas.shape != (count,) or not (sigmas.max(initial=0.0) <= sigma
+                                                      and sigmas.min(initial=1.0) > 0.0):
+            raise ValueError("column_sigmas: one positive radius <= sigma per centre, and no upper triangle")
     low = centers.min(axis=0)
     extent = centers.max(axis=0) - low
     cell = max(sigma, float(np.prod(extent + sigma)) ** (1.0 / 3.0) / MAX_MATRIX_GRID_CELLS ** (1.0 / 3.0))
@@ -216,14 +227,16 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = 
     diagonal = float(phi(0.0, kernel))
     indptr = np.zeros(count + 1, dtype=np.int64)
     empty_i, empty_f = np.empty(0, dtype=np.int64), np.empty(0)
-    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, upper, False, indptr, empty_i,
-               empty_f)
+    inverse = 1.0 / sigmas
+    _grid_rows(centers, cells, order, cell_start, dims, sigmas, inverse, code, diagonal, upper, False, indptr,
+               empty_i, empty_f)
     np.cumsum(indptr, out=indptr)
     # 32-bit indices where they fit: the product streams a third less memory
     index_type = np.int32 if indptr[-1] < np.iinfo(np.int32).max else np.int64
     indices = np.empty(indptr[-1], dtype=index_type)
     data = np.empty(indptr[-1], dtype=np.float64)
-    _grid_rows(centers, cells, order, cell_start, dims, sigma, code, diagonal, upper, True, indptr, indices, data)
+    _grid_rows(centers, cells, order, cell_start, dims, sigmas, inverse, code, diagonal, upper, True, indptr,
+               indices, data)
     return scipy.sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=(count, count))
 
 

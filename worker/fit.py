@@ -30,6 +30,7 @@ from lipsdf.service.core.mesh_input import NormalisedMesh, load_mesh
 from lipsdf.service.core.multilevel import MultilevelDetail
 
 from . import detail as detail_fit
+from . import local_supports
 from .coarse_levels import fit_coarse_levels, levels_detail
 from .export import build_onnx, onnx_session, verify_export
 from .quality import mesh_closest_points, quality_report, signed_mesh_distance
@@ -242,14 +243,26 @@ class DetailFit:
     total_iterations: int = 0  # CG iterations of every solve (rounds, final, pruning)
     coarse_levels: list = field(default_factory=list)  # CoarseLevel, coarse first, under the finest level
     fine_distances: np.ndarray | None = None  # the placed centres' distances to the zero set of f + coarse levels
+    # the finest level's support classes, largest radius first: (sigma, count, mean neighbours, own K - 1 term);
+    # their counts split centers/weights/targets in order. One class of radius sigma without local supports.
+    fine_classes: list = field(default_factory=list)
+    local_supports: dict | None = None  # how the classes were chosen and solved, if they were tried
 
     @property
     def lipschitz_bound_fine(self) -> float:
         return self.lipschitz_bound - sum(level.record["lipschitz_term"] for level in self.coarse_levels)
 
+    def fine_parts(self) -> list[tuple[np.ndarray, np.ndarray, float, str]]:
+        """The finest level's classes as (centers, weights, sigma, kernel), largest radius first."""
+        if not self.fine_classes:
+            return [(self.centers, self.weights, self.sigma, self.kernel)]
+        bounds = np.cumsum([0] + [count for _, count, _, _ in self.fine_classes])
+        return [(self.centers[a:b], self.weights[a:b], sigma, self.kernel)
+                for (sigma, _, _, _), a, b in zip(self.fine_classes, bounds[:-1], bounds[1:])]
+
     def detail(self) -> MultilevelDetail:
         """Every level as the service evaluates it (float32 arrays), coarse first."""
-        return levels_detail(self.coarse_levels, (self.centers, self.weights, self.sigma, self.kernel))
+        return levels_detail(self.coarse_levels, self.fine_parts())
 
 
 def _within_support_rule(network_field: detail_fit.FieldFunction, points: np.ndarray, max_distance: float,
@@ -416,6 +429,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         keep = min(len(centers), max(2, int(memory_max * (1.0 - config.refine_fraction))))
     else:
         keep = min(len(centers), memory_max)
+    placed_centers, placed_distances = centers, distances
     if keep < len(centers) or planned_count > memory_max:
         chosen = np.sort(rng.choice(len(centers), size=keep, replace=False))
         thinned = {"placed": int(len(centers)), "kept": keep, "max_centers": memory_max,
@@ -512,6 +526,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             keep_going=(lambda record: record["mean_abs_F_normalised"] > config.refine_target) if targeting else None,
             limit=cap)
     zero_set = None
+    before_zero_set = len(centers)
     if zero_set_rounds:
         separation = ZERO_SET_SEPARATION * spacing
         share_cap = max(1, int(ZERO_SET_MAX_SHARE * config.centers))
@@ -539,12 +554,15 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                              on_iteration=lambda f, m: reporter.update("detail", 0.85 + 0.05 * f, m))
         total_iterations += solve.iterations
     weights = solve.weights
+    # the zero-set rounds' centres and anchors lift spurious zeros across thin parts: they keep the full support
+    from_zero_set = np.arange(len(centers)) >= before_zero_set
     pruning = None
     if config.prune > 0.0:
         keep = detail_fit.prune_mask(centers, weights, sigma, config.prune)
         if keep.sum() < 2:
             raise FitError(f"pruning threshold {config.prune} removes (almost) every centre")
         centers, network_at_centers, targets = centers[keep], network_at_centers[keep], targets[keep]
+        from_zero_set = from_zero_set[keep]
         reporter.update("detail", 0.9, f"re-solving with {len(centers)} centres")
         pruned = detail_fit.RbfSystem(centers, sigma, kernel)
         resolve = pruned.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights[keep],
@@ -555,11 +573,50 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                    "iterations": resolve.iterations, "relative_residual": resolve.relative_residual,
                    "mean_neighbours": pruned_neighbours}
         weights = resolve.weights
+    fine_classes, supports_record = [], None
+    if config.fine_neighbours > 0.0:
+        reporter.update("detail", 0.92, "local supports")
+        plan = local_supports.support_classes(
+            centers, sigma, kernel, config.fine_neighbours,
+            local_supports.distances_of(centers, placed_centers, placed_distances), config.support_scale,
+            keep_full=from_zero_set)
+        supports_record = plan.record
+        if plan.sigmas != [sigma]:
+            local_system = local_supports.LocalSupportSystem(centers, plan, kernel)
+            try:
+                local_solve = local_system.solve(-network_at_centers, tolerance=config.solver_tolerance,
+                                                 initial=weights,
+                                                 on_iteration=lambda f, m: reporter.update("detail", 0.92 + 0.03 * f, m))
+            except detail_fit.SolverError as error:
+                supports_record["kept_one_sigma"] = f"{error}: the one-sigma solve is kept"
+            else:
+                total_iterations += local_solve.iterations
+                supports_record |= {"method": "BiCGSTAB", "iterations": local_solve.iterations,
+                                    "relative_residual": local_solve.relative_residual,
+                                    "mean_neighbours_one_sigma": neighbours}
+                order = np.argsort(plan.classes, kind="stable")
+                centers, network_at_centers, targets = centers[order], network_at_centers[order], targets[order]
+                weights, solve, neighbours = local_solve.weights[order], local_solve, local_system.mean_neighbours
+                column_counts = np.bincount(local_system.matrix.indices, minlength=len(centers))
+                class_of_row = plan.classes[local_system.order]
+                fine_classes = [(class_sigma, int((plan.classes == number).sum()),
+                                 float(column_counts[class_of_row == number].mean() - 1.0), 0.0)
+                                for number, class_sigma in enumerate(plan.sigmas)]
     reporter.update("detail", 0.95, "Lipschitz bound")
     # Bound the field the service evaluates: the stored (float32 or quantised) one.
     centers32 = centers.astype(np.float32)
-    weights32 = quantise_weights(weights, [len(weights)]) if quantised else weights.astype(np.float32)
-    bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel)
+    class_counts = [count for _, count, _, _ in fine_classes] or [len(weights)]
+    weights32 = quantise_weights(weights, class_counts) if quantised else weights.astype(np.float32)
+    if fine_classes:
+        classes = np.repeat(np.arange(len(fine_classes)), class_counts)
+        sigmas = [class_sigma for class_sigma, _, _, _ in fine_classes]
+        bound = 1.0 + local_supports.joint_lipschitz_term(centers32, weights32, classes, sigmas, kernel)
+        fine_classes = [(class_sigma, count, mean, detail_fit.lipschitz_bound(
+                            centers32[classes == number], weights32[classes == number], class_sigma, kernel) - 1.0)
+                        for number, (class_sigma, count, mean, _) in enumerate(fine_classes)]
+        supports_record["lipschitz_term_joint"] = bound - 1.0
+    else:
+        bound = detail_fit.lipschitz_bound(centers32, weights32, sigma, kernel)
     bound += sum(level.record["lipschitz_term"] for level in coarse.levels)
 
     return DetailFit(centers=centers32, weights=weights32, targets=targets, sigma=sigma, sigma_rule=sigma_rule,
@@ -568,7 +625,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
                      pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set,
                      total_iterations=total_iterations, coarse_levels=coarse.levels,
-                     fine_distances=distances)
+                     fine_distances=distances, fine_classes=fine_classes, local_supports=supports_record)
 
 
 def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np.ndarray | None,
@@ -714,9 +771,15 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     levels = [{key: level.record[key] for key in ("sigma_normalised", "kernel", "count", "mean_neighbours",
                                                    "lipschitz_term")} | {"role": "coarse"}
               for level in detail_result.coarse_levels]
-    levels.append({"sigma_normalised": sigma, "kernel": detail_result.kernel, "count": int(len(weights32)),
-                   "mean_neighbours": detail_result.mean_neighbours,
-                   "lipschitz_term": detail_result.lipschitz_bound_fine - 1.0, "role": "fine"})
+    if detail_result.fine_classes:
+        # the finest level's support classes, largest radius first; K is bounded jointly over them
+        levels += [{"sigma_normalised": class_sigma, "kernel": detail_result.kernel, "count": count,
+                    "mean_neighbours": mean, "lipschitz_term": term, "role": "fine"}
+                   for class_sigma, count, mean, term in detail_result.fine_classes]
+    else:
+        levels.append({"sigma_normalised": sigma, "kernel": detail_result.kernel, "count": int(len(weights32)),
+                       "mean_neighbours": detail_result.mean_neighbours,
+                       "lipschitz_term": detail_result.lipschitz_bound_fine - 1.0, "role": "fine"})
     largest_sigma = max(level["sigma_normalised"] for level in levels)
 
     reporter.update("writing", 0.0, "bundle")
@@ -783,6 +846,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                 "distance_after_coarse_levels_normalised": _distance_summary(detail_result.fine_distances),
             },
             "coarse_levels": [level.record for level in detail_result.coarse_levels],
+            "local_supports": detail_result.local_supports,
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
                        "total_iterations": detail_result.total_iterations,
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},

@@ -46,6 +46,7 @@ class FitConfig:
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
     min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
     coarse_levels: int = 0  # up to this many coarser levels under the finest, only where centres are too far from f = 0 for it (0 = the paper's one sigma)
+    fine_neighbours: float = 0.0  # finest level: supports shrink, in classes, where a centre's support holds more than about this many centres (0 = one sigma)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
@@ -109,6 +110,9 @@ class FitConfig:
         if isinstance(self.zero_set_rounds, bool) or not isinstance(self.zero_set_rounds, int) \
                 or self.zero_set_rounds < 0:
             raise ValueError(f"zero_set_rounds must be a non-negative integer, got {self.zero_set_rounds!r}")
+        if not (isinstance(self.fine_neighbours, (int, float)) and not isinstance(self.fine_neighbours, bool)
+                and (self.fine_neighbours == 0.0 or 8.0 <= self.fine_neighbours <= 1000.0)):
+            raise ValueError(f"fine_neighbours must be 0 or a number in [8, 1000], got {self.fine_neighbours!r}")
         if not (isinstance(self.refine_fraction, (int, float)) and 0.0 <= self.refine_fraction < 1.0):
             raise ValueError("refine_fraction must be in [0, 1)")
         if not (isinstance(self.refine_target, (int, float)) and not isinstance(self.refine_target, bool)
@@ -201,7 +205,7 @@ USER_OPTIONS = {
     "network_fallback": list, "network_fallback_above": float,
     "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "surface_weight": float, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
