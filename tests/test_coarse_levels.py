@@ -118,7 +118,8 @@ def test_every_bound_holds_under_dense_sampling(fits, tmp_path):
     centers = np.concatenate([level.centers for level in adaptive.coarse_levels] + [adaptive.centers])
     weights = np.concatenate([level.weights for level in adaptive.coarse_levels] + [adaptive.weights])
     levels = [(level.sigma, level.kernel, len(level.weights)) for level in adaptive.coarse_levels]
-    levels.append((adaptive.sigma, adaptive.kernel, len(adaptive.weights)))
+    # the finest level's support classes (local supports), in the order of adaptive.centers
+    levels += [(sigma, kernel, len(part)) for part, _, sigma, kernel in adaptive.fine_parts()]
     rng = np.random.default_rng(2)
     # |grad F| below the stored K on random points of the support, and below the local bounds on random balls
     points = np.concatenate([centers[rng.integers(len(centers), size=4000)] + rng.normal(scale=0.02, size=(4000, 3)),

@@ -63,6 +63,19 @@ def test_denser_centres_get_smaller_supports_with_the_target_neighbour_count():
     assert plan.record["classes"][0]["count"] == int((plan.classes == 0).sum())
 
 
+def test_only_centres_near_the_zero_set_shrink_when_an_offset_limit_is_set():
+    centers = _uneven_plane(np.random.default_rng(0))
+    distances = np.where(centers[:, 1] > 0.0, 3e-3, 1e-3)
+    plan = local_supports.support_classes(centers, SIGMA, "wendland-c2", 60.0, distances, support_scale=1.1,
+                                          max_offset=2e-3)
+    radii = np.asarray(plan.sigmas)[plan.classes]
+    dense = centers[:, 0] > 2 * SIGMA
+    assert np.all(radii[dense & (distances > 2e-3)] == SIGMA)
+    assert np.all(radii[dense & (distances < 2e-3) & (np.abs(centers[:, 1]) < 0.6 - SIGMA)
+                        & (centers[:, 1] < -SIGMA)] < SIGMA)
+    assert plan.record["kept_for_offset"] == int((distances > 2e-3).sum())
+
+
 def test_a_support_never_shrinks_below_the_reach_of_its_centre_s_distance_to_the_zero_set():
     centers = _uneven_plane(np.random.default_rng(0))
     distances = np.where(centers[:, 0] > 0.3, SIGMA / 1.1 * 0.99, 0.0)  # these centres need the full radius
@@ -172,6 +185,8 @@ def test_the_fit_shrinks_supports_where_the_refinement_made_centres_dense(fits, 
     assert radii == sorted(radii, reverse=True) and radii[0] <= single.sigma
     assert sum(count for _, count, _, _ in local.fine_classes) == len(local.weights) == len(single.weights)
     assert local.local_supports["method"] == "BiCGSTAB"
+    # the zero set was searched for strays the smaller supports could have made
+    assert local.local_supports["checks"] and local.local_supports["checks"][0]["zero_set_points"] > 1000
     assert local.local_supports["relative_residual"] <= CONFIG.solver_tolerance
     # fewer neighbours at every query point near the surface, the field as accurate
     surface = sample_surface(sphere.trimesh, 20_000, np.random.default_rng(1))
@@ -198,9 +213,16 @@ def test_the_fitted_classes_keep_every_bound(fits):
         assert np.linalg.norm(gradients, axis=1).max() <= bound + 1e-9
 
 
-def test_a_bundle_with_local_supports_answers_what_the_fit_computed(tmp_path):
+def test_a_bundle_with_local_supports_answers_what_the_fit_computed(tmp_path, monkeypatch):
     from tests.worker_fixtures import TINY, procedural_mesh
-    from lipsdf.worker.fit import fit_mesh
+    from lipsdf.worker import fit as fit_module
+
+    # the tiny network's zero set strays everywhere by more than the check's 1e-3 and the check would give
+    # every centre its full support back: this test is about how classes are stored and served
+    monkeypatch.setattr(fit_module, "LOCAL_SUPPORT_CHECKS", 0)
+    monkeypatch.setattr(fit_module, "LOCAL_SUPPORT_FLAT", 0.0)
+    monkeypatch.setattr(fit_module, "LOCAL_SUPPORT_MAX_OFFSET", np.inf)
+    fit_mesh = fit_module.fit_mesh
 
     config = TINY.replace(refine_rounds=1, refine_fraction=0.5, min_support_spacing=5.0, kernel="wendland-c2",
                           fine_neighbours=40.0, threads=1)
@@ -219,3 +241,21 @@ def test_a_bundle_with_local_supports_answers_what_the_fit_computed(tmp_path):
         # F = 0 at the surface centres (the torus has no anchors: no zero-set rounds), whichever class holds them
         assert np.abs(model.value(world)).max() <= 1e-4 * bundle.scale
         assert model.detail.finest_sigma == pytest.approx(min(level["sigma_normalised"] for level in fine))
+
+
+@pytest.mark.parametrize("value", [5.0, -1.0, True, "58", float("nan"), 2000.0])
+def test_fine_neighbours_is_validated(value):
+    from lipsdf.service.core.fit_config import config_from_options
+
+    with pytest.raises(ValueError, match="fine_neighbours"):
+        config_from_options({"fine_neighbours": value})
+
+
+def test_fine_neighbours_is_an_option_of_the_cli_and_of_fit_jobs():
+    from lipsdf.service.core.fit_config import config_from_options
+    from lipsdf.worker.fit_cli import build_parser, config_from_args
+
+    assert config_from_options({"fine_neighbours": 40}).fine_neighbours == 40.0
+    assert config_from_options({"fine_neighbours": 0}).fine_neighbours == 0.0
+    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--fine-neighbours", "45"])
+    assert config_from_args(args).fine_neighbours == 45.0

@@ -73,6 +73,17 @@ ZERO_SET_SEPARATION = 0.5
 ZERO_SET_MAX_SHARE = 0.05
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
+# Local supports: a zero-set point this far from the mesh restores the full support around it...
+LOCAL_SUPPORT_STRAY = 1e-3
+# ...in at most this many checks. Centres where |grad F| is below LOCAL_SUPPORT_FLAT keep it from the start:
+# 83% of the ogre's strays lay next to such centres (21% of all).
+LOCAL_SUPPORT_CHECKS = 2
+LOCAL_SUPPORT_FLAT = 0.5
+# Only centres at most this far from the zero set of f (+ coarse levels) shrink (normalised): off the surface
+# the detail field cancels a centre's offset over its support, so over a shorter one F overestimates the
+# distance closer to the surface (bunny, 200k box points: 0.085% overestimated with one sigma, 0.112% with
+# every centre free to shrink, 0.087% with this limit).
+LOCAL_SUPPORT_MAX_OFFSET = 3e-3
 # Fresh separating surface samples on which a trained network's mean |f| decides whether a larger one is trained.
 NETWORK_CHECK_SAMPLES = 20_000
 # Rows per onnxruntime call in the worker: the activations of 4096 rows stay
@@ -312,6 +323,34 @@ def _refinement_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunct
     }
 
 
+def _zero_set_points(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, detail, bound: float,
+                     config: FitConfig, rng: np.random.Generator):
+    """Points of F's zero set (F = network_field + detail), found by projecting ZERO_SET_STARTS starts onto it.
+
+    Half the starts lie near the surface, half anywhere in the box (those find
+    spurious components away from it).
+
+    Returns
+    -------
+    points : (k, 3) float64
+      Where the converged projections landed.
+    deviation : (k,) float64
+      Their distance to the mesh.
+    closest : (k, 3) float64
+      The mesh points nearest to them.
+    """
+    half = ZERO_SET_STARTS // 2
+    starts = np.concatenate([
+        sample_surface(mesh.trimesh, half, rng) + rng.normal(0.0, config.surface_noise, size=(half, 3)),
+        rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(ZERO_SET_STARTS - half, 3))])
+    landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, detail), starts,
+                                            tolerance=config.solver_tolerance, max_steps=120,
+                                            step_bound=_step_bound(detail, bound, under=network_field))
+    points = landed.points[landed.converged]
+    deviation, closest = mesh_closest_points(mesh.trimesh, points)
+    return points, deviation, closest
+
+
 def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
                     weights: np.ndarray, sigma: float, kernel: str, config: FitConfig, region, separation: float,
                     count: int, max_distance: float, rng: np.random.Generator):
@@ -341,15 +380,7 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
     c32, w32 = centers.astype(np.float32), weights.astype(np.float32)
     detail = DetailField(c32, w32, sigma, kernel)
     bound = detail_fit.lipschitz_bound(c32, w32, sigma, kernel)
-    half = ZERO_SET_STARTS // 2
-    starts = np.concatenate([
-        sample_surface(mesh.trimesh, half, rng) + rng.normal(0.0, config.surface_noise, size=(half, 3)),
-        rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(ZERO_SET_STARTS - half, 3))])
-    landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, detail), starts,
-                                            tolerance=config.solver_tolerance, max_steps=120,
-                                            step_bound=_step_bound(detail, bound, under=network_field))
-    stray = landed.points[landed.converged]
-    deviation, closest = mesh_closest_points(mesh.trimesh, stray)
+    stray, deviation, closest = _zero_set_points(mesh, network_field, detail, bound, config, rng)
     if region is not None:
         inside = np.all((closest >= region[0]) & (closest <= region[1]), axis=1)
         stray, deviation, closest = stray[inside], deviation[inside], closest[inside]
@@ -375,6 +406,89 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
         "max_deviation_normalised": float(deviation.max()) if len(deviation) else None,
         "dropped_far_from_zero_set": int((~near).sum()),
     }
+
+
+def _class_detail(centers: np.ndarray, weights: np.ndarray, plan: local_supports.SupportClasses, kernel: str):
+    """The support classes as one MultilevelDetail (float32, largest radius first) and their joint K."""
+    order = np.argsort(plan.classes, kind="stable")
+    c32, w32, classes = centers[order].astype(np.float32), weights[order].astype(np.float32), plan.classes[order]
+    parts = [(c32[classes == number], w32[classes == number], class_sigma, kernel)
+             for number, class_sigma in enumerate(plan.sigmas)]
+    return levels_detail([], parts), 1.0 + local_supports.joint_lipschitz_term(c32, w32, classes, plan.sigmas, kernel)
+
+
+def _local_supports(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
+                    network_at_centers: np.ndarray, weights: np.ndarray, sigma: float, kernel: str,
+                    config: FitConfig, distances: np.ndarray, keep_full: np.ndarray, rng: np.random.Generator,
+                    reporter: Reporter):
+    """The finest level in support classes (:mod:`local_supports`), solved and checked on F's zero set.
+
+    Smaller supports can leave a spurious zero of F where a wider one had
+    lifted it (measured on the ogre: zero set p99 9.7e-4 -> 5.5e-3, the strays
+    next to the most shrunk classes, where F is flat). Centres where the
+    one-sigma field's gradient is below LOCAL_SUPPORT_FLAT keep sigma, and
+    after each solve F's zero set is searched as the zero-set rounds search
+    it: centres within sigma of a
+    point farther than LOCAL_SUPPORT_STRAY from the mesh whose projection onto
+    the one-sigma field's zero set lands near the mesh (a stray the shrinking
+    made, not one both fields share) take the full radius again, and the
+    system is solved again, up to LOCAL_SUPPORT_CHECKS times.
+
+    Returns
+    -------
+    (plan, system, solve) or None
+      None when no centre's support shrinks or the solve does not converge
+      (the one-sigma solve is then kept, and the record says why).
+    record : dict
+    """
+    c32, w32 = centers.astype(np.float32), weights.astype(np.float32)
+    one_sigma = DetailField(c32, w32, sigma, kernel)
+    one_sigma_bound = detail_fit.lipschitz_bound(c32, w32, sigma, kernel)
+    # where F is flat (an open mesh's ambiguous parts) its zero set moves far for a small change of F
+    gradient = network_field(c32)[1] + one_sigma.evaluate(c32, gradient=True)[1]
+    flat = np.linalg.norm(gradient, axis=1) < LOCAL_SUPPORT_FLAT
+    full = np.asarray(keep_full, dtype=bool) | flat
+    checks, iterations = [], 0
+    for check in range(LOCAL_SUPPORT_CHECKS + 1):
+        plan = local_supports.support_classes(centers, sigma, kernel, config.fine_neighbours, distances,
+                                              config.support_scale, keep_full=full,
+                                              max_offset=LOCAL_SUPPORT_MAX_OFFSET)
+        record = plan.record | {"checks": checks, "flat": int(flat.sum())}
+        if plan.sigmas == [sigma]:
+            return None, record
+        system = local_supports.LocalSupportSystem(centers, plan, kernel)
+        try:
+            solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights,
+                                 on_iteration=lambda f, m: reporter.update("detail", 0.92 + 0.03 * f, m))
+        except detail_fit.SolverError as error:
+            return None, record | {"kept_one_sigma": f"{error}: the one-sigma solve is kept"}
+        iterations += solve.iterations
+        record |= {"method": "BiCGSTAB", "iterations": solve.iterations, "total_iterations": iterations,
+                   "relative_residual": solve.relative_residual}
+        if check == LOCAL_SUPPORT_CHECKS:
+            break
+        detail, bound = _class_detail(centers, solve.weights, plan, kernel)
+        points, deviation, _ = _zero_set_points(mesh, network_field, detail, bound, config, rng)
+        far = deviation > LOCAL_SUPPORT_STRAY
+        # only the strays the one-sigma field does not share: projected onto its zero set, they land near the mesh
+        # (|F| alone cannot tell: where the field is flat, a small |F| can lie far from its zero set)
+        landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, one_sigma), points[far],
+                                                tolerance=config.solver_tolerance, max_steps=120,
+                                                step_bound=_step_bound(one_sigma, one_sigma_bound,
+                                                                       under=network_field))
+        one_sigma_deviation = mesh_closest_points(mesh.trimesh, landed.points)[0] if far.any() else np.zeros(0)
+        stray = points[far][landed.converged & (one_sigma_deviation <= LOCAL_SUPPORT_STRAY)]
+        near = np.zeros(len(centers), dtype=bool)
+        if len(stray):
+            near[np.concatenate(cKDTree(centers).query_ball_point(stray, sigma)).astype(np.int64)] = True
+        restored = near & ~full & (plan.classes > 0)
+        checks.append({"zero_set_points": int(len(points)), "stray_points": int(far.sum()),
+                       "not_in_one_sigma_field": int(len(stray)), "restored_full_support": int(restored.sum())})
+        if not restored.any():
+            break
+        full |= restored
+        weights = solve.weights
+    return (plan, system, solve), record
 
 
 def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
@@ -576,32 +690,21 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     fine_classes, supports_record = [], None
     if config.fine_neighbours > 0.0:
         reporter.update("detail", 0.92, "local supports")
-        plan = local_supports.support_classes(
-            centers, sigma, kernel, config.fine_neighbours,
-            local_supports.distances_of(centers, placed_centers, placed_distances), config.support_scale,
-            keep_full=from_zero_set)
-        supports_record = plan.record
-        if plan.sigmas != [sigma]:
-            local_system = local_supports.LocalSupportSystem(centers, plan, kernel)
-            try:
-                local_solve = local_system.solve(-network_at_centers, tolerance=config.solver_tolerance,
-                                                 initial=weights,
-                                                 on_iteration=lambda f, m: reporter.update("detail", 0.92 + 0.03 * f, m))
-            except detail_fit.SolverError as error:
-                supports_record["kept_one_sigma"] = f"{error}: the one-sigma solve is kept"
-            else:
-                total_iterations += local_solve.iterations
-                supports_record |= {"method": "BiCGSTAB", "iterations": local_solve.iterations,
-                                    "relative_residual": local_solve.relative_residual,
-                                    "mean_neighbours_one_sigma": neighbours}
-                order = np.argsort(plan.classes, kind="stable")
-                centers, network_at_centers, targets = centers[order], network_at_centers[order], targets[order]
-                weights, solve, neighbours = local_solve.weights[order], local_solve, local_system.mean_neighbours
-                column_counts = np.bincount(local_system.matrix.indices, minlength=len(centers))
-                class_of_row = plan.classes[local_system.order]
-                fine_classes = [(class_sigma, int((plan.classes == number).sum()),
-                                 float(column_counts[class_of_row == number].mean() - 1.0), 0.0)
-                                for number, class_sigma in enumerate(plan.sigmas)]
+        local, supports_record = _local_supports(
+            mesh, network_field, centers, network_at_centers, weights, sigma, kernel, config,
+            local_supports.distances_of(centers, placed_centers, placed_distances), from_zero_set, rng, reporter)
+        if local is not None:
+            plan, local_system, local_solve = local
+            total_iterations += supports_record["total_iterations"]
+            supports_record["mean_neighbours_one_sigma"] = neighbours
+            order = np.argsort(plan.classes, kind="stable")
+            centers, network_at_centers, targets = centers[order], network_at_centers[order], targets[order]
+            weights, solve, neighbours = local_solve.weights[order], local_solve, local_system.mean_neighbours
+            column_counts = np.bincount(local_system.matrix.indices, minlength=len(centers))
+            class_of_row = plan.classes[local_system.order]
+            fine_classes = [(class_sigma, int((plan.classes == number).sum()),
+                             float(column_counts[class_of_row == number].mean() - 1.0), 0.0)
+                            for number, class_sigma in enumerate(plan.sigmas)]
     reporter.update("detail", 0.95, "Lipschitz bound")
     # Bound the field the service evaluates: the stored (float32 or quantised) one.
     centers32 = centers.astype(np.float32)

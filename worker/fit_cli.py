@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--coarse-levels", type=int,
                         help="up to this many coarser detail levels where centres are too far from f = 0 for the "
                              "finest support (default preset 3; 0 = the paper's single sigma)")
+    parser.add_argument("--fine-neighbours", type=float,
+                        help="finest level: supports shrink, in classes, where a centre's support holds more than "
+                             "about this many centres (default preset 52; 0 = one sigma)")
     parser.add_argument("--surface-weight", type=float,
                         help="weight (x the hinge weight) of mean |f| on the mesh's separating surface in the "
                              "training loss: pulls f's zero set onto the mesh (0 = off, the presets' value)")
@@ -159,6 +162,14 @@ def summary_lines(manifest: dict) -> list[str]:
                      f"neighbours each) for {level['far_centers']} centres farther than {_fmt(level['reach_normalised'])} "
                      f"from the zero set; max distance {_fmt(level['max_distance_before_normalised'])} -> "
                      f"{_fmt(level['max_distance_after_normalised'])}, {level['iterations']} CG iterations"))
+    supports = fit.get("local_supports")
+    if supports and supports.get("method"):
+        classes = ", ".join(f"{c['count']} at {_fmt(c['sigma_normalised'], 4)}" for c in supports["classes"])
+        rows.append(("local supports", f"{classes}; {_fmt(supports['mean_neighbours_one_sigma'])} -> "
+                                       f"{_fmt(detail['mean_neighbours'])} neighbours each, {supports['iterations']} "
+                                       f"BiCGSTAB iterations, {len(supports['checks'])} zero-set checks"))
+    elif supports and supports.get("kept_one_sigma"):
+        rows.append(("local supports", supports["kept_one_sigma"]))
     if "distance_after_coarse_levels_normalised" in fit["projection"] and fit.get("coarse_levels"):
         rows.append(("distance under the finest", ", ".join(
             f"{k} {_fmt(v)}" for k, v in fit["projection"]["distance_after_coarse_levels_normalised"].items())))

@@ -60,7 +60,8 @@ class SupportClasses:
 
 
 def support_classes(centers: np.ndarray, sigma: float, kernel: str, target: float, distances: np.ndarray,
-                    support_scale: float, keep_full: np.ndarray | None = None) -> SupportClasses:
+                    support_scale: float, keep_full: np.ndarray | None = None,
+                    max_offset: float = np.inf) -> SupportClasses:
     """Assign each centre the class whose support holds about ``target`` neighbours.
 
     Parameters
@@ -76,6 +77,11 @@ def support_classes(centers: np.ndarray, sigma: float, kernel: str, target: floa
       class never shrinks a support below ``support_scale`` times it).
     keep_full : (n,) bool, optional
       Centres that keep the radius sigma whatever their neighbourhood.
+    max_offset : float, optional
+      Only centres at most this far from the zero set may shrink: off the
+      surface the detail field cancels a centre's offset over its support,
+      and over a shorter one F overestimates the distance by up to that offset
+      closer to the surface.
 
     Returns
     -------
@@ -93,6 +99,8 @@ def support_classes(centers: np.ndarray, sigma: float, kernel: str, target: floa
     steps = np.clip(np.minimum(wanted, reach), 0, MAX_CLASSES - 1).astype(np.int64)
     if keep_full is not None:
         steps[np.asarray(keep_full, dtype=bool)] = 0
+    offset = np.asarray(distances, dtype=np.float64) > max_offset
+    steps[offset] = 0
     # only the radii some centre takes, numbered from the largest
     used, classes = np.unique(steps, return_inverse=True)
     classes = classes.astype(np.int64)
@@ -101,7 +109,9 @@ def support_classes(centers: np.ndarray, sigma: float, kernel: str, target: floa
               "classes": [{"sigma_normalised": s, "count": int((classes == c).sum())} for c, s in enumerate(sigmas)],
               "neighbours_at_one_sigma": float(counts.mean() - 1.0),
               "limited_by_distance": int((reach < wanted).sum()),
-              "kept_full": 0 if keep_full is None else int(np.count_nonzero(keep_full))}
+              "kept_full": 0 if keep_full is None else int(np.count_nonzero(keep_full)),
+              "max_offset_normalised": None if max_offset == np.inf else max_offset,
+              "kept_for_offset": int(offset.sum())}
     return SupportClasses(classes, sigmas, record)
 
 
