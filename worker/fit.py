@@ -472,12 +472,14 @@ def _local_supports(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
         far = deviation > LOCAL_SUPPORT_STRAY
         # only the strays the one-sigma field does not share: projected onto its zero set, they land near the mesh
         # (|F| alone cannot tell: where the field is flat, a small |F| can lie far from its zero set)
-        landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, one_sigma), points[far],
-                                                tolerance=config.solver_tolerance, max_steps=120,
-                                                step_bound=_step_bound(one_sigma, one_sigma_bound,
-                                                                       under=network_field))
-        one_sigma_deviation = mesh_closest_points(mesh.trimesh, landed.points)[0] if far.any() else np.zeros(0)
-        stray = points[far][landed.converged & (one_sigma_deviation <= LOCAL_SUPPORT_STRAY)]
+        stray = np.zeros((0, 3))
+        if far.any():
+            landed = detail_fit.project_to_zero_set(detail_fit.plus_detail(network_field, one_sigma), points[far],
+                                                    tolerance=config.solver_tolerance, max_steps=120,
+                                                    step_bound=_step_bound(one_sigma, one_sigma_bound,
+                                                                           under=network_field))
+            one_sigma_deviation = mesh_closest_points(mesh.trimesh, landed.points)[0]
+            stray = points[far][landed.converged & (one_sigma_deviation <= LOCAL_SUPPORT_STRAY)]
         near = np.zeros(len(centers), dtype=bool)
         if len(stray):
             near[np.concatenate(cKDTree(centers).query_ball_point(stray, sigma)).astype(np.int64)] = True
