@@ -72,8 +72,13 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         "distance_max": fit["projection"]["distance_normalised"]["max"],
         "distance_p99": fit["projection"]["distance_normalised"]["p99"],
         "sigma": detail.get("fine_sigma_normalised", detail["sigma_normalised"]), "sigma_rule": detail["sigma_rule"],
-        "sigma_max": detail["sigma_normalised"], "coarse_levels": len(levels) - 1 if levels else 0,
-        "coarse_centres": sum(level["count"] for level in levels[:-1]),
+        "sigma_max": detail["sigma_normalised"],
+        # levels without a role are older bundles' (coarse first, the finest last)
+        "coarse_levels": sum(1 for number, level in enumerate(levels)
+                             if level.get("role", "fine" if number == len(levels) - 1 else "coarse") == "coarse"),
+        "coarse_centres": sum(level["count"] for number, level in enumerate(levels)
+                              if level.get("role", "fine" if number == len(levels) - 1 else "coarse") == "coarse"),
+        "fine_classes": sum(1 for level in levels if level.get("role") == "fine") or 1,
         "neighbours": detail["mean_neighbours"], "centres": detail["count"],
         "neighbours_near_surface": quality.get("neighbours_near_surface"),
         "overestimation": (quality.get("overestimation") or {}).get("fraction"),

@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "finest support (default preset 3; 0 = the paper's single sigma)")
     parser.add_argument("--fine-neighbours", type=float,
                         help="finest level: supports shrink, in classes, where a centre's support holds more than "
-                             "about this many centres (default preset 52; 0 = one sigma)")
+                             "about this many centres (e.g. 52; 0 = one sigma, the presets')")
     parser.add_argument("--surface-weight", type=float,
                         help="weight (x the hinge weight) of mean |f| on the mesh's separating surface in the "
                              "training loss: pulls f's zero set onto the mesh (0 = off, the presets' value)")
