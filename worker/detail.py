@@ -406,13 +406,18 @@ class Solve:
     relative_residual: float
 
 
+# Krylov methods solve_weights can use: CG for the SPD systems, BiCGSTAB for non-symmetric ones (local supports).
+KRYLOV_METHODS = {"CG": scipy.sparse.linalg.cg, "BiCGSTAB": scipy.sparse.linalg.bicgstab}
+
+
 def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_iterations: int | None = None,
                   preconditioner=None, initial: np.ndarray | None = None,
-                  on_iteration: Progress | None = None) -> Solve:
-    """Conjugate gradients on ``A w = rhs`` with an explicitly checked residual.
+                  on_iteration: Progress | None = None, method: str = "CG") -> Solve:
+    """Conjugate gradients (or ``method``) on ``A w = rhs`` with an explicitly checked residual.
 
     ``matrix`` is a sparse SPD matrix or a LinearOperator such as
-    :func:`symmetric_operator` (what :class:`RbfSystem` passes).
+    :func:`symmetric_operator` (what :class:`RbfSystem` passes); with
+    ``method="BiCGSTAB"`` it need not be symmetric.
 
     ``preconditioner`` (an SPD operator, e.g. :func:`block_jacobi`) and an
     ``initial`` guess (e.g. the previous solution padded with zeros) only change
@@ -434,13 +439,14 @@ def solve_weights(matrix, rhs: np.ndarray, *, tolerance: float = 1e-6, max_itera
         nonlocal iterations
         iterations += 1
         if on_iteration is not None and iterations % 10 == 0:
-            on_iteration(min(1.0, iterations / limit), f"CG iteration {iterations}")
+            on_iteration(min(1.0, iterations / limit), f"{method} iteration {iterations}")
 
-    weights, _ = scipy.sparse.linalg.cg(matrix, rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
+    weights, _ = KRYLOV_METHODS[method](matrix, rhs, x0=initial, rtol=tolerance * 0.5, atol=0.0, maxiter=limit,
                                         M=preconditioner, callback=count)
     relative = float(np.linalg.norm(matrix @ weights - rhs) / norm)
     if not relative <= tolerance:
-        raise SolverError(f"conjugate gradients reached relative residual {relative:.2e} > {tolerance:.0e} "
+        name = "conjugate gradients" if method == "CG" else method
+        raise SolverError(f"{name} reached relative residual {relative:.2e} > {tolerance:.0e} "
                           f"after {iterations} iterations")
     return Solve(weights, iterations, relative)
 

@@ -185,29 +185,13 @@ class LocalSupportSystem:
         detail.SolverError
           If the checked residual exceeds ``tolerance``.
         """
-        rhs = np.asarray(rhs, dtype=np.float64)[self.order]
-        norm = float(np.linalg.norm(rhs))
-        if norm == 0.0:
-            return detail_fit.Solve(np.zeros_like(rhs), 0, 0.0)
         start = None if initial is None else np.asarray(initial, dtype=np.float64)[self.order]
-        limit = max(1000, 10 * int(np.sqrt(len(rhs))))
-        iterations = 0
-
-        def count(_):
-            nonlocal iterations
-            iterations += 1
-            if on_iteration is not None and iterations % 10 == 0:
-                on_iteration(min(1.0, iterations / limit), f"BiCGSTAB iteration {iterations}")
-
-        solution, _ = scipy.sparse.linalg.bicgstab(self.operator, rhs, x0=start, rtol=tolerance * 0.5, atol=0.0,
-                                                   maxiter=limit, M=self.preconditioner, callback=count)
-        relative = float(np.linalg.norm(self.operator @ solution - rhs) / norm)
-        if not relative <= tolerance:
-            raise detail_fit.SolverError(f"BiCGSTAB reached relative residual {relative:.2e} > {tolerance:.0e} "
-                                         f"after {iterations} iterations")
-        weights = np.empty_like(solution)
-        weights[self.order] = solution
-        return detail_fit.Solve(weights, iterations, relative)
+        solve = detail_fit.solve_weights(self.operator, np.asarray(rhs, dtype=np.float64)[self.order],
+                                         tolerance=tolerance, initial=start, preconditioner=self.preconditioner,
+                                         on_iteration=on_iteration, method="BiCGSTAB")
+        weights = np.empty_like(solve.weights)
+        weights[self.order] = solve.weights
+        return detail_fit.Solve(weights, solve.iterations, solve.relative_residual)
 
 
 def joint_lipschitz_term(centers: np.ndarray, weights: np.ndarray, classes: np.ndarray, sigmas: list,
