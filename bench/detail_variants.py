@@ -6,7 +6,10 @@
 Each BUNDLE:MESH pairs a bundle directory with a mesh of ../shared/meshes. The network is read from the bundle
 and kept; the detail field is fitted again with the preset plus each variant (same seed), then measured with
 the fit's quality report. Training is the costly part of a fit, so this isolates what a detail-field setting
-buys in a fraction of the time. Prints one JSON line per (bundle, variant) and writes a table.
+buys in a fraction of the time. Prints one JSON line per (bundle, variant) and writes a table. With ``--save
+DIR`` each refitted field is also written as a bundle, DIR/<bundle>-<variant number>, on the source bundle's
+network and manifest (its detail section and K replaced; quality figures are the source's), for
+bench/compare_queries.py to time against the source.
 Normalised units (longest bbox side = 2).
 """
 
@@ -22,19 +25,34 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.bundle import read_bundle, write_bundle  # noqa: E402
 from lipsdf.service.core.engine import build_value_only_network  # noqa: E402
 from lipsdf.service.core.fit_config import preset  # noqa: E402
 from lipsdf.service.core.mesh_input import load_mesh  # noqa: E402
 from lipsdf.worker import detail as detail_fit  # noqa: E402
 from lipsdf.worker.export import onnx_session  # noqa: E402
-from lipsdf.worker.fit import Reporter, _onnx_field, _step_bound, fit_detail_field  # noqa: E402
+from lipsdf.worker.fit import Reporter, _onnx_field, _step_bound, bundle_levels, fit_detail_field  # noqa: E402
 from lipsdf.worker.quality import quality_report  # noqa: E402
 
 
-def measure(bundle_dir: Path, mesh_name: str, preset_name: str, variant: dict) -> dict:
+def save_refitted(source, fit, destination: Path) -> None:
+    """The source bundle with its detail field replaced by ``fit`` (no preview, no stale quality claims)."""
+    centers, weights, levels = bundle_levels(fit)
+    manifest = {key: value for key, value in source.manifest.items() if key not in ("format_version", "quality")}
+    detail = {key: value for key, value in manifest["detail"].items()
+              if key not in ("sha256", "file", "bytes", "encoding", "count", "bytes_per_center")}
+    largest = max(level["sigma_normalised"] for level in levels)
+    detail.update(kernel=fit.kernel, levels=levels, sigma_normalised=largest, sigma_world=largest * source.scale,
+                  fine_sigma_normalised=fit.sigma, mean_neighbours=fit.mean_neighbours)
+    manifest.update(detail=detail, lipschitz_bound=fit.lipschitz_bound,
+                    name=destination.name, quality={"note": f"detail refitted on {source.path}"})
+    write_bundle(destination, manifest, source.network, centers, weights)
+
+
+def measure(bundle_dir: Path, mesh_name: str, preset_name: str, variant: dict, save: Path | None = None) -> dict:
     mesh = load_mesh(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj")
-    network = read_bundle(bundle_dir).network
+    source = read_bundle(bundle_dir)
+    network = source.network
     field = _onnx_field(onnx_session(network, threads=2), onnx_session(build_value_only_network(network), threads=2))
     config = preset(preset_name).replace(**variant)
     rng = np.random.default_rng(config.seed)
@@ -45,6 +63,8 @@ def measure(bundle_dir: Path, mesh_name: str, preset_name: str, variant: dict) -
     quality = quality_report(mesh.trimesh, detail_fit.plus_detail(field, detail), field, detail,
                              _step_bound(detail, fit.lipschitz_bound), rng, samples=config.quality_samples,
                              tolerance=config.solver_tolerance)
+    if save is not None:
+        save_refitted(source, fit, save)
     rounds = (fit.zero_set_refinement or {}).get("added", [])
     return {
         "bundle": str(bundle_dir), "mesh": mesh_name, "variant": variant, "detail_s": detail_s,
@@ -81,12 +101,14 @@ def main(argv=None) -> int:
     parser.add_argument("--variant", action="append", type=json.loads, default=[],
                         help="JSON object of config changes; repeat (default: the preset alone)")
     parser.add_argument("--output", type=Path, default=ROOT / "bench" / "results" / "detail-variants.md")
+    parser.add_argument("--save", type=Path, help="also write each refitted field as a bundle under this folder")
     args = parser.parse_args(argv)
     rows = []
     for item in args.bundles:
         bundle_dir, mesh_name = item.rsplit(":", 1)
-        for variant in args.variant or [{}]:
-            rows.append(measure(Path(bundle_dir), mesh_name, args.preset, variant))
+        for number, variant in enumerate(args.variant or [{}]):
+            save = None if args.save is None else args.save / f"{Path(bundle_dir).name}-{number}"
+            rows.append(measure(Path(bundle_dir), mesh_name, args.preset, variant, save))
             print(json.dumps(rows[-1]), flush=True)
             report(rows, args.preset, args.output)
     return 0

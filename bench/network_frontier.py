@@ -77,7 +77,8 @@ def throughput(bundle_dir: Path, mesh_path: Path, executor, points: int, rng) ->
 
 def run(mesh: str, width: int, depth: int, preset_name: str, out: Path, executor, points: int) -> dict:
     destination = out / f"{mesh}-{preset_name}-{width}x{depth}"
-    config = preset(preset_name).replace(width=width, layers=depth, preview=False)
+    # the size asked for is the size measured: no fallback to a larger network
+    config = preset(preset_name).replace(width=width, layers=depth, network_fallback=(), preview=False)
     started = time.perf_counter()
     fit_file(SHARED_MESHES / f"{mesh}.obj", destination, config, reporter=Reporter())
     wall = time.perf_counter() - started

@@ -790,6 +790,34 @@ def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np
                                      "kept": {"width": trained.width, "layers": trained.layers}}
 
 
+def bundle_levels(detail_result: DetailFit) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Every level's centres and weights, coarse first, in the bundle's order, and the manifest's level records.
+
+    Returns
+    -------
+    centers : (N, 3) float32
+    weights : (N,) float32
+    levels : list of dict
+      One manifest record per level (``sigma_normalised``, ``kernel``, ``count``, ``mean_neighbours``,
+      ``lipschitz_term``, ``role``); the finest level's support classes, if any, largest radius first.
+    """
+    centers = np.concatenate([level.centers for level in detail_result.coarse_levels] + [detail_result.centers])
+    weights = np.concatenate([level.weights for level in detail_result.coarse_levels] + [detail_result.weights])
+    levels = [{key: level.record[key] for key in ("sigma_normalised", "kernel", "count", "mean_neighbours",
+                                                   "lipschitz_term")} | {"role": "coarse"}
+              for level in detail_result.coarse_levels]
+    if detail_result.fine_classes:
+        # K is bounded jointly over the classes
+        levels += [{"sigma_normalised": class_sigma, "kernel": detail_result.kernel, "count": count,
+                    "mean_neighbours": mean, "lipschitz_term": term, "role": "fine"}
+                   for class_sigma, count, mean, term in detail_result.fine_classes]
+    else:
+        levels.append({"sigma_normalised": detail_result.sigma, "kernel": detail_result.kernel,
+                       "count": int(len(detail_result.weights)), "mean_neighbours": detail_result.mean_neighbours,
+                       "lipschitz_term": detail_result.lipschitz_bound_fine - 1.0, "role": "fine"})
+    return centers, weights, levels
+
+
 def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *,
              name: str | None = None, reporter: Reporter | None = None,
              timings: dict[str, float] | None = None) -> FitResult:
@@ -870,21 +898,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     quality = quality_report(tm, full_field, network_field, detail, step_bound, rng,
                              samples=config.quality_samples, tolerance=config.solver_tolerance)
     residual_at_centers = np.abs(full_field(centers32)[0] - detail_result.targets)
-    # every level's centres and weights, coarse first, in the bundle's order
-    all_centers = np.concatenate([level.centers for level in detail_result.coarse_levels] + [centers32])
-    all_weights = np.concatenate([level.weights for level in detail_result.coarse_levels] + [weights32])
-    levels = [{key: level.record[key] for key in ("sigma_normalised", "kernel", "count", "mean_neighbours",
-                                                   "lipschitz_term")} | {"role": "coarse"}
-              for level in detail_result.coarse_levels]
-    if detail_result.fine_classes:
-        # the finest level's support classes, largest radius first; K is bounded jointly over them
-        levels += [{"sigma_normalised": class_sigma, "kernel": detail_result.kernel, "count": count,
-                    "mean_neighbours": mean, "lipschitz_term": term, "role": "fine"}
-                   for class_sigma, count, mean, term in detail_result.fine_classes]
-    else:
-        levels.append({"sigma_normalised": sigma, "kernel": detail_result.kernel, "count": int(len(weights32)),
-                       "mean_neighbours": detail_result.mean_neighbours,
-                       "lipschitz_term": detail_result.lipschitz_bound_fine - 1.0, "role": "fine"})
+    all_centers, all_weights, levels = bundle_levels(detail_result)
     largest_sigma = max(level["sigma_normalised"] for level in levels)
 
     reporter.update("writing", 0.0, "bundle")

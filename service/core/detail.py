@@ -20,6 +20,7 @@ import math
 import threading
 
 import numba
+import numba.extending
 import numpy as np
 import scipy.ndimage
 from scipy.spatial import cKDTree
@@ -58,6 +59,20 @@ def kernel_terms(r, kernel_code):
     return value, factor
 
 
+def _inverse_radius(inv_sigmas, k):
+    """1 / sigma_k: ``inv_sigmas`` is one float for a field of one radius, else one per centre."""
+    return inv_sigmas if np.ndim(inv_sigmas) == 0 else inv_sigmas[k]
+
+
+@numba.extending.overload(_inverse_radius, inline="always")
+def _inverse_radius_compiled(inv_sigmas, k):
+    # a separate compilation for each: one radius keeps the loops as fast as before per-centre radii (a
+    # per-centre load cost one radius's fields 10% of their value rate, bench/results/local-supports.md)
+    if isinstance(inv_sigmas, numba.types.Array):
+        return lambda inv_sigmas, k: inv_sigmas[k]
+    return lambda inv_sigmas, k: inv_sigmas
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _cell_range(coordinate, radius, origin, cell_size, dim):
     """Inclusive range of cells along one axis that a ball can touch; empty if lo > hi."""
@@ -76,21 +91,21 @@ SPAN_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 
 
 @numba.njit(cache=True, nogil=True, fastmath=SPAN_FASTMATH)
-def _span_sums(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code):
-    """sum_k w_k phi(|p - c_k| / sigma) and its gradient over centres start..stop-1.
+def _span_sums(px, py, pz, cx, cy, cz, weights, inv_sigmas, start, stop, kernel_code):
+    """sum_k w_k phi(|p - c_k| / sigma_k) and its gradient over centres start..stop-1.
 
-    Branch-free (phi and phi' vanish beyond sigma, where s = 0); a quadratic cone's apex (r = 0) adds 0 to
+    Branch-free (phi and phi' vanish beyond sigma_k, where s = 0); a quadratic cone's apex (r = 0) adds 0 to
     the gradient.
     """
     value = 0.0
     gx = 0.0
     gy = 0.0
     gz = 0.0
-    inv_sigma2 = inv_sigma * inv_sigma
     for k in range(start, stop):
         dx = px - cx[k]
         dy = py - cy[k]
         dz = pz - cz[k]
+        inv_sigma = _inverse_radius(inv_sigmas, k)
         r = math.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
         s = max(1.0 - r, 0.0)
         if kernel_code == 0:
@@ -101,7 +116,7 @@ def _span_sums(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_c
             term = s2 * s2 * (4.0 * r + 1.0)
             factor = -20.0 * s2 * s
         value += weights[k] * term
-        scale = weights[k] * factor * inv_sigma2
+        scale = weights[k] * factor * (inv_sigma * inv_sigma)
         gx += scale * dx
         gy += scale * dy
         gz += scale * dz
@@ -109,9 +124,8 @@ def _span_sums(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_c
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_evaluate(points, coordinates, weights, cell_start, origin, cell_size, dims,
+def _grid_evaluate(points, coordinates, weights, inv_sigmas, cell_start, origin, cell_size, dims,
                    sigma, kernel_code, want_gradient, values, gradients):
-    inv_sigma = 1.0 / sigma
     ny = dims[1]
     nz = dims[2]
     cx = coordinates[0]
@@ -135,7 +149,7 @@ def _grid_evaluate(points, coordinates, weights, cell_start, origin, cell_size, 
                 stop = cell_start[row + z1 + 1]
                 # the same sums with and without the gradient (a value-only loop is faster but rounds
                 # differently): a value query and a gradient query answer the same distance bit for bit
-                span, sx, sy, sz = _span_sums(px, py, pz, cx, cy, cz, weights, start, stop, inv_sigma, kernel_code)
+                span, sx, sy, sz = _span_sums(px, py, pz, cx, cy, cz, weights, inv_sigmas, start, stop, kernel_code)
                 value += span
                 gx += sx
                 gy += sy
@@ -200,11 +214,8 @@ def _max_hessian_between(r_lo, r_hi, kernel_code):
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, cell_start, origin, cell_size, dims,
-                         sigma, kernel_code, out, nearest_out, terms_out):
-    inv_sigma = 1.0 / sigma
-    inv_sigma2 = inv_sigma * inv_sigma
-    sigma2 = sigma * sigma
+def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, inv_sigmas, cell_start, origin, cell_size,
+                         dims, sigma, kernel_code, out, nearest_out, terms_out):
     ny = dims[1]
     nz = dims[2]
     for q in range(points.shape[0]):
@@ -235,31 +246,33 @@ def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, cell_
                         if d2 < nearest2:
                             nearest2 = d2
                         distance = math.sqrt(d2)
+                        inv_sigma = _inverse_radius(inv_sigmas, k)
                         r_lo = max(distance - rho, 0.0) * inv_sigma
                         if r_lo < 1.0:
                             r_hi = min((distance + rho) * inv_sigma, 1.0)
-                            slope_total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code)
-                            hessian_total += abs_weights[k] * _max_hessian_between(r_lo, r_hi, kernel_code)
-                            if d2 < sigma2:
-                                _, factor = kernel_terms(distance * inv_sigma, kernel_code)
-                                scale = weights[k] * factor * inv_sigma2
+                            slope_total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code) * inv_sigma
+                            hessian_total += (abs_weights[k] * _max_hessian_between(r_lo, r_hi, kernel_code)
+                                              * (inv_sigma * inv_sigma))
+                            r = distance * inv_sigma
+                            if r < 1.0:
+                                _, factor = kernel_terms(r, kernel_code)
+                                scale = weights[k] * factor * (inv_sigma * inv_sigma)
                                 gx += scale * dx
                                 gy += scale * dy
                                 gz += scale * dz
-        slope_bound = slope_total * inv_sigma
+        gradient_norm = math.sqrt(gx * gx + gy * gy + gz * gz)
         # |grad d(y)| <= |grad d(x)| + |y - x| max ||Hess d|| on the ball
-        taylor_bound = math.sqrt(gx * gx + gy * gy + gz * gz) + hessian_total * inv_sigma2 * rho
+        taylor_bound = gradient_norm + hessian_total * rho
         # written out: a NaN Taylor bound (inf * 0, quadratic cone at radius 0) must lose
-        out[q] = taylor_bound if taylor_bound < slope_bound else slope_bound
+        out[q] = taylor_bound if taylor_bound < slope_total else slope_total
         nearest_out[q] = math.sqrt(nearest2)
-        terms_out[q, 0] = slope_bound
-        terms_out[q, 1] = math.sqrt(gx * gx + gy * gy + gz * gz)
-        terms_out[q, 2] = hessian_total * inv_sigma2
+        terms_out[q, 0] = slope_total
+        terms_out[q, 1] = gradient_norm
+        terms_out[q, 2] = hessian_total
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_support(points, coordinates, cell_start, origin, cell_size, dims, sigma, out):
-    sigma2 = sigma * sigma
+def _grid_support(points, coordinates, inv_sigmas, cell_start, origin, cell_size, dims, sigma, out):
     ny = dims[1]
     nz = dims[2]
     for q in range(points.shape[0]):
@@ -281,7 +294,8 @@ def _grid_support(points, coordinates, cell_start, origin, cell_size, dims, sigm
                     dx = px - coordinates[0, k]
                     dy = py - coordinates[1, k]
                     dz = pz - coordinates[2, k]
-                    if dx * dx + dy * dy + dz * dz < sigma2:
+                    # the evaluation's own test (r < 1), so the mask is exactly where a term is non-zero
+                    if math.sqrt(dx * dx + dy * dy + dz * dz) * _inverse_radius(inv_sigmas, k) < 1.0:
                         inside = True
                         break
         out[q] = inside
@@ -290,9 +304,12 @@ def _grid_support(points, coordinates, cell_start, origin, cell_size, dims, sigm
 class DetailField:
     """Sum of compactly supported radial basis functions.
 
-    ``d(x) = sum_i w_i phi(|x - c_i| / sigma)``; each term vanishes for
-    ``|x - c_i| >= sigma``, so ``d = 0`` and ``grad d = 0`` outside the
-    support (the union of the open balls ``B(c_i, sigma)``).
+    ``d(x) = sum_i w_i phi(|x - c_i| / sigma_i)``; each term vanishes for
+    ``|x - c_i| >= sigma_i``, so ``d = 0`` and ``grad d = 0`` outside the
+    support (the union of the open balls ``B(c_i, sigma_i)``). One radius for
+    every centre is the paper's field; per-centre radii let several support
+    classes of similar size share one lookup (:class:`MultilevelDetail` merges
+    such levels), at the cost of walking the cells of the largest.
 
     Parameters
     ----------
@@ -300,8 +317,9 @@ class DetailField:
       RBF centres, normalised coordinates. ``N = 0`` gives ``d = 0``.
     weights : (N,) float
       RBF weights, normalised distance units (signed).
-    sigma : float
-      Support radius, normalised units, > 0.
+    sigma : float or (N,) float
+      Support radius, normalised units, > 0: one for every centre, or one
+      per centre.
     kernel : str
       One of ``lipsdf.service.core.kernels.KERNELS``.
     index : str
@@ -309,7 +327,7 @@ class DetailField:
       baseline); both give the same results.
     """
 
-    def __init__(self, centers, weights, sigma: float, kernel: str, index: str = "grid"):
+    def __init__(self, centers, weights, sigma, kernel: str, index: str = "grid"):
         centers = np.asarray(centers, dtype=np.float64)
         weights = np.asarray(weights, dtype=np.float64)
         if centers.ndim != 2 or centers.shape[1] != 3:
@@ -318,9 +336,22 @@ class DetailField:
             raise ValueError(f"weights must have shape ({centers.shape[0]},), got {weights.shape}")
         if not (np.isfinite(centers).all() and np.isfinite(weights).all()):
             raise ValueError("centers and weights must be finite")
-        sigma = float(sigma)
-        if not (np.isfinite(sigma) and sigma > 0.0):
-            raise ValueError(f"sigma must be a positive finite number, got {sigma}")
+        given = np.asarray(sigma, dtype=np.float64)
+        if given.ndim == 0:
+            sigma = float(given)
+            if not (np.isfinite(sigma) and sigma > 0.0):
+                raise ValueError(f"sigma must be a positive finite number, got {sigma}")
+            sigmas = np.full(centers.shape[0], sigma)
+        else:
+            if given.shape != (centers.shape[0],) or not given.size:
+                raise ValueError(f"sigma must be a number or have shape ({centers.shape[0]},) with N > 0, "
+                                 f"got {given.shape}")
+            if not (np.isfinite(given).all() and (given > 0.0).all()):
+                raise ValueError("every sigma must be a positive finite number")
+            sigmas = given
+            # the largest radius: how far every lookup must reach
+            sigma = float(sigmas.max())
+        self.uniform = bool(not sigmas.size or sigmas.min() == sigma)
         if index not in INDEXES:
             raise ValueError(f"unknown index {index!r}; expected one of {', '.join(INDEXES)}")
         self.kernel = check_kernel(kernel)
@@ -328,19 +359,33 @@ class DetailField:
         self.index = index
         self.count = int(centers.shape[0])
         self.abs_weight_total = float(np.abs(weights).sum())
-        # The kd-tree is built in both modes: it answers nearest-centre
-        # distances at any range, where the grid is fast only for balls of
-        # radius about sigma.
-        self._tree = cKDTree(centers) if self.count else None
         self._coarse = None  # (lo, hi, cell, dims, distances) for nearest_center_lower_bound, built on first use
-        self._coarse_lock = threading.Lock()
+        self._lazy_lock = threading.RLock()
         if index == "kdtree":
             self.centers = centers
             self.weights = weights
+            self.sigmas = sigmas
         else:
-            self._build_grid(centers, weights)
+            self._build_grid(centers, weights, sigmas)
+        self._inv_sigmas = 1.0 / self.sigmas
+        # what the compiled loops take: one float when every centre has the same radius
+        self._loop_inv_sigmas = 1.0 / sigma if self.uniform else self._inv_sigmas
+        self._tree_built = None  # the kd-tree, built on first use (a merged evaluation lookup never needs it)
 
-    def _build_grid(self, centers: np.ndarray, weights: np.ndarray) -> None:
+    @property
+    def _tree(self) -> cKDTree | None:
+        """A kd-tree over the centres in the lookup's order (its indices address self.sigmas).
+
+        Used in both modes: it answers nearest-centre distances at any range, where the grid is fast only
+        for balls of radius about sigma.
+        """
+        if self._tree_built is None and self.count:
+            with self._lazy_lock:
+                if self._tree_built is None:
+                    self._tree_built = cKDTree(self.centers)
+        return self._tree_built
+
+    def _build_grid(self, centers: np.ndarray, weights: np.ndarray, sigmas: np.ndarray) -> None:
         if self.count == 0:
             origin = np.zeros(3)
             cell_size = self.sigma
@@ -361,6 +406,7 @@ class DetailField:
         self._coordinates = np.ascontiguousarray(centers[order].T)
         self.centers = self._coordinates.T
         self.weights = np.ascontiguousarray(weights[order])
+        self.sigmas = np.ascontiguousarray(sigmas[order])
         self._abs_weights = np.abs(self.weights)
         self._cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._origin = origin.astype(np.float64)
@@ -420,7 +466,7 @@ class DetailField:
             for start, stop, chunk in self._chunks(points):
                 grad_out = gradients[start:stop] if gradient else gradients
                 if self.index == "grid":
-                    _grid_evaluate(chunk, self._coordinates, self.weights, *self._grid_args(), self.sigma,
+                    _grid_evaluate(chunk, self._coordinates, self.weights, self._loop_inv_sigmas, *self._grid_args(), self.sigma,
                                    KERNEL_CODES[self.kernel], gradient, values[start:stop], grad_out)
                 else:
                     self._kdtree_evaluate(chunk, gradient, values[start:stop], grad_out)
@@ -437,19 +483,19 @@ class DetailField:
     def _kdtree_evaluate(self, chunk, gradient, values_out, gradients_out) -> None:
         query_index, centre_index = self._kdtree_pairs(chunk, self.sigma)
         offsets = chunk[query_index] - self.centers[centre_index]
-        r = np.sqrt(np.einsum("ij,ij->i", offsets, offsets)) / self.sigma
+        r = np.sqrt(np.einsum("ij,ij->i", offsets, offsets)) * self._inv_sigmas[centre_index]
         inside = r < 1.0
         query_index, centre_index, offsets, r = (
             query_index[inside], centre_index[inside], offsets[inside], r[inside])
         w = self.weights[centre_index]
         values_out[:] = np.bincount(query_index, w * phi(r, self.kernel), minlength=len(chunk))
         if gradient:
-            scale = w * dphi_over_r(r, self.kernel) / (self.sigma * self.sigma)
+            scale = w * dphi_over_r(r, self.kernel) * self._inv_sigmas[centre_index] ** 2
             for axis in range(3):
                 gradients_out[:, axis] = np.bincount(query_index, scale * offsets[:, axis], minlength=len(chunk))
 
     def support_mask(self, points) -> np.ndarray:
-        """Which points lie in the support (some centre strictly within sigma).
+        """Which points lie in the support (some centre c_i strictly within its sigma_i).
 
         Parameters
         ----------
@@ -468,17 +514,22 @@ class DetailField:
             return out
         for start, stop, chunk in self._chunks(points):
             if self.index == "grid":
-                _grid_support(chunk, self._coordinates, *self._grid_args(), self.sigma, out[start:stop])
-            else:
+                _grid_support(chunk, self._coordinates, self._loop_inv_sigmas, *self._grid_args(), self.sigma,
+                              out[start:stop])
+            elif self.uniform:
                 nearest, _ = self._tree.query(chunk, k=1)
                 out[start:stop] = nearest < self.sigma
+            else:
+                query_index, centre_index = self._within_support(chunk)
+                out[start + query_index] = True
         return out
 
     def nearest_center_distance(self, points) -> np.ndarray:
         """Distance from each point to its nearest centre (inf when N = 0).
 
         ``d`` vanishes with its gradient on the open ball of radius
-        ``distance - sigma`` around the point, where ``F = f`` is 1-Lipschitz.
+        ``distance - sigma`` around the point (sigma the largest radius), where
+        ``F = f`` is 1-Lipschitz.
 
         Parameters
         ----------
@@ -497,23 +548,36 @@ class DetailField:
         return distances
 
     def neighbour_count(self, points) -> np.ndarray:
-        """(n,) int64: centres within sigma of each point (the terms a query there sums)."""
+        """(n,) int64: centres whose support holds each point (the non-zero terms a query there sums)."""
         points = self._check_points(points)
         if not self.count:
             return np.zeros(points.shape[0], dtype=np.int64)
-        return np.asarray(self._tree.query_ball_point(np.asarray(points, np.float64), self.sigma,
-                                                      return_length=True), dtype=np.int64)
+        if self.uniform:
+            return np.asarray(self._tree.query_ball_point(np.asarray(points, np.float64), self.sigma,
+                                                          return_length=True), dtype=np.int64)
+        counts = np.zeros(points.shape[0], dtype=np.int64)
+        for start, _, chunk in self._chunks(points):
+            query_index, _ = self._within_support(chunk)
+            counts[start:start + len(chunk)] = np.bincount(query_index, minlength=len(chunk))
+        return counts
+
+    def _within_support(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query index, centre index) of every pair with |x - c_i| < sigma_i."""
+        query_index, centre_index = self._kdtree_pairs(chunk, self.sigma)
+        distance = np.linalg.norm(chunk[query_index] - self.centers[centre_index], axis=1)
+        inside = distance * self._inv_sigmas[centre_index] < 1.0
+        return query_index[inside], centre_index[inside]
 
     def gradient_bound(self, points, radius) -> np.ndarray:
         """Rigorous upper bound of ``|grad d|`` on each closed ball ``B(x, radius)``.
 
         The smaller of two bounds, both over the scaled radii ``r`` the ball
-        can reach, ``[(|x - c| - radius) / sigma, (|x - c| + radius) / sigma]``:
+        can reach, ``[(|x - c| - radius) / sigma_c, (|x - c| + radius) / sigma_c]``:
 
-        - slopes: each centre ``c`` contributes ``|w| max |phi'(r)| / sigma``;
-          this never exceeds ``MAX_ABS_DPHI[kernel] / sigma * local_weight_sum(x,
-          sigma + radius)`` and is usually about half of it;
-        - Taylor: ``|grad d(x)| + radius * sum |w| max(|phi''|, |phi' / r|) / sigma^2``
+        - slopes: each centre ``c`` contributes ``|w| max |phi'(r)| / sigma_c``;
+          with one radius this never exceeds ``MAX_ABS_DPHI[kernel] / sigma *
+          local_weight_sum(x, sigma + radius)`` and is usually about half of it;
+        - Taylor: ``|grad d(x)| + radius * sum |w| max(|phi''|, |phi' / r|) / sigma_c^2``
           (the second factor bounds the Hessian's norm on the ball), far
           tighter on the small balls of the last sphere-tracing steps; not
           available for the quadratic kernel on a ball that holds a centre (a
@@ -575,7 +639,7 @@ class DetailField:
             chunk_radii = np.ascontiguousarray(radii[start:stop])
             if self.index == "grid":
                 _grid_gradient_bound(chunk, chunk_radii, self._coordinates, self.weights, self._abs_weights,
-                                     *self._grid_args(), self.sigma, KERNEL_CODES[self.kernel],
+                                     self._loop_inv_sigmas, *self._grid_args(), self.sigma, KERNEL_CODES[self.kernel],
                                      out[start:stop], nearest[start:stop], terms[start:stop])
             else:
                 out[start:stop], terms[start:stop] = self._kdtree_gradient_bound(chunk, chunk_radii)
@@ -606,7 +670,7 @@ class DetailField:
         points = np.asarray(self._check_points(points), dtype=np.float64)
         if not self.count:
             return np.full(points.shape[0], np.inf)
-        with self._coarse_lock:
+        with self._lazy_lock:
             if self._coarse is None:
                 self._coarse = self._build_coarse_distances()
         lo, hi, cell, dims, distances = self._coarse
@@ -638,8 +702,9 @@ class DetailField:
         query_index, centre_index = self._kdtree_pairs(chunk, self.sigma + radii)
         distance = np.linalg.norm(chunk[query_index] - self.centers[centre_index], axis=1)
         rho = radii[query_index]
-        r_lo = np.maximum(distance - rho, 0.0) / self.sigma
-        r_hi = np.minimum((distance + rho) / self.sigma, 1.0)
+        inv_sigma = self._inv_sigmas[centre_index]
+        r_lo = np.maximum(distance - rho, 0.0) * inv_sigma
+        r_hi = np.minimum((distance + rho) * inv_sigma, 1.0)
         if self.kernel == "quadratic":
             slope = 2.0 * np.clip(1.0 - r_lo, 0.0, None)
             with np.errstate(divide="ignore"):
@@ -652,13 +717,13 @@ class DetailField:
             hessian = 20.0 * s * s * np.maximum(s, np.maximum(np.abs(4.0 * r_lo - 1.0), np.abs(4.0 * r_hi - 1.0)))
         reached = r_lo < 1.0
         abs_w = np.abs(self.weights[centre_index])
-        slopes = np.bincount(query_index, np.where(reached, abs_w * slope, 0.0), minlength=len(chunk)) / self.sigma
+        slopes = np.bincount(query_index, np.where(reached, abs_w * slope * inv_sigma, 0.0), minlength=len(chunk))
         hessians = np.zeros(len(chunk))
-        np.add.at(hessians, query_index[reached], abs_w[reached] * hessian[reached])
+        np.add.at(hessians, query_index[reached], abs_w[reached] * hessian[reached] * inv_sigma[reached] ** 2)
         values, gradients = np.zeros(len(chunk)), np.zeros((len(chunk), 3))
         self._kdtree_evaluate(chunk, True, values, gradients)
         gradient_norm = np.linalg.norm(gradients, axis=1)
-        hessian_bound = hessians / self.sigma**2
+        hessian_bound = hessians
         with np.errstate(invalid="ignore"):
             taylor = gradient_norm + hessian_bound * radii
         bounds = np.minimum(slopes, np.where(np.isnan(taylor), np.inf, taylor))

@@ -591,7 +591,8 @@ class SdfModel:
 
     def _ray_domain(self, o: np.ndarray, u: np.ndarray, t_max: float):
         """Per ray, the parameter interval [t_enter, t_exit] inside the domain box (t_enter > t_exit: none)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
+        # a subnormal direction component overflows to inf like a zero one divides to it: both mean "never crosses"
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             inverse = 1.0 / u
             t_lo = (self._domain_lo - o) * inverse
             t_hi = (self._domain_hi - o) * inverse

@@ -179,9 +179,10 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
                         zero_set_anchors=True, coarse_levels=3, surface_weight=0.3, surface_phases=1)
 # Local supports on the finest level (fine_neighbours, e.g. 52) are not in the presets: they cut the bunny's
-# neighbours near the surface 78 -> 57 and K 101 -> 82 at unchanged accuracy, but the service evaluates each
-# support class as a level of its own, and that overhead made its near-surface value, gradient, raycast and
-# clearance 6-11% slower, not faster (bench/results/local-supports.md).
+# neighbours near the surface 78 -> 57 and K 101 -> 82 at unchanged accuracy, but a query still visits the
+# centres of cells sized for the largest radius: with the classes in one lookup the bunny's queries ran
+# 0.97-1.16x the one-sigma bundle's, spot's, fandisk's and rocker-arm's 0.87-0.96x, and the detail stage takes
+# 12-76 s longer (bench/results/local-supports.md).
 # Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds; the 10 x 128 network
 # (smaller ones were not measured with 12 epochs beyond a first cut: bench/results/network.md).
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,

@@ -18,6 +18,13 @@ Every query keeps its guarantee, because each bound adds up over levels:
   bound (:meth:`DetailField.step_terms`) bounds its own term;
 - ``K = 1 + sum_l (K_l - 1)`` bounds ``|grad F|`` everywhere.
 
+Levels of one kernel with radii within :data:`MERGE_RADIUS_RATIO` of each
+other, none of them small beside the others, share one lookup (a
+:class:`DetailField` with per-centre radii, cells of the largest): the support
+classes of the finest level (radii sigma / 2^(c/6), c <= 3) are then one pass
+over the grid, not four. Such a lookup bounds the distance to its support with
+its largest radius, a lower bound, which keeps every use above safe.
+
 Everything is in normalised coordinates.
 """
 
@@ -27,6 +34,47 @@ import numpy as np
 
 from .bundle import Level
 from .detail import DetailField
+
+# Levels whose radii lie within this factor share one lookup: with the finest level's four support classes (a
+# factor 2^(1/2)) as separate lookups, raycasts ran at 0.69-1.04x the one-sigma bundles' rate, merged at
+# 0.87-1.16x, and the bunny's values 1.25x faster (bench/results/local-supports.md, session 10), while cells
+# sized for the largest radius visit at most 1.5^2 times the centres a surface needs.
+MERGE_RADIUS_RATIO = 1.5
+# ...and none holds fewer than this share of the group's centres: a small level costs little on its own,
+# while joining it makes every centre of the group pay for per-centre radii (the bunny's one-sigma bundle,
+# 35 coarse centres beside 300k: 1.22 M values/s a thread apart, 1.05 merged).
+MERGE_MIN_SHARE = 0.05
+
+
+def lookup_groups(levels) -> list[list[int]]:
+    """The non-empty levels, in order, grouped into shared lookups.
+
+    Parameters
+    ----------
+    levels : sequence of Level
+
+    Returns
+    -------
+    groups : list of list of int
+      Indices into ``levels``; consecutive levels of one kernel join a group
+      while its largest radius stays within ``MERGE_RADIUS_RATIO`` of its
+      smallest and each member holds at least ``MERGE_MIN_SHARE`` of its
+      centres.
+    """
+    groups: list[list[int]] = []
+    for index, level in enumerate(levels):
+        if not level.count:
+            continue
+        if groups:
+            group = [levels[i] for i in groups[-1]] + [level]
+            radii = [member.sigma for member in group]
+            total = sum(member.count for member in group)
+            if (len({member.kernel for member in group}) == 1 and max(radii) <= MERGE_RADIUS_RATIO * min(radii)
+                    and min(member.count for member in group) >= MERGE_MIN_SHARE * total):
+                groups[-1].append(index)
+                continue
+        groups.append([index])
+    return groups
 
 
 class MultilevelDetail:
@@ -56,28 +104,34 @@ class MultilevelDetail:
                              f"the arrays {centers.shape[0]}")
         bounds = np.cumsum([0] + [level.count for level in levels])
         self.levels = levels
-        self.fields = [DetailField(centers[start:stop], weights[start:stop], level.sigma, level.kernel, index=index)
-                       for level, start, stop in zip(levels, bounds[:-1], bounds[1:])]
+        # one lookup per group of merged levels (a level alone keeps its one radius)
+        self.fields = []
+        for group in lookup_groups(levels):
+            rows = np.concatenate([np.arange(bounds[i], bounds[i + 1]) for i in group])
+            radii = (levels[group[0]].sigma if len(group) == 1 else
+                     np.concatenate([np.full(levels[i].count, levels[i].sigma) for i in group]))
+            self.fields.append(DetailField(centers[rows], weights[rows], radii, levels[group[0]].kernel, index=index))
         self.count = int(centers.shape[0])
         # the radius of every support: what a caller that knows only one sigma must assume
         self.sigma = max(level.sigma for level in levels)
         # the finest level's, which sets the cost of a lookup ball
         self.finest_sigma = levels[-1].sigma
-        self._used = [field for field in self.fields if field.count]
 
     @property
     def centers(self) -> np.ndarray:
         """(N, 3) float64: every centre (in the lookup's order, not the bundle's)."""
+        if not self.fields:
+            return np.zeros((0, 3))
         return np.concatenate([field.centers for field in self.fields])
 
     def evaluate(self, points, gradient: bool = False):
         """``d(x)`` (and ``grad d(x)``): the sum over levels; see :meth:`DetailField.evaluate`."""
         points = DetailField._check_points(points)
-        if len(self._used) == 1:
-            return self._used[0].evaluate(points, gradient=gradient)
+        if len(self.fields) == 1:
+            return self.fields[0].evaluate(points, gradient=gradient)
         values = np.zeros(points.shape[0])
         gradients = np.zeros((points.shape[0], 3))
-        for field in self._used:
+        for field in self.fields:
             if gradient:
                 value, grad = field.evaluate(points, gradient=True)
                 gradients += grad
@@ -90,7 +144,7 @@ class MultilevelDetail:
         """(n,) bool: which points lie in some level's support (False: ``d = 0`` and ``grad d = 0`` there)."""
         points = DetailField._check_points(points)
         inside = np.zeros(points.shape[0], dtype=bool)
-        for field in self._used:
+        for field in self.fields:
             inside |= field.support_mask(points)
         return inside
 
@@ -111,7 +165,7 @@ class MultilevelDetail:
         """
         points = DetailField._check_points(points)
         distance = np.full(points.shape[0], np.inf)
-        for field in self._used:
+        for field in self.fields:
             distance = np.minimum(distance, np.maximum(field.nearest_center_distance(points) - field.sigma, 0.0))
         return distance
 
@@ -125,7 +179,7 @@ class MultilevelDetail:
         """
         points = DetailField._check_points(points)
         lower = np.full(points.shape[0], np.inf)
-        for field in self._used:
+        for field in self.fields:
             lower = np.minimum(lower, field.nearest_center_lower_bound(points) - field.sigma)
         return np.maximum(lower, 0.0)
 
@@ -133,7 +187,7 @@ class MultilevelDetail:
         """(n,) int64: centres, over all levels, whose support holds each point."""
         points = DetailField._check_points(points)
         counts = np.zeros(points.shape[0], dtype=np.int64)
-        for field in self._used:
+        for field in self.fields:
             counts += field.neighbour_count(points)
         return counts
 
@@ -168,7 +222,7 @@ class MultilevelDetail:
         bounds = np.zeros(n)
         support_free = np.full(n, np.inf)
         terms = np.zeros((n, 3))
-        for field in self._used:
+        for field in self.fields:
             level_bounds, nearest, level_terms = field.step_terms(points, radius)
             bounds += level_bounds
             terms += level_terms
