@@ -135,7 +135,7 @@ def test_the_network_and_its_fallback_reach_the_config_from_the_cli_and_a_job():
     from lipsdf.worker.fit_cli import build_parser, config_from_args
 
     default = config_from_options({"preset": "default"})
-    assert (default.width, default.layers, default.network_fallback) == (64, 6, ((128, 10),))
+    assert (default.width, default.layers, default.network_fallback) == (64, 6, ((64, 10),))
     parse = build_parser().parse_args
     assert config_from_args(parse(["m.obj", "--out", "x", "--network-fallback", "96x8", "128x10"])).network_fallback \
         == ((96, 8), (128, 10))

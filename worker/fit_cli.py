@@ -32,8 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--layers", type=int, help="SLL layers")
     parser.add_argument("--width", type=int, help="hidden width")
     parser.add_argument("--network-fallback", nargs="*", metavar="WIDTHxLAYERS",
-                        help="larger networks to train instead, in turn, while the last one's mean |f| on the surface "
-                             "exceeds --network-fallback-above (default preset: 128x10; none: off; --width or --layers "
+                        help="other (deeper or wider) networks to train instead, in turn, while the last one's mean |f| on the surface "
+                             "exceeds --network-fallback-above (default preset: 64x10; none: off; --width or --layers "
                              "alone turn it off)")
     parser.add_argument("--network-fallback-above", type=float,
                         help="mean |f| on the separating surface above which the next network is trained (1.2e-3)")

@@ -20,7 +20,7 @@ class FitConfig:
     layers: int = 10  # SLL layers
     width: int = 128  # hidden width H; inputs are zero-padded to H
     groupsort: bool = False  # GroupSort2 between layers (the paper's code); plain SLL otherwise
-    network_fallback: tuple[tuple[int, int], ...] = ()  # larger (width, layers) networks trained instead, in turn, while the last one's mean |f| on the mesh's separating surface exceeds network_fallback_above
+    network_fallback: tuple[tuple[int, int], ...] = ()  # other (width, layers) networks trained instead, in turn, while the last one's mean |f| on the mesh's separating surface exceeds network_fallback_above
     network_fallback_above: float = 1.2e-3  # ...this, normalised units
     # --- training ---
     epochs: int = 300  # passes over the samples
@@ -169,12 +169,15 @@ PAPER = FitConfig()
 # shared mesh, mean |F| and K lower everywhere, at a slightly flatter network
 # (bench/results/fit.md, session 5).
 # The network: 6 x 64 (6.7x fewer FLOPs a point than 10 x 128) where its mean |f| on the surface is at most
-# 1.2e-3 after training, 10 x 128 trained instead where it is not: on spot, fandisk and rocker-arm 6 x 64
-# meets the goals 10 x 128 meets and answers near-surface values 3-4x faster; on the bunny (a scan) and the
-# thin or open meshes it leaves the zero set (beast p99 1.0e-2 against 3.3e-3) and |F| / |grad F| worse, and
-# its |f| on the surface is 1.6-1.8e-3 against 0.4-0.85e-3 (bench/results/network-default.md, session 7).
+# 1.2e-3 after training, 10 x 64 trained instead where it is not: on spot, fandisk and rocker-arm 6 x 64
+# meets the goals 10 x 128 meets and answers near-surface values 3-4x faster (bench/results/network-default.md,
+# session 7). Where it does not (the bunny, a scan, and the thin or open meshes), 10 x 64 measured within a few
+# percent of 10 x 128 with 4x fewer FLOPs a point and a third of the training time (99-108 s against 300-470 s):
+# beast, suzanne and the ogre miss the same goals with either; the bunny's |F| / |grad F| is 4.1e-5 against
+# 3.9e-5 (goal 4e-5). Depth, not width, is what the bunny needed: 8 x 96 and 6 x 128 left mean |F| at 3.1-3.2e-5
+# (session 10). `network_fallback=((128, 10),)` restores the larger network.
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
-                        width=64, layers=6, network_fallback=((128, 10),), network_fallback_above=1.2e-3,
+                        width=64, layers=6, network_fallback=((64, 10),), network_fallback_above=1.2e-3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
                         zero_set_anchors=True, coarse_levels=3, surface_weight=0.3, surface_phases=1)
