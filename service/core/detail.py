@@ -67,7 +67,7 @@ def _inverse_radius(inv_sigmas, k):
 @numba.extending.overload(_inverse_radius, inline="always")
 def _inverse_radius_compiled(inv_sigmas, k):
     # a separate compilation for each: one radius keeps the loops as fast as before per-centre radii (a
-    # per-centre load cost one radius's fields 10% of their value rate, bench/results/local-supports.md)
+    # per-centre load cost one radius's fields 14% of their value rate, bench/results/local-supports.md)
     if isinstance(inv_sigmas, numba.types.Array):
         return lambda inv_sigmas, k: inv_sigmas[k]
     return lambda inv_sigmas, k: inv_sigmas
