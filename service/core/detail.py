@@ -360,7 +360,7 @@ class DetailField:
         self.count = int(centers.shape[0])
         self.abs_weight_total = float(np.abs(weights).sum())
         self._coarse = None  # (lo, hi, cell, dims, distances) for nearest_center_lower_bound, built on first use
-        self._lazy_lock = threading.RLock()
+        self._coarse_lock = threading.Lock()
         if index == "kdtree":
             self.centers = centers
             self.weights = weights
@@ -370,20 +370,10 @@ class DetailField:
         self._inv_sigmas = 1.0 / self.sigmas
         # what the compiled loops take: one float when every centre has the same radius
         self._loop_inv_sigmas = 1.0 / sigma if self.uniform else self._inv_sigmas
-        self._tree_built = None  # the kd-tree, built on first use (a merged evaluation lookup never needs it)
-
-    @property
-    def _tree(self) -> cKDTree | None:
-        """A kd-tree over the centres in the lookup's order (its indices address self.sigmas).
-
-        Used in both modes: it answers nearest-centre distances at any range, where the grid is fast only
-        for balls of radius about sigma.
-        """
-        if self._tree_built is None and self.count:
-            with self._lazy_lock:
-                if self._tree_built is None:
-                    self._tree_built = cKDTree(self.centers)
-        return self._tree_built
+        # The kd-tree is built in both modes, over the centres in the lookup's order (its indices then address
+        # self.sigmas): it answers nearest-centre distances at any range, where the grid is fast only for balls
+        # of radius about sigma.
+        self._tree = cKDTree(self.centers) if self.count else None
 
     def _build_grid(self, centers: np.ndarray, weights: np.ndarray, sigmas: np.ndarray) -> None:
         if self.count == 0:
@@ -466,7 +456,8 @@ class DetailField:
             for start, stop, chunk in self._chunks(points):
                 grad_out = gradients[start:stop] if gradient else gradients
                 if self.index == "grid":
-                    _grid_evaluate(chunk, self._coordinates, self.weights, self._loop_inv_sigmas, *self._grid_args(), self.sigma,
+                    _grid_evaluate(chunk, self._coordinates, self.weights, self._loop_inv_sigmas, *self._grid_args(),
+                                   self.sigma,
                                    KERNEL_CODES[self.kernel], gradient, values[start:stop], grad_out)
                 else:
                     self._kdtree_evaluate(chunk, gradient, values[start:stop], grad_out)
@@ -670,7 +661,7 @@ class DetailField:
         points = np.asarray(self._check_points(points), dtype=np.float64)
         if not self.count:
             return np.full(points.shape[0], np.inf)
-        with self._lazy_lock:
+        with self._coarse_lock:
             if self._coarse is None:
                 self._coarse = self._build_coarse_distances()
         lo, hi, cell, dims, distances = self._coarse
