@@ -128,6 +128,12 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
     assert config_from_options({"preset": "paper"}).surface_weight == 0.0
     with pytest.raises(ValueError, match="surface_weight"):
         config_from_options({"surface_weight": -1.0})
+    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--solver-regularisation", "0.01"])
+    assert config_from_args(args).solver_regularisation == 0.01
+    assert config_from_options({"solver_regularisation": 0}).solver_regularisation == 0.0
+    for bad in (-0.1, 2.0, True):
+        with pytest.raises(ValueError, match="solver_regularisation"):
+            config_from_options({"solver_regularisation": bad})
 
 
 def test_the_network_and_its_fallback_reach_the_config_from_the_cli_and_a_job():

@@ -310,6 +310,32 @@ def test_block_jacobi_preconditioner_gives_the_same_weights_in_fewer_iterations(
     assert np.abs(preconditioned.weights - plain.weights).max() < 1e-3 * np.abs(plain.weights).max()
 
 
+def test_regularised_system_solves_the_shifted_matrix_and_damps_the_weights():
+    from scipy.spatial import cKDTree
+    from scipy.spatial.distance import cdist
+
+    from lipsdf.service.core.kernels import phi
+    from lipsdf.worker.detail import RbfSystem
+
+    mesh = procedural_mesh("sphere")
+    rng = np.random.default_rng(8)
+    centers = random_surface_points(mesh, 3000, seed=8).astype(np.float64)
+    sigma = 5.0 * float(np.median(cKDTree(centers).query(centers, k=2)[0][:, 1]))
+    dense = phi(cdist(centers, centers) / sigma, "wendland-c2")
+    # a smooth signal plus noise at the spacing's scale: the noise is what makes the exact weights oscillate
+    rhs = 1e-3 * np.sin(5.0 * centers[:, 0]) + 1e-4 * rng.normal(size=len(centers))
+    exact = RbfSystem(centers, sigma, "wendland-c2").solve(rhs, tolerance=1e-9)
+    shifted = RbfSystem(centers, sigma, "wendland-c2", regularisation=0.03).solve(rhs, tolerance=1e-9)
+    assert np.linalg.norm(dense @ exact.weights - rhs) <= 1.01e-9 * np.linalg.norm(rhs)
+    assert np.linalg.norm((dense + 0.03 * np.eye(len(centers))) @ shifted.weights - rhs) <= 1.01e-9 * np.linalg.norm(rhs)
+    # what the certificates pay for (a sum of |w|) drops; what is given up at the centres is lambda w
+    assert np.abs(shifted.weights).sum() < 0.7 * np.abs(exact.weights).sum()
+    assert np.allclose(rhs - dense @ shifted.weights, 0.03 * shifted.weights, atol=1e-12)
+    # the smooth part is still interpolated closely
+    smooth = 1e-3 * np.sin(5.0 * centers[:, 0])
+    assert np.abs(dense @ shifted.weights - smooth).mean() < np.abs(rhs - smooth).mean()
+
+
 def test_select_refinement_takes_the_worst_candidates_and_keeps_them_apart():
     from scipy.spatial import cKDTree
 

@@ -183,8 +183,11 @@ MAX_MATRIX_GRID_CELLS = 1 << 24
 
 
 def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = False,
-               column_sigmas: np.ndarray | None = None) -> scipy.sparse.csr_matrix:
+               column_sigmas: np.ndarray | None = None, regularisation: float = 0.0) -> scipy.sparse.csr_matrix:
     """The sparse SPD interpolation matrix ``A_ij = phi(|x_i - x_j| / sigma)`` (or its upper triangle).
+
+    With ``regularisation`` lambda the diagonal is ``phi(0) + lambda``: the
+    Tikhonov system ``(A + lambda I) w = rhs`` (see :class:`RbfSystem`).
 
     With ``column_sigmas`` each basis function keeps its own support,
     ``A_ij = phi(|x_i - x_j| / sigma_j)`` (every ``sigma_j <= sigma``): no longer
@@ -224,7 +227,7 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = 
     order = np.argsort(keys, kind="stable")
     cell_start = np.searchsorted(keys[order], np.arange(int(np.prod(dims)) + 1))
     code = KERNEL_CODES[check_kernel(kernel)]
-    diagonal = float(phi(0.0, kernel))
+    diagonal = float(phi(0.0, kernel)) + float(regularisation)
     indptr = np.zeros(count + 1, dtype=np.int64)
     empty_i, empty_f = np.empty(0, dtype=np.int64), np.empty(0)
     inverse = 1.0 / sigmas
@@ -338,7 +341,7 @@ BLOCK_PAD = 16
 
 
 def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float | None = None,
-                 max_block: int = 96) -> scipy.sparse.linalg.LinearOperator:
+                 max_block: int = 96, regularisation: float = 0.0) -> scipy.sparse.linalg.LinearOperator:
     """SPD block-Jacobi preconditioner for conjugate gradients on an RBF matrix.
 
     The small eigenvalues of an RBF interpolation matrix belong to modes that
@@ -360,6 +363,8 @@ def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float 
     kernel : str
     cell : float, optional
       Grid cell side (normalised); default sigma, which works well.
+    regularisation : float
+      Added to the diagonal, as in :func:`rbf_matrix`.
 
     Returns
     -------
@@ -382,7 +387,7 @@ def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float 
     np.cumsum(block_size[:-1] ** 2, out=inverse_start[1:])
     inverses = np.empty(int((block_size ** 2).sum()))
     code = KERNEL_CODES[check_kernel(kernel)]
-    diagonal = float(phi(0.0, kernel))
+    diagonal = float(phi(0.0, kernel)) + float(regularisation)
     padded = -(-block_size // BLOCK_PAD) * BLOCK_PAD
     for size in np.unique(padded):
         group = np.flatnonzero(padded == size)
@@ -465,15 +470,21 @@ class RbfSystem:
       Normalised.
     sigma : float
     kernel : str
+    regularisation : float
+      lambda >= 0: solve ``(A + lambda I) w = rhs`` instead (Tikhonov). The
+      exact interpolant's weights oscillate between neighbouring centres,
+      and every certificate of the engine bounds ``|grad d|`` by a sum of
+      ``|w_i|``; a small lambda damps those modes, leaving ``lambda |w_i|``
+      at the centres (bench/bound_tightness.py).
     """
 
-    def __init__(self, centers: np.ndarray, sigma: float, kernel: str) -> None:
+    def __init__(self, centers: np.ndarray, sigma: float, kernel: str, regularisation: float = 0.0) -> None:
         centers = np.asarray(centers, dtype=np.float64)
         self.order = np.argsort(cell_keys(centers, sigma), kind="stable")
         ordered = centers[self.order]
-        self.upper = rbf_matrix(ordered, sigma, kernel, upper=True)
+        self.upper = rbf_matrix(ordered, sigma, kernel, upper=True, regularisation=regularisation)
         self.operator = symmetric_operator(self.upper)
-        self.preconditioner = block_jacobi(ordered, sigma, kernel)
+        self.preconditioner = block_jacobi(ordered, sigma, kernel, regularisation=regularisation)
 
     @property
     def mean_neighbours(self) -> float:

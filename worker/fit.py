@@ -577,7 +577,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
 
     def solve_for(tolerance: float, initial: np.ndarray | None, start: float, share: float) -> None:
         nonlocal system, solve, total_iterations
-        system = detail_fit.RbfSystem(centers, sigma, kernel)
+        system = detail_fit.RbfSystem(centers, sigma, kernel, config.solver_regularisation)
         solve = system.solve(-network_at_centers, tolerance=tolerance, initial=initial,
                              on_iteration=lambda f, m: reporter.update("detail", start + share * f, m))
         total_iterations += solve.iterations
@@ -663,7 +663,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         if anchored.any():
             targets[anchored] = signed_mesh_distance(tm, centers[anchored])
         network_at_centers = network_field.values(centers) - targets
-        system = detail_fit.RbfSystem(centers, sigma, kernel)
+        system = detail_fit.RbfSystem(centers, sigma, kernel, config.solver_regularisation)
     if round_tolerance > config.solver_tolerance or quantised:
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
         solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=solve.weights,
@@ -680,7 +680,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         centers, network_at_centers, targets = centers[keep], network_at_centers[keep], targets[keep]
         from_zero_set = from_zero_set[keep]
         reporter.update("detail", 0.9, f"re-solving with {len(centers)} centres")
-        pruned = detail_fit.RbfSystem(centers, sigma, kernel)
+        pruned = detail_fit.RbfSystem(centers, sigma, kernel, config.solver_regularisation)
         resolve = pruned.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights[keep],
                                on_iteration=lambda f, m: reporter.update("detail", 0.9 + 0.05 * f, m))
         pruned_neighbours = pruned.mean_neighbours

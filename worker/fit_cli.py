@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="radial kernel of the detail field (auto: Wendland C2 unless sigma is many spacings)")
     parser.add_argument("--support-scale", type=float, help="sigma = S x max distance of a centre to f's zero set (1.1)")
     parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
+    parser.add_argument("--solver-regularisation", type=float, metavar="LAMBDA",
+                        help="finest level: solve (A + LAMBDA I) w = -f, damping the weights' oscillation that "
+                             "loosens every certified bound, at LAMBDA |w| of error at the centres (0 = exact)")
     parser.add_argument("--refine-rounds", type=int,
                         help="rounds that place centres where |F| is still largest (0 = uniform centres only)")
     parser.add_argument("--refine-target", type=float,

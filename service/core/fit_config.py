@@ -50,6 +50,7 @@ class FitConfig:
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
+    solver_regularisation: float = 0.0  # lambda of (A + lambda I) w = -f: damps the weights' oscillation that loosens every certified bound, at lambda |w| of error at the centres (0 = exact interpolation)
     max_matrix_entries: int = 40_000_000  # memory cap on A's non-zeros (~0.5 GB); beyond it centres are thinned
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
     detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (8 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
@@ -123,6 +124,9 @@ class FitConfig:
             raise ValueError(f"refine_cap must be a number in [1, 10], got {self.refine_cap!r}")
         if not (isinstance(self.prune, (int, float)) and 0.0 <= self.prune < float("inf")):
             raise ValueError(f"prune must be a non-negative number, got {self.prune!r}")
+        if not (isinstance(self.solver_regularisation, (int, float)) and not isinstance(self.solver_regularisation, bool)
+                and 0.0 <= self.solver_regularisation <= 1.0):
+            raise ValueError(f"solver_regularisation must be a number in [0, 1], got {self.solver_regularisation!r}")
         if not self.lambdas or any(not value > 0 for value in self.lambdas):
             raise ValueError("lambdas must be positive")
         if self.region_box is not None:
@@ -211,7 +215,7 @@ def preset(name: str) -> FitConfig:
 USER_OPTIONS = {
     "samples": int, "centers": int, "epochs": int, "layers": int, "width": int, "groupsort": bool,
     "network_fallback": list, "network_fallback_above": float,
-    "kernel": str, "support_scale": float, "prune": float, "refine_rounds": int,
+    "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
     "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
