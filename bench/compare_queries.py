@@ -7,7 +7,9 @@ service's engine (all cores), warmed (numba, onnxruntime, its zero-set cover bui
 on near-surface value and gradient (surface samples + N(0, 0.01^2) normalised), raycasts (from a sphere
 around the box to uniform points in it) and clearance on the robotics mix (half uniform in the padded box,
 half surface samples + N(0, 0.02^2), radii uniform in [0.01, 0.05] normalised); best of two runs each.
-Prints a markdown table with each bundle's rates and their ratio to the first bundle's.
+Prints a markdown table with each bundle's rates and their ratio to the first bundle's, and what the
+certificates achieve: the share of the mix's spheres that clearance certifies free, and the cover's possibly
+crossed leaves (the band around the surface where raycasts march).
 """
 
 from __future__ import annotations
@@ -65,24 +67,27 @@ def main(argv=None) -> int:
         model = SdfModel(bundle, executor, EngineConfig())
         model.gradient(near[:20_000])
         model.raycast(origins[:200], units[:200])
-        model.zero_set_cover()
+        cover = model.zero_set_cover().describe()
         _, t_value = timed(model.value, near, repeat=2)
         _, t_gradient = timed(model.gradient, near, repeat=2)
         _, t_ray = timed(model.raycast, origins, units, repeat=2)
-        _, t_clearance = timed(model.clearance, spheres, repeat=2)
+        (_, certified), t_clearance = timed(model.clearance, spheres, repeat=2)
         neighbours = float(model.detail.neighbour_count((near - bundle.center) / bundle.scale).mean())
         rows.append({"bundle": path.name if path.name != path.parent.name else str(path),
                      "path": str(path), "neighbours": neighbours, "K": bundle.lipschitz_bound,
                      "value": len(near) / t_value / 1e6, "gradient": len(near) / t_gradient / 1e6,
-                     "raycast": len(origins) / t_ray / 1e3, "clearance": len(spheres) / t_clearance / 1e6})
+                     "raycast": len(origins) / t_ray / 1e3, "clearance": len(spheres) / t_clearance / 1e6,
+                     "certified": float(np.mean(certified)), "crossed_leaves": cover["crossed_leaves"]})
         print(rows[-1], flush=True)
     base = rows[0]
     print(f"\n{args.threads} threads; {args.points} near-surface points, {args.rays} rays, {len(spheres)} spheres\n")
-    print("| bundle | neighbours near | K | value near M/s | gradient near M/s | raycast k rays/s | clearance M/s |")
-    print("|---|---|---|---|---|---|---|")
+    print("| bundle | neighbours near | K | value near M/s | gradient near M/s | raycast k rays/s | clearance M/s "
+          "| spheres certified free | crossed leaves |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         cells = [f"{row[key]:.3g} ({row[key] / base[key]:.2f}x)" for key in ("value", "gradient", "raycast", "clearance")]
-        print(f"| {row['path']} | {row['neighbours']:.1f} | {row['K']:.0f} | " + " | ".join(cells) + " |")
+        print(f"| {row['path']} | {row['neighbours']:.1f} | {row['K']:.0f} | " + " | ".join(cells)
+              + f" | {100 * row['certified']:.1f}% | {row['crossed_leaves']} |")
     return 0
 
 

@@ -2,8 +2,8 @@
 
     python bench/load.py BUNDLE_DIR [--flood-points 2000000] [--seconds 20] [--output bench/results/load.md]
 
-Serves a copy of the bundle with uvicorn on loopback (a thread of this process) and drives it with asyncio and
-httpx. Three phases per server configuration:
+Serves a copy of the bundle with a real ``lipsdf serve`` (its own process, on loopback) and drives it with asyncio
+and httpx from this process. Three phases per server configuration:
 
 1. idle: 200 small requests (1-1000 points, value, JSON), one at a time;
 2. flood: one client sends ``--flood-points`` binary value requests back to back while 8 clients send small
@@ -11,10 +11,10 @@ httpx. Three phases per server configuration:
 3. mix: 32 clients for ``--seconds``: small value / gradient / clearance requests, JSON and binary, a 250k-point
    binary request now and then, raycasts and model listings.
 
-The server runs twice in the same process, with ``chunks_per_request`` 4 (the default: a query keeps at most
+The server runs twice, one after the other, with ``chunks_per_request`` 4 (the default: a query keeps at most
 four chunks queued on the shared pool) and unbounded (every chunk of a request queued at once, the behaviour
 before), so the two are compared on one machine in one run. Reports p50 / p95 / p99 latency per kind, counts
-by status and the process's RSS.
+by status and the server's peak RSS.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import argparse
 import asyncio
 import io
 import random
-import resource
 import shutil
 import sys
 import tempfile
@@ -36,10 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from lipsdf.service.api.app import create_app  # noqa: E402
-from lipsdf.service.config import Settings  # noqa: E402
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
-from tests.service_fixtures import running_server  # noqa: E402
+from serve_process import peak_rss_mb, serve  # noqa: E402 - bench/ is the script's directory
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
 
@@ -141,17 +138,15 @@ async def mix_phase(url, world, scale, rng, seconds: float) -> Recorder:
 
 
 def run_configuration(store: Path, label: str, chunks: int, args, world, scale) -> list[str]:
-    settings = Settings(store=store, query_threads=args.threads, chunks_per_request=chunks, workers=0,
-                        log_level="warning")
     rng = np.random.default_rng(0)
     lines = []
-    with running_server(create_app(settings)) as url:
-        httpx.post(f"{url}/v1/models/m/raycast", json={"origins": [[0, 0, 0]], "directions": [[1, 0, 0]]},
-                   timeout=120)  # loads the model and builds its cover before timing
+    with serve(store, query_threads=args.threads, settings={"chunks_per_request": chunks}) as (url, server):
+        # loads the model and builds its certificates before timing
+        httpx.post(f"{url}/v1/models/m/warm", params={"wait_s": 120}, timeout=130)
         recorders = [asyncio.run(idle_phase(url, world, rng)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
                      asyncio.run(mix_phase(url, world, scale, rng, args.seconds))]
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        rss = peak_rss_mb(server.pid)
     idle_p99 = np.percentile(recorders[0].latency["small value (idle)"], 99)
     beside = recorders[1].latency.get("small value (beside the flood)", [np.nan])
     lines.append(f"### {label}")
@@ -168,7 +163,7 @@ def run_configuration(store: Path, label: str, chunks: int, args, world, scale) 
     lines.append("")
     lines.append(f"Small requests beside the flood: p99 {np.percentile(beside, 99) * 1e3:.1f} ms, "
                  f"{np.percentile(beside, 99) / idle_p99:.1f}x idle's {idle_p99 * 1e3:.1f} ms. Statuses: "
-                 f"{', '.join(f'{k}: {v}' for k, v in sorted(statuses.items()))}. Peak RSS of the process so far "
+                 f"{', '.join(f'{k}: {v}' for k, v in sorted(statuses.items()))}. Peak RSS of the server "
                  f"{rss:.0f} MB.")
     lines.append("")
     return lines
@@ -189,7 +184,7 @@ def main(argv=None) -> int:
 
     lines = ["# Load benchmark", "",
              f"`python bench/load.py {args.bundle} --flood-points {args.flood_points} --seconds {args.seconds:g}`, "
-             f"{args.threads} query threads, server and clients in one process on loopback.", ""]
+             f"`lipsdf serve` with {args.threads} query threads on loopback, clients in the bench's process.", ""]
     with tempfile.TemporaryDirectory() as temporary:
         store = Path(temporary) / "store"
         shutil.copytree(args.bundle, store / "m")

@@ -23,11 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
-import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -40,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lipsdf.service.core.bundle import bundle_to_zip, read_bundle  # noqa: E402
+from serve_process import process_sample, serve  # noqa: E402 - bench/ is the script's directory
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
 WARM_UP_S = 60.0
@@ -50,21 +47,6 @@ def npy(array) -> bytes:
     buffer = io.BytesIO()
     np.save(buffer, np.ascontiguousarray(array, dtype=np.float32))
     return buffer.getvalue()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def process_sample(pid: int) -> tuple[float, int]:
-    """(RSS MB, open file descriptors) of a process."""
-    rss = 0.0
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            rss = int(line.split()[1]) / 1024
-    return rss, len(os.listdir(f"/proc/{pid}/fd"))
 
 
 def leftovers(store: Path) -> list[str]:
@@ -226,23 +208,7 @@ def main(argv=None) -> int:
         store = Path(temporary) / "store"
         for name in ("a", "b"):
             shutil.copytree(args.bundle, store / name)
-        port = free_port()
-        environment = {**os.environ, "LIPSDF_LOG_LEVEL": "warning"}
-        server = subprocess.Popen([sys.executable, "-m", "lipsdf.worker.cli", "serve", "--store", str(store),
-                                   "--port", str(port), "--query-threads", "2", "--workers", "1"],
-                                  env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise SystemExit("lipsdf serve did not start")
-                time.sleep(0.2)
+        with serve(store, query_threads=2, workers=1) as (url, server):
             httpx.post(f"{url}/v1/scenes", json={"id": "cell", "objects": [
                 {"model": "a"}, {"model": "b", "pose": {"translation": [3.0 * bundle.scale, 0, 0]}}]}, timeout=30)
             for model in ("a", "b"):  # load, build the covers and far-field bounds before timing
@@ -260,12 +226,6 @@ def main(argv=None) -> int:
                 time.sleep(5)
                 job_states = [httpx.get(f"{url}/v1/jobs/{job}", timeout=30).json().get("state") for job in jobs]
             final = process_sample(server.pid)
-        finally:
-            server.send_signal(signal.SIGTERM)
-            try:
-                server.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                server.kill()
         left = leftovers(store)
     warm = [s for s in samples if s[0] >= WARM_UP_S] or samples
     rss_after_warm_up, rss_end = warm[0][1], max(s[1] for s in warm)

@@ -190,10 +190,14 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
 # centres of cells sized for the largest radius: with the classes in one lookup the bunny's queries ran
 # 0.97-1.16x the one-sigma bundle's, spot's, fandisk's and rocker-arm's 0.87-0.96x, and the detail stage takes
 # 12-76 s longer (bench/results/local-supports.md).
-# Previews: a quarter of the training steps and a fixed 30k centres, no extra rounds; the 10 x 128 network
-# (smaller ones were not measured with 12 epochs beyond a first cut: bench/results/network.md).
+# Previews: a quarter of the training steps and a fixed 30k centres, no refinement target; a 10 x 64 network
+# and one zero-set round with anchors. Against session 10's fast (10 x 128, no zero-set round) on every shared
+# mesh, same run: 44-65 s instead of 73-88 s, bundles 0.43 MB instead of 0.91 MB, mean |F| within -10%..+20%,
+# the zero set p99 lower on six meshes (beast 1.1e-2 -> 1.9e-3; the bunny 2.3e-3 -> 2.5e-3); the ogre's
+# overestimation 0% -> 0.15% and K higher where anchors land (bench/results/fit.md, session 11). 10 x 64 without
+# the zero-set round left stray zero-set pieces on the thin meshes (suzanne 3.3e-2, the ogre 4.6e-2).
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
-                       zero_set_rounds=0, width=128, layers=10, network_fallback=())
+                       width=64, layers=10, network_fallback=())
 
 PRESETS: dict[str, FitConfig] = {
     # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, batch 1000, Muon lr 1e-4,

@@ -1,0 +1,76 @@
+"""A real ``lipsdf serve`` in its own process on a free loopback port, for the benches that drive one over HTTP.
+
+Clients in the bench's process then share no interpreter lock with the server, as they would in production.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def process_sample(pid: int) -> tuple[float, int]:
+    """(RSS MB, open file descriptors) of a process."""
+    rss = 0.0
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            rss = int(line.split()[1]) / 1024
+    return rss, len(os.listdir(f"/proc/{pid}/fd"))
+
+
+@contextlib.contextmanager
+def serve(store: Path, *, query_threads: int = 2, workers: int = 0, settings: dict | None = None,
+          start_timeout_s: float = 60.0) -> Iterator[tuple[str, subprocess.Popen]]:
+    """Run ``lipsdf serve`` on ``store``; yield (base URL, process); SIGTERM it on exit.
+
+    ``settings`` are extra ``LIPSDF_*`` environment variables (names without the prefix, any case).
+    """
+    port = free_port()
+    environment = {**os.environ, "LIPSDF_LOG_LEVEL": "warning",
+                   **{f"LIPSDF_{name.upper()}": str(value) for name, value in (settings or {}).items()}}
+    server = subprocess.Popen([sys.executable, "-m", "lipsdf.worker.cli", "serve", "--store", str(store),
+                               "--port", str(port), "--query-threads", str(query_threads),
+                               "--workers", str(workers)],
+                              env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + start_timeout_s
+        while True:
+            try:
+                if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline or server.poll() is not None:
+                raise SystemExit("lipsdf serve did not start")
+            time.sleep(0.2)
+        yield url, server
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
+def peak_rss_mb(pid: int) -> float:
+    """Peak resident memory of a process so far (VmHWM), MB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
