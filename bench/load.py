@@ -3,12 +3,14 @@
     python bench/load.py BUNDLE_DIR [--flood-points 2000000] [--seconds 20] [--output bench/results/load.md]
 
 Serves a copy of the bundle with a real ``lipsdf serve`` (its own process, on loopback) and drives it with asyncio
-and httpx from this process. Three phases per server configuration:
+and httpx from this process. Four phases per server configuration:
 
 1. idle: 200 small requests (1-1000 points, value, JSON), one at a time;
-2. flood: one client sends ``--flood-points`` binary value requests back to back while 8 clients send small
-   requests; the p99 of the small ones against idle is the fair-sharing measure (issue 17: within 5x);
-3. mix: 32 clients for ``--seconds``: small value / gradient / clearance requests, JSON and binary, a 250k-point
+2. small load: 8 clients sending such requests for ``--seconds``, nothing else;
+3. flood: the same 8 clients while one more sends ``--flood-points`` binary value requests back to back; the p99
+   of the small ones against phase 2's is the fair-sharing measure (issue 17: within 5x of the same requests
+   on an otherwise idle server);
+4. mix: 32 clients for ``--seconds``: small value / gradient / clearance requests, JSON and binary, a 250k-point
    binary request now and then, raycasts and model listings.
 
 The server runs twice, one after the other, with ``chunks_per_request`` 4 (the default: a query keeps at most
@@ -77,10 +79,13 @@ async def idle_phase(url, world, rng) -> Recorder:
     return recorder
 
 
-async def flood_phase(url, world, rng, flood_points: int, seconds: float) -> Recorder:
+async def flood_phase(url, world, rng, flood_points: int, seconds: float, flooding: bool = True) -> Recorder:
+    """8 clients sending small requests for ``seconds``, beside one flooding client (or, with ``flooding`` false,
+    alone: the same small load on an otherwise idle server, the baseline of the fair-sharing ratio)."""
     recorder = Recorder()
     big = npy(world(rng.uniform(-1.0, 1.0, size=(flood_points, 3))))
     stop = time.monotonic() + seconds
+    kind = "small value (beside the flood)" if flooding else "small value (8 clients, no flood)"
 
     async def flood():
         async with httpx.AsyncClient(base_url=url, timeout=600) as client:
@@ -94,10 +99,9 @@ async def flood_phase(url, world, rng, flood_points: int, seconds: float) -> Rec
             await asyncio.sleep(0.5)  # let the flood start
             while time.monotonic() < stop:
                 points = small_points(np.random.default_rng(local.randrange(1 << 30)), world)
-                await recorder.send(client, "small value (beside the flood)", "POST", "/v1/models/m/value",
-                                    json={"points": points.tolist()})
+                await recorder.send(client, kind, "POST", "/v1/models/m/value", json={"points": points.tolist()})
 
-    await asyncio.gather(flood(), *(small(i) for i in range(8)))
+    await asyncio.gather(*([flood()] if flooding else []), *(small(i) for i in range(8)))
     return recorder
 
 
@@ -144,16 +148,18 @@ def run_configuration(store: Path, label: str, chunks: int, args, world, scale) 
         # loads the model and builds its certificates before timing
         httpx.post(f"{url}/v1/models/m/warm", params={"wait_s": 120}, timeout=130)
         recorders = [asyncio.run(idle_phase(url, world, rng)),
+                     asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds, flooding=False)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
                      asyncio.run(mix_phase(url, world, scale, rng, args.seconds))]
         rss = peak_rss_mb(server.pid)
     idle_p99 = np.percentile(recorders[0].latency["small value (idle)"], 99)
-    beside = recorders[1].latency.get("small value (beside the flood)", [np.nan])
+    alone_p99 = np.percentile(recorders[1].latency["small value (8 clients, no flood)"], 99)
+    beside = recorders[2].latency.get("small value (beside the flood)", [np.nan])
     lines.append(f"### {label}")
     lines.append("")
     lines.append("| phase | request kind | requests | p50 ms | p95 ms | p99 ms |")
     lines.append("| --- | --- | --- | --- | --- | --- |")
-    for phase, recorder in zip(("idle", "flood", "mix"), recorders):
+    for phase, recorder in zip(("idle", "small load", "flood", "mix"), recorders):
         for kind, count, p50, p95, p99 in recorder.rows():
             lines.append(f"| {phase} | {kind} | {count} | {p50:.1f} | {p95:.1f} | {p99:.1f} |")
     statuses = {}
@@ -162,7 +168,9 @@ def run_configuration(store: Path, label: str, chunks: int, args, world, scale) 
             statuses[status] = statuses.get(status, 0) + count
     lines.append("")
     lines.append(f"Small requests beside the flood: p99 {np.percentile(beside, 99) * 1e3:.1f} ms, "
-                 f"{np.percentile(beside, 99) / idle_p99:.1f}x idle's {idle_p99 * 1e3:.1f} ms. Statuses: "
+                 f"{np.percentile(beside, 99) / alone_p99:.1f}x the same 8 clients' {alone_p99 * 1e3:.1f} ms without "
+                 f"the flood ({np.percentile(beside, 99) / idle_p99:.1f}x one client's {idle_p99 * 1e3:.1f} ms, "
+                 f"one request at a time). Statuses: "
                  f"{', '.join(f'{k}: {v}' for k, v in sorted(statuses.items()))}. Peak RSS of the server "
                  f"{rss:.0f} MB.")
     lines.append("")

@@ -334,6 +334,14 @@ def test_regularised_system_solves_the_shifted_matrix_and_damps_the_weights():
     # the smooth part is still interpolated closely
     smooth = 1e-3 * np.sin(5.0 * centers[:, 0])
     assert np.abs(dense @ shifted.weights - smooth).mean() < np.abs(rhs - smooth).mean()
+    # one lambda per centre: rows with 0 (the fit's zero-set centres and anchors) are interpolated exactly
+    per_centre = np.where(np.arange(len(centers)) % 10 == 0, 0.0, 0.03)
+    mixed = RbfSystem(centers, sigma, "wendland-c2", regularisation=per_centre).solve(rhs, tolerance=1e-10)
+    residual = rhs - dense @ mixed.weights
+    assert np.allclose(residual, per_centre * mixed.weights, atol=1e-12)
+    assert np.abs(residual[per_centre == 0.0]).max() < 1e-11
+    with pytest.raises(ValueError, match="regularisation"):
+        RbfSystem(centers, sigma, "wendland-c2", regularisation=-per_centre)
 
 
 def test_select_refinement_takes_the_worst_candidates_and_keeps_them_apart():

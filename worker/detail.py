@@ -146,10 +146,20 @@ def _phi(r, kernel_code):
     return kernel_terms(r, kernel_code)[0] if r < 1.0 else 0.0
 
 
+def _diagonal(kernel: str, regularisation, count: int) -> np.ndarray:
+    """(count,) A_ii: phi(0) plus the regularisation (a number or one per centre, each >= 0)."""
+    shift = np.broadcast_to(np.asarray(regularisation, dtype=np.float64), (count,))
+    if not (shift >= 0.0).all():
+        raise ValueError("regularisation must be >= 0 (one number, or one per centre)")
+    return np.ascontiguousarray(float(phi(0.0, kernel)) + shift)
+
+
 @numba.njit(parallel=True, cache=True)
 def _grid_rows(centers, cells, order, cell_start, dims, sigmas, inv_sigmas, kernel_code, diagonal, upper, fill,
                indptr, indices, data):
     """Row i of A: the centres j in the 27 cells around centre i's within sigmas[j] (j >= i only if ``upper``).
+
+    ``diagonal[i]`` is A_ii.
 
     With ``fill`` False only counts them into ``indptr[i + 1]``.
     """
@@ -171,7 +181,7 @@ def _grid_rows(centers, cells, order, cell_start, dims, sigmas, inv_sigmas, kern
                     if d2 < sigmas[j] * sigmas[j]:
                         if fill:
                             indices[slot + count] = j
-                            data[slot + count] = diagonal if j == i else _phi(math.sqrt(d2) * inv_sigmas[j],
+                            data[slot + count] = diagonal[i] if j == i else _phi(math.sqrt(d2) * inv_sigmas[j],
                                                                               kernel_code)
                         count += 1
         if not fill:
@@ -183,11 +193,12 @@ MAX_MATRIX_GRID_CELLS = 1 << 24
 
 
 def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = False,
-               column_sigmas: np.ndarray | None = None, regularisation: float = 0.0) -> scipy.sparse.csr_matrix:
+               column_sigmas: np.ndarray | None = None, regularisation=0.0) -> scipy.sparse.csr_matrix:
     """The sparse SPD interpolation matrix ``A_ij = phi(|x_i - x_j| / sigma)`` (or its upper triangle).
 
-    With ``regularisation`` lambda the diagonal is ``phi(0) + lambda``: the
-    Tikhonov system ``(A + lambda I) w = rhs`` (see :class:`RbfSystem`).
+    With ``regularisation`` lambda (a number, or one per centre) the diagonal
+    is ``phi(0) + lambda``: the Tikhonov system ``(A + diag(lambda)) w = rhs``
+    (see :class:`RbfSystem`).
 
     With ``column_sigmas`` each basis function keeps its own support,
     ``A_ij = phi(|x_i - x_j| / sigma_j)`` (every ``sigma_j <= sigma``): no longer
@@ -227,7 +238,7 @@ def rbf_matrix(centers: np.ndarray, sigma: float, kernel: str, *, upper: bool = 
     order = np.argsort(keys, kind="stable")
     cell_start = np.searchsorted(keys[order], np.arange(int(np.prod(dims)) + 1))
     code = KERNEL_CODES[check_kernel(kernel)]
-    diagonal = float(phi(0.0, kernel)) + float(regularisation)
+    diagonal = _diagonal(kernel, regularisation, count)
     indptr = np.zeros(count + 1, dtype=np.int64)
     empty_i, empty_f = np.empty(0, dtype=np.int64), np.empty(0)
     inverse = 1.0 / sigmas
@@ -314,7 +325,7 @@ def _dense_blocks(centers, order, block_start, block_size, inv_sigma, kernel_cod
                 dense[number, row, row] = 1.0
         for row in range(size):
             i = order[first + row]
-            dense[number, row, row] = diagonal
+            dense[number, row, row] = diagonal[i]
             for col in range(row + 1, size):
                 j = order[first + col]
                 dx = centers[i, 0] - centers[j, 0]
@@ -341,7 +352,7 @@ BLOCK_PAD = 16
 
 
 def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float | None = None,
-                 max_block: int = 96, regularisation: float = 0.0) -> scipy.sparse.linalg.LinearOperator:
+                 max_block: int = 96, regularisation=0.0) -> scipy.sparse.linalg.LinearOperator:
     """SPD block-Jacobi preconditioner for conjugate gradients on an RBF matrix.
 
     The small eigenvalues of an RBF interpolation matrix belong to modes that
@@ -363,7 +374,7 @@ def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float 
     kernel : str
     cell : float, optional
       Grid cell side (normalised); default sigma, which works well.
-    regularisation : float
+    regularisation : float or (n,) float
       Added to the diagonal, as in :func:`rbf_matrix`.
 
     Returns
@@ -387,7 +398,7 @@ def block_jacobi(centers: np.ndarray, sigma: float, kernel: str, *, cell: float 
     np.cumsum(block_size[:-1] ** 2, out=inverse_start[1:])
     inverses = np.empty(int((block_size ** 2).sum()))
     code = KERNEL_CODES[check_kernel(kernel)]
-    diagonal = float(phi(0.0, kernel)) + float(regularisation)
+    diagonal = _diagonal(kernel, regularisation, count)
     padded = -(-block_size // BLOCK_PAD) * BLOCK_PAD
     for size in np.unique(padded):
         group = np.flatnonzero(padded == size)
@@ -470,21 +481,22 @@ class RbfSystem:
       Normalised.
     sigma : float
     kernel : str
-    regularisation : float
-      lambda >= 0: solve ``(A + lambda I) w = rhs`` instead (Tikhonov). The
-      exact interpolant's weights oscillate between neighbouring centres,
-      and every certificate of the engine bounds ``|grad d|`` by a sum of
-      ``|w_i|``; a small lambda damps those modes, leaving ``lambda |w_i|``
-      at the centres (bench/bound_tightness.py).
+    regularisation : float or (n,) float
+      lambda >= 0 (or one per centre): solve ``(A + diag(lambda)) w = rhs``
+      instead (Tikhonov). The exact interpolant's weights oscillate between
+      neighbouring centres, and every certificate of the engine bounds
+      ``|grad d|`` by a sum of ``|w_i|``; a small lambda damps those modes,
+      leaving ``lambda_i w_i`` at centre i (bench/bound_tightness.py).
     """
 
-    def __init__(self, centers: np.ndarray, sigma: float, kernel: str, regularisation: float = 0.0) -> None:
+    def __init__(self, centers: np.ndarray, sigma: float, kernel: str, regularisation=0.0) -> None:
         centers = np.asarray(centers, dtype=np.float64)
         self.order = np.argsort(cell_keys(centers, sigma), kind="stable")
         ordered = centers[self.order]
-        self.upper = rbf_matrix(ordered, sigma, kernel, upper=True, regularisation=regularisation)
+        shift = np.broadcast_to(np.asarray(regularisation, dtype=np.float64), (len(centers),))[self.order]
+        self.upper = rbf_matrix(ordered, sigma, kernel, upper=True, regularisation=shift)
         self.operator = symmetric_operator(self.upper)
-        self.preconditioner = block_jacobi(ordered, sigma, kernel, regularisation=regularisation)
+        self.preconditioner = block_jacobi(ordered, sigma, kernel, regularisation=shift)
 
     @property
     def mean_neighbours(self) -> float:

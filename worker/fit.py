@@ -575,9 +575,19 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     system = solve = None
     total_iterations = 0
 
+    # the zero-set rounds' centres and anchors are interpolated exactly: they pin F where its zero set strayed,
+    # and a regularised pin there gave beast's stray zero set back (p99 5.0e-4 -> 1.2e-3)
+    exact_from = None
+
+    def regularisation() -> np.ndarray:
+        shift = np.full(len(centers), float(config.solver_regularisation))
+        if exact_from is not None:
+            shift[exact_from:] = 0.0
+        return shift
+
     def solve_for(tolerance: float, initial: np.ndarray | None, start: float, share: float) -> None:
         nonlocal system, solve, total_iterations
-        system = detail_fit.RbfSystem(centers, sigma, kernel, config.solver_regularisation)
+        system = detail_fit.RbfSystem(centers, sigma, kernel, regularisation())
         solve = system.solve(-network_at_centers, tolerance=tolerance, initial=initial,
                              on_iteration=lambda f, m: reporter.update("detail", start + share * f, m))
         total_iterations += solve.iterations
@@ -642,7 +652,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             keep_going=(lambda record: record["mean_abs_F_normalised"] > config.refine_target) if targeting else None,
             limit=cap)
     zero_set = None
-    before_zero_set = len(centers)
+    before_zero_set = exact_from = len(centers)
     if zero_set_rounds:
         separation = ZERO_SET_SEPARATION * spacing
         share_cap = max(1, int(ZERO_SET_MAX_SHARE * config.centers))
@@ -663,7 +673,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         if anchored.any():
             targets[anchored] = signed_mesh_distance(tm, centers[anchored])
         network_at_centers = network_field.values(centers) - targets
-        system = detail_fit.RbfSystem(centers, sigma, kernel, config.solver_regularisation)
+        system = detail_fit.RbfSystem(centers, sigma, kernel, regularisation())
     if round_tolerance > config.solver_tolerance or quantised:
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
         solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=solve.weights,
@@ -680,7 +690,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         centers, network_at_centers, targets = centers[keep], network_at_centers[keep], targets[keep]
         from_zero_set = from_zero_set[keep]
         reporter.update("detail", 0.9, f"re-solving with {len(centers)} centres")
-        pruned = detail_fit.RbfSystem(centers, sigma, kernel, config.solver_regularisation)
+        pruned = detail_fit.RbfSystem(centers, sigma, kernel,
+                                      np.where(from_zero_set, 0.0, float(config.solver_regularisation)))
         resolve = pruned.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=weights[keep],
                                on_iteration=lambda f, m: reporter.update("detail", 0.9 + 0.05 * f, m))
         pruned_neighbours = pruned.mean_neighbours
@@ -968,7 +979,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "local_supports": detail_result.local_supports,
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
                        "total_iterations": detail_result.total_iterations,
-                       "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance},
+                       "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance,
+                       "regularisation": config.solver_regularisation},
             "pruning": detail_result.pruning,
             "thinned_for_memory": detail_result.thinned,
             "refinement": detail_result.refinement,

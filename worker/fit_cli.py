@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--prune", type=float, help="drop centres with |w| below this and re-solve (0 = off)")
     parser.add_argument("--solver-regularisation", type=float, metavar="LAMBDA",
                         help="finest level: solve (A + LAMBDA I) w = -f, damping the weights' oscillation that "
-                             "loosens every certified bound, at LAMBDA |w| of error at the centres (0 = exact)")
+                             "loosens every certified bound, at LAMBDA |w| of error at the centres (default and fast 0.01; 0 = exact)")
     parser.add_argument("--refine-rounds", type=int,
                         help="rounds that place centres where |F| is still largest (0 = uniform centres only)")
     parser.add_argument("--refine-target", type=float,
@@ -157,7 +157,9 @@ def summary_lines(manifest: dict) -> list[str]:
         ("centres kept", f"{detail['count']} (placed {fit['centers_placed']}), {_fmt(detail['mean_neighbours'])} neighbours each"),
         ("solver", f"final solve {fit['solver']['iterations']} CG iterations "
                    f"({fit['solver'].get('total_iterations', fit['solver']['iterations'])} in all), "
-                   f"relative residual {_fmt(fit['solver']['relative_residual'])}"),
+                   f"relative residual {_fmt(fit['solver']['relative_residual'])}"
+                   + (f", regularisation {_fmt(fit['solver']['regularisation'])}"
+                      if fit['solver'].get('regularisation') else "")),
     ]
     for number, level in enumerate(fit.get("coarse_levels") or []):
         rows.append((f"coarse level {number + 1}",

@@ -180,11 +180,17 @@ PAPER = FitConfig()
 # beast, suzanne and the ogre miss the same goals with either; the bunny's |F| / |grad F| is 4.1e-5 against
 # 3.9e-5 (goal 4e-5). Depth, not width, is what the bunny needed: 8 x 96 and 6 x 128 left mean |F| at 3.1-3.2e-5
 # (session 10). `network_fallback=((128, 10),)` restores the larger network.
+# The finest level solves (A + 0.01 I) w = -f: the exact interpolant's weights oscillate between neighbouring
+# centres, which every certified bound pays for (their per-centre sums of |w| are 30-40x the true |grad d| near
+# the surface); 0.01 left mean |F|, p99, the zero set and overestimation where they were on every shared mesh
+# (three seeds on beast) and lowered K 8-30% with a 10-30% faster solve; 0.03 cost the bunny 9% of mean |F|
+# (bench/results/bound-tightness.md, session 11).
 DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.02, adam_lr=1e-3, lr_decay=0.3,
                         width=64, layers=6, network_fallback=((64, 10),), network_fallback_above=1.2e-3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
-                        zero_set_anchors=True, coarse_levels=3, surface_weight=0.3, surface_phases=1)
+                        zero_set_anchors=True, coarse_levels=3, surface_weight=0.3, surface_phases=1,
+                        solver_regularisation=0.01)
 # Local supports on the finest level (fine_neighbours, e.g. 52) are not in the presets: they cut the bunny's
 # neighbours near the surface 78 -> 57 and K 101 -> 82 at unchanged accuracy, but a query still visits the
 # centres of cells sized for the largest radius: with the classes in one lookup the bunny's queries ran
