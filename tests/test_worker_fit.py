@@ -542,6 +542,40 @@ def test_zero_set_anchors_pin_F_to_the_signed_distance_off_the_surface(torus_fit
     assert worst[1] < 0.7 * worst[0]
 
 
+def test_a_regularised_fit_lowers_K_keeps_accuracy_and_pins_anchors_exactly(torus_fit):
+    """solver_regularisation: with the default's kernel and support (Wendland C2, 5 spacings) the weights and K
+    fall and F on fresh surface points stays as accurate; ordinary centres are off their target by lambda w (no
+    more), while anchors and zero-set centres are met exactly."""
+    from lipsdf.worker.fit import _onnx_field, fit_detail_field
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    wendland = TINY.replace(kernel="wendland-c2", min_support_spacing=5.0, detail_encoding="float32")
+    exact, shifted = (fit_detail_field(mesh, network, wendland.replace(solver_regularisation=lam),
+                                       np.random.default_rng(0), Reporter()) for lam in (0.0, 0.03))
+    assert np.abs(shifted.weights).sum() < 0.85 * np.abs(exact.weights).sum()
+    assert shifted.lipschitz_bound < 0.85 * exact.lipschitz_bound
+    fresh = random_surface_points(mesh, 5000, seed=77)
+    surface = {}
+    for name, fit in (("exact", exact), ("shifted", shifted)):
+        field = DetailField(fit.centers, fit.weights, fit.sigma, fit.kernel)
+        surface[name] = np.abs(network(fresh)[0] + field.evaluate(fresh)).mean()
+    assert surface["shifted"] < 1.2 * surface["exact"]
+
+    pinning = fit_detail_field(mesh, network, TINY.replace(zero_set_rounds=1, zero_set_anchors=True,
+                                                           detail_encoding="float32", solver_regularisation=0.03),
+                               np.random.default_rng(0), Reporter())
+    detail = DetailField(pinning.centers, pinning.weights, pinning.sigma, pinning.kernel)
+    off_target = network(pinning.centers)[0] + detail.evaluate(pinning.centers) - pinning.targets
+    pinned = np.arange(len(pinning.centers)) >= len(pinning.centers) - sum(
+        record["centers"] for record in pinning.zero_set_refinement["added"])
+    assert pinned.any() and (pinning.targets[pinned] != 0.0).any()
+    assert np.abs(off_target[pinned]).max() < 2e-5
+    # the rest: F = target - lambda w (to the float32 rounding of the stored field)
+    assert np.abs(off_target[~pinned] + 0.03 * pinning.weights[~pinned]).max() < 2e-5
+    assert np.abs(pinning.weights[~pinned]).max() * 0.03 > 2e-5  # the shift is really there
+
+
 def test_a_quantised_bundle_is_half_the_detail_bytes_and_as_accurate(torus_fit, tmp_path):
     """The default quantised-16 encoding against float32, same fit otherwise: the field is solved and bounded
     where it is stored, so it interpolates as well and K bounds the decoded field."""

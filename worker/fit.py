@@ -575,8 +575,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     system = solve = None
     total_iterations = 0
 
-    # the zero-set rounds' centres and anchors are interpolated exactly: they pin F where its zero set strayed,
-    # and a regularised pin there gave beast's stray zero set back (p99 5.0e-4 -> 1.2e-3)
+    # the zero-set rounds' centres and anchors are interpolated exactly: each exists to pin F at one point where
+    # its zero set strayed, the one constraint a regularised solve would loosen
     exact_from = None
 
     def regularisation() -> np.ndarray:
