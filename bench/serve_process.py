@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,10 +44,12 @@ def serve(store: Path, *, query_threads: int = 2, workers: int = 0, settings: di
     port = free_port()
     environment = {**os.environ, "LIPSDF_LOG_LEVEL": "warning",
                    **{f"LIPSDF_{name.upper()}": str(value) for name, value in (settings or {}).items()}}
+    # the server's log goes to a file: a pipe nobody reads would stall a long run once its buffer fills
+    log = tempfile.TemporaryFile()
     server = subprocess.Popen([sys.executable, "-m", "lipsdf.worker.cli", "serve", "--store", str(store),
                                "--port", str(port), "--query-threads", str(query_threads),
                                "--workers", str(workers)],
-                              env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                              env=environment, stdout=subprocess.DEVNULL, stderr=log)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + start_timeout_s
@@ -57,7 +60,8 @@ def serve(store: Path, *, query_threads: int = 2, workers: int = 0, settings: di
             except httpx.HTTPError:
                 pass
             if time.monotonic() > deadline or server.poll() is not None:
-                raise SystemExit("lipsdf serve did not start")
+                log.seek(0)
+                raise SystemExit("lipsdf serve did not start:\n" + log.read()[-4000:].decode(errors="replace"))
             time.sleep(0.2)
         yield url, server
     finally:
@@ -66,6 +70,7 @@ def serve(store: Path, *, query_threads: int = 2, workers: int = 0, settings: di
             server.wait(timeout=60)
         except subprocess.TimeoutExpired:
             server.kill()
+        log.close()
 
 
 def peak_rss_mb(pid: int) -> float:
