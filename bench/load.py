@@ -83,7 +83,7 @@ async def flood_phase(url, world, rng, flood_points: int, seconds: float, floodi
     """8 clients sending small requests for ``seconds``, beside one flooding client (or, with ``flooding`` false,
     alone: the same small load on an otherwise idle server, the baseline of the fair-sharing ratio)."""
     recorder = Recorder()
-    big = npy(world(rng.uniform(-1.0, 1.0, size=(flood_points, 3))))
+    big = npy(world(rng.uniform(-1.0, 1.0, size=(flood_points, 3)))) if flooding else b""
     stop = time.monotonic() + seconds
     kind = "small value (beside the flood)" if flooding else "small value (8 clients, no flood)"
 

@@ -50,7 +50,7 @@ class FitConfig:
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
-    solver_regularisation: float = 0.0  # lambda of (A + lambda I) w = -f: damps the weights' oscillation that loosens every certified bound, at lambda |w| of error at the centres (0 = exact interpolation)
+    solver_regularisation: float = 0.0  # lambda of the finest level's (A + lambda I) w = -f (zero-set centres and anchors keep 0): damps the weights' oscillation that loosens every certified bound, at lambda |w| of error at the centres (0 = exact interpolation)
     max_matrix_entries: int = 40_000_000  # memory cap on A's non-zeros (~0.5 GB); beyond it centres are thinned
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
     detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (8 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
