@@ -199,6 +199,7 @@ BAD_JSON = [
     ("value", b'{"points": [[0, 0]]}'),
     ("value", b'{"points": [[0, NaN, 0]]}'),
     ("value", b'{"points": [[0, Infinity, 0]]}'),
+    ("value", b'{"points": [[0, 1e400, 0]]}'),
     ("value", b'{"points": [[0, "x", 0]]}'),
     ("value", b'{"points": [[0, 0, 0], [1, 1]]}'),
     ("value", b'{"points": 3}'),

@@ -9,13 +9,13 @@ into Python lists.
 from __future__ import annotations
 
 import io
-import json
 import struct
 from collections.abc import AsyncIterator
 
 import numpy as np
+import orjson
 from fastapi import Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
@@ -73,10 +73,15 @@ async def read_body(request: Request, limit: int) -> bytearray:
 
 
 async def read_json(request: Request, limit: int) -> dict:
-    """Parse a JSON object body of at most ``limit`` bytes (parsed off the event loop)."""
+    """Parse a JSON object body of at most ``limit`` bytes (parsed off the event loop).
+
+    orjson, not the standard library: it parses a 1000-point body about 3x
+    faster (bench/results/load.md, session 12) and refuses what is not JSON
+    (NaN, Infinity, numbers beyond float64) as invalid JSON.
+    """
     body = await read_body(request, limit)
     try:
-        payload = await run_in_threadpool(json.loads, body)
+        payload = await run_in_threadpool(orjson.loads, body)
     except (ValueError, UnicodeDecodeError) as exc:
         raise InvalidInput(f"body is not valid JSON ({exc})") from None
     if not isinstance(payload, dict):
@@ -187,26 +192,33 @@ def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def _json_ready(array: np.ndarray, present: np.ndarray | None):
-    """Array as nested lists, with rows where ``present`` is false, and NaN numbers, as null.
+    """Array ready for orjson, with rows where ``present`` is false as null.
 
-    Flags and indices (a scene's ``object``, -1 for a miss) are never null.
+    orjson writes float arrays itself (NaN as null); only an array with absent
+    rows becomes nested lists. Flags and indices (a scene's ``object``, -1 for
+    a miss) are never null.
     """
-    if array.dtype == bool or array.dtype.kind in "iu":
-        return array.tolist()
+    if array.dtype == bool or array.dtype.kind in "iu" or present is None or present.all():
+        return np.ascontiguousarray(array)
     values = array.tolist()
-    if array.ndim == 1 and np.isnan(array).any():
-        for index in np.flatnonzero(np.isnan(array)):
-            values[index] = None
-    if present is not None and not present.all():
-        for index in np.flatnonzero(~present):
-            values[index] = None
+    for index in np.flatnonzero(~present):
+        values[index] = None
     return values
+
+
+class _OrjsonResponse(Response):
+    media_type = JSON_TYPE
+
+    def render(self, content) -> bytes:
+        # a float array becomes JSON numbers without a Python float per element: for a 1000-point answer
+        # 28x faster than lists through the standard library (bench/results/load.md, session 12)
+        return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def _render(outputs: dict[str, np.ndarray], as_npz: bool, present: np.ndarray | None) -> Response:
     if as_npz:
         return Response(encode_npz(outputs), media_type=NPZ_TYPE)
-    return JSONResponse({name: _json_ready(array, present) for name, array in outputs.items()})
+    return _OrjsonResponse({name: _json_ready(array, present) for name, array in outputs.items()})
 
 
 async def respond(request: Request, outputs: dict[str, np.ndarray], present: np.ndarray | None = None) -> Response:
