@@ -5,6 +5,7 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from scipy.spatial.distance import cdist
 import onnx
 import pytest
 
@@ -65,6 +66,26 @@ def test_grid_matches_kdtree_baseline(kernel):
     np.testing.assert_allclose(grid.local_weight_sum(points, radii), tree.local_weight_sum(points, radii), atol=1e-13)
     np.testing.assert_allclose(grid.gradient_bound(points, radii), tree.gradient_bound(points, radii), atol=1e-11)
     np.testing.assert_array_equal(grid.nearest_center_distance(points), tree.nearest_center_distance(points))
+
+
+def test_grid_rows_cut_to_the_ball_keep_every_centre_within_reach():
+    """Centres just inside a ball, in every direction (the corners of the ball's cells included), are found."""
+    rng = np.random.default_rng(21)
+    sigma = 0.05
+    points = rng.uniform(-1, 1, size=(4000, 3))
+    directions = rng.normal(size=(4000, 3))
+    directions[:1000] = np.sign(directions[:1000])  # towards the cells' corners, where rows are cut
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    centers = points + (1.0 - 1e-6) * sigma * directions
+    weights = rng.uniform(0.5, 1.0, size=len(centers))
+    grid = DetailField(centers, weights, sigma, "wendland-c2")
+    assert grid.support_mask(points).all()
+    assert (grid.evaluate(points) > 0).all()
+    radius = 0.5 * sigma
+    near = points + (1.0 - 1e-6) * radius * directions
+    expected = (cdist(near, centers) <= radius) @ weights
+    np.testing.assert_allclose(grid.local_weight_sum(near, radius), expected, rtol=1e-12)
+    assert (expected >= weights).all()
 
 
 @pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])

@@ -73,6 +73,18 @@ def _inverse_radius_compiled(inv_sigmas, k):
     return lambda inv_sigmas, k: inv_sigmas
 
 
+def _radius_span(inv_sigmas, start, stop):
+    """``inv_sigmas`` for centres start..stop-1: the one float, or the slice of the per-centre array."""
+    return inv_sigmas if np.ndim(inv_sigmas) == 0 else inv_sigmas[start:stop]
+
+
+@numba.extending.overload(_radius_span, inline="always")
+def _radius_span_compiled(inv_sigmas, start, stop):
+    if isinstance(inv_sigmas, numba.types.Array):
+        return lambda inv_sigmas, start, stop: inv_sigmas[start:stop]
+    return lambda inv_sigmas, start, stop: inv_sigmas
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _cell_range(coordinate, radius, origin, cell_size, dim):
     """Inclusive range of cells along one axis that a ball can touch; empty if lo > hi."""
@@ -95,17 +107,24 @@ def _span_sums(px, py, pz, cx, cy, cz, weights, inv_sigmas, start, stop, kernel_
     """sum_k w_k phi(|p - c_k| / sigma_k) and its gradient over centres start..stop-1.
 
     Branch-free (phi and phi' vanish beyond sigma_k, where s = 0); a quadratic cone's apex (r = 0) adds 0 to
-    the gradient.
+    the gradient. The loop runs over slices from index 0: with a loop index numba cannot prove non-negative
+    it checks every access for a negative index, and that check kept the loop from vectorising (a span of
+    27 centres 17 -> 8 ns a centre, a long one 15 -> 3.5 ns; bench/results/query.md, session 12).
     """
+    xs = cx[start:stop]
+    ys = cy[start:stop]
+    zs = cz[start:stop]
+    ws = weights[start:stop]
+    inv_span = _radius_span(inv_sigmas, start, stop)
     value = 0.0
     gx = 0.0
     gy = 0.0
     gz = 0.0
-    for k in range(start, stop):
-        dx = px - cx[k]
-        dy = py - cy[k]
-        dz = pz - cz[k]
-        inv_sigma = _inverse_radius(inv_sigmas, k)
+    for j in range(xs.shape[0]):
+        dx = px - xs[j]
+        dy = py - ys[j]
+        dz = pz - zs[j]
+        inv_sigma = _inverse_radius(inv_span, j)
         r = math.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
         s = max(1.0 - r, 0.0)
         if kernel_code == 0:
@@ -115,8 +134,8 @@ def _span_sums(px, py, pz, cx, cy, cz, weights, inv_sigmas, start, stop, kernel_
             s2 = s * s
             term = s2 * s2 * (4.0 * r + 1.0)
             factor = -20.0 * s2 * s
-        value += weights[k] * term
-        scale = weights[k] * factor * (inv_sigma * inv_sigma)
+        value += ws[j] * term
+        scale = ws[j] * factor * (inv_sigma * inv_sigma)
         gx += scale * dx
         gy += scale * dy
         gz += scale * dz

@@ -1,0 +1,145 @@
+"""The detail field's loops: session 11's against today's, on the same bundles and points.
+
+    python bench/detail_grid.py bench/out/s12default/stanford-bunny-default:stanford-bunny ...
+
+Each argument is BUNDLE_DIR:MESH_NAME (a mesh of ../shared/meshes). For each bundle the detail field (every
+level, as the service builds it) is built with session 11's service/core/detail.py (``git show`` of that file,
+loaded as a module beside today's) and with today's, then timed on the same near-surface points (surface
+samples + N(0, 0.01^2), in the Morton order the engine sorts queries into), one thread, best of five,
+interleaved: value, value + gradient, the gradient bound on balls of radius 0.005 and the support mask. Also
+reported: the centres a value query visits per point (the cells' contents, not the neighbours). Answers are
+checked against session 11's to rounding. Normalised units.
+
+Session 12 also tried here, and dropped: cells of sigma / 2 and sigma / 3 with each row's z range cut to the
+ball's chord (132 and 120 centres visited per point on the bunny instead of 247, but 1.1-1.2x at best and
+slower for the bounds: a query then walks 25-49 short spans), and the chord cut alone on sigma cells (208
+visited, no change in speed); bench/results/query.md, session 12.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+from lipsdf.service.core import detail as detail_module  # noqa: E402
+from lipsdf.service.core import multilevel  # noqa: E402
+from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.mesh_input import load_mesh  # noqa: E402
+from lipsdf.service.core.spatial_order import morton_order  # noqa: E402
+from lipsdf.worker.sampling import sample_surface  # noqa: E402
+
+BASELINE_COMMIT = "cd1b9e5"  # session 11's last commit
+POINTS = 100_000
+REPEATS = 5
+
+
+def _baseline_module():
+    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{BASELINE_COMMIT}:service/core/detail.py"],
+                            check=True, capture_output=True, text=True).stdout
+    source = source.replace("from .kernels import", "from lipsdf.service.core.kernels import")
+    path = Path("/tmp") / f"lipsdf_detail_{BASELINE_COMMIT}.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(f"lipsdf_detail_{BASELINE_COMMIT}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # numba's cache finds a compiled loop's module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def _build(bundle, field_class):
+    original = multilevel.DetailField
+    multilevel.DetailField = field_class
+    try:
+        return multilevel.MultilevelDetail(bundle.centers, bundle.weights, bundle.levels, index="grid")
+    finally:
+        multilevel.DetailField = original
+
+
+def _visited(field, points) -> float:
+    """Centres in the cells a value query at each point walks, summed over the lookups, mean per point."""
+    total = 0
+    for part in field.fields:
+        start, origin, size, dims = part._grid_args()
+        lo = np.floor((points - part.sigma - origin) / size).astype(np.int64)
+        hi = np.floor((points + part.sigma - origin) / size).astype(np.int64)
+        for q in range(0, len(points), 97):  # a sample of the points: the count is a mean
+            x0, y0 = np.maximum(lo[q, :2], 0)
+            x1, y1 = np.minimum(hi[q, :2], dims[:2] - 1)
+            for ix in range(x0, x1 + 1):
+                for iy in range(y0, y1 + 1):
+                    z0 = max(int(np.floor((points[q, 2] - part.sigma - origin[2]) / size)), 0)
+                    z1 = min(int(np.floor((points[q, 2] + part.sigma - origin[2]) / size)), dims[2] - 1)
+                    if z1 >= z0:
+                        row = (ix * dims[1] + iy) * dims[2]
+                        total += int(start[row + z1 + 1] - start[row + z0])
+    return total / len(range(0, len(points), 97))
+
+
+def measure(bundle_dir: Path, mesh_name: str, baseline) -> list[dict]:
+    import numba
+
+    numba.set_num_threads(1)
+    mesh = load_mesh(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj")
+    bundle = read_bundle(bundle_dir)
+    rng = np.random.default_rng(0)
+    points = sample_surface(mesh.trimesh, POINTS, rng) + rng.normal(0.0, 0.01, size=(POINTS, 3))
+    points = np.ascontiguousarray(points[morton_order(points)])
+    variants = {"session 11": _build(bundle, baseline.DetailField), "today": _build(bundle, detail_module.DetailField)}
+    operations = {
+        "value": lambda f: f.evaluate(points),
+        "value + gradient": lambda f: f.evaluate(points, gradient=True),
+        "gradient bound (0.005)": lambda f: f.gradient_bound(points, 0.005),
+        "support mask": lambda f: f.support_mask(points),
+    }
+    reference = {name: op(variants["session 11"]) for name, op in operations.items()}
+    best = {(v, o): np.inf for v in variants for o in operations}
+    for _ in range(REPEATS):
+        for variant, field in variants.items():
+            for name, op in operations.items():
+                started = time.thread_time()
+                answer = op(field)
+                best[variant, name] = min(best[variant, name], time.thread_time() - started)
+                expected = reference[name]
+                if name == "value + gradient":
+                    answer, expected = np.column_stack([answer[0], answer[1]]), np.column_stack(expected)
+                if name == "support mask":
+                    assert np.array_equal(answer, expected), (variant, name)
+                else:
+                    np.testing.assert_allclose(answer, expected, rtol=1e-9, atol=1e-12, err_msg=f"{variant} {name}")
+    rows = []
+    for variant, field in variants.items():
+        rows.append({"mesh": mesh_name, "variant": variant, "visited": _visited(field, points),
+                     **{name: POINTS / best[variant, name] / 1e6 for name in operations}})
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    if not argv:
+        print(__doc__, file=sys.stderr)
+        return 2
+    baseline = _baseline_module()
+    print("| mesh | loops | centres visited per point | value M/s | value + gradient M/s | "
+          "gradient bound M/s | support mask M/s |")
+    print("|---|---|---|---|---|---|---|")
+    for item in argv:
+        bundle_dir, mesh_name = item.rsplit(":", 1)
+        rows = measure(Path(bundle_dir), mesh_name, baseline)
+        base = rows[0]
+        for row in rows:
+            ratio = {k: f"{row[k]:.2f} ({row[k] / base[k]:.2f}x)" for k in
+                     ("value", "value + gradient", "gradient bound (0.005)", "support mask")}
+            print(f"| {row['mesh']} | {row['variant']} | {row['visited']:.0f} | "
+                  f"{ratio['value']} | {ratio['value + gradient']} | {ratio['gradient bound (0.005)']} | "
+                  f"{ratio['support mask']} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
