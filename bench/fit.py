@@ -90,6 +90,7 @@ def run(mesh_name: str, preset_name: str, label: str, changes: dict, out_dir: Pa
         "far": quality["far_field_relative_error"], "K": manifest["lipschitz_bound"],
         "bundle_bytes": quality["bundle_bytes"], "ratio": quality["compression_ratio"],
         "ply_bytes": ply_bytes, "encoding": detail.get("encoding", "float32"),
+        "meaningful": quality.get("where_meaningful"),
     }
 
 
@@ -101,18 +102,42 @@ def _ply_ratio(row: dict) -> str:
     return f"{row['bundle_bytes'] / row['ply_bytes']:.2f}x" if row.get("ply_bytes") else "-"
 
 
+def _judged(row: dict) -> tuple[dict, dict, dict]:
+    """(surface |F|, |F|/|grad F|, zero set) stats a row is judged by.
+
+    Issue 12 judges the open meshes "where |F| is meaningful": the surface samples where the mesh separates
+    inside from outside and the zero set without the points where it leaves them undecided (worker/quality.py).
+    A closed mesh is judged on every sample.
+    """
+    meaningful = row.get("meaningful")
+    if row.get("watertight") or not meaningful:
+        return row["surface"], row["surface_distance"], row["zero_set"]
+    return meaningful["surface_abs_F"], meaningful["surface_distance_estimate"], meaningful["zero_set_to_mesh"]
+
+
 def _met(row: dict) -> dict[str, bool]:
     """Which of issue 12's goals a `default` row meets."""
     near = row["neighbours_near_surface"] or {}
+    surface, distance, zero_set = _judged(row)
     return {
-        "mean |F|": row["surface"]["mean"] <= GOALS["surface_mean"],
-        "p99 |F|": row["surface"]["p99"] <= GOALS["surface_p99"],
-        "zero set p99": (row["zero_set"]["p99"] or 0.0) <= GOALS["zero_set_p99"],
+        "mean |F|": surface["mean"] <= GOALS["surface_mean"],
+        "p99 |F|": surface["p99"] <= GOALS["surface_p99"],
+        "zero set p99": (zero_set["p99"] or 0.0) <= GOALS["zero_set_p99"],
         "sign": row["sign"] >= GOALS["sign"],
         "overest.": row["overestimation"] is not None and row["overestimation"] <= GOALS["overestimation"],
-        "|F|/|grad F|": row["surface_distance"]["mean"] <= GOALS["distance_mean"],
+        "|F|/|grad F|": distance["mean"] <= GOALS["distance_mean"],
         "neigh. <= 60": near.get("mean") is not None and near["mean"] <= GOALS["neighbours"],
     }
+
+
+def _meaningful_cell(row: dict) -> str:
+    meaningful = row.get("meaningful")
+    if row.get("watertight") or not meaningful:
+        return "-"
+    zero_set = meaningful["zero_set_to_mesh"]
+    return (f"{100 * meaningful['separating_share']:.1f}% / {_g(meaningful['surface_abs_F']['mean'])} / "
+            f"{_g(meaningful['surface_distance_estimate']['mean'])} / {_g(zero_set['p99'])} "
+            f"({zero_set['undecided_points']})")
 
 
 def write_report(rows: list[dict], path: Path) -> None:
@@ -123,18 +148,21 @@ def write_report(rows: list[dict], path: Path) -> None:
         f"torch threads = all cores. Lengths in normalised units (longest bbox side = 2).",
         "Goals for `default` (issue 12): mean |F| on the surface <= 3e-5, p99 <= 3e-4, zero-set-to-mesh p99 <= 1e-3, "
         "sign agreement >= 99.9%, overestimation (|F| > |SDF| + 1e-3 on box points) <= 0.1%, |F|/|grad F| mean "
-        "<= 4e-5, neighbours per query point near the surface <= 60, wall <= 300 s (ogre 360 s); `fast` <= 90 s.",
+        "<= 4e-5, neighbours per query point near the surface <= 60, wall <= 300 s (ogre 360 s); `fast` <= 90 s. "
+        "Open meshes are judged where |F| is meaningful (the surface where the mesh separates inside from outside, "
+        "the zero set without the points where it leaves them undecided; worker/quality.py).",
         "",
         "| mesh | preset | variant | wall s | train s | detail s | quality s | max dist | sigma fine / largest | "
         "levels (coarse centres) | neigh. per centre | neigh. near surface mean / p99 | CG it. | "
         "|F| mean / p99 / max | |F|/|grad F| mean / p99 | zero set mean / p99 / max | sign | overest. | "
-        "far rel. err mean | K | bundle KB | B per centre | network KB | bundle / binary PLY | goals met |",
-        "|" + "---|" * 25,
+        "far rel. err mean | K | bundle KB | B per centre | network KB | bundle / binary PLY | "
+        "open mesh, where meaningful: separating / mean |F| / |F|/|grad F| / zero set p99 (undecided) | goals met |",
+        "|" + "---|" * 26,
     ]
     for r in rows:
         if "refused" in r:
             lines.append(f"| {r['mesh']} | {r['preset']} | {r['variant']} | refused: {r['refused']} |"
-                         + " |" * 21)
+                         + " |" * 22)
             continue
         t = r["timings_s"]
         near = r.get("neighbours_near_surface") or {}
@@ -154,7 +182,7 @@ def write_report(rows: list[dict], path: Path) -> None:
             f"{100 * r['sign']:.2f}% | {overestimation} | "
             f"{_g(r['far']['mean'])} | {r['K']:.3g} | {r['bundle_bytes'] / 1024:.0f} | "
             f"{r.get('detail_bytes', 0) / max(r['centres'], 1):.1f} | {r.get('network_bytes', 0) / 1024:.0f} | "
-            f"{_ply_ratio(r)} | {goals if r['preset'] == 'default' else '-'} |"
+            f"{_ply_ratio(r)} | {_meaningful_cell(r)} | {goals if r['preset'] == 'default' else '-'} |"
         )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")

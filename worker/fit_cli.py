@@ -216,10 +216,24 @@ def summary_lines(manifest: dict) -> list[str]:
                               f"{_fmt(quality['overestimation']['slack_normalised'])}")] if "overestimation" in quality else []),
         *([("neighbours near surface", ", ".join(f"{k} {_fmt(v)}" for k, v in quality["neighbours_near_surface"].items()))]
           if "neighbours_near_surface" in quality else []),
+        *_meaningful_rows(manifest),
         ("units", "lengths normalised (longest bbox side = 2) unless marked world"),
     ]
     width = max(len(key) for key, _ in rows)
     return [f"{key:<{width}}  {value}" for key, value in rows]
+
+
+def _meaningful_rows(manifest: dict) -> list[tuple[str, str]]:
+    """An open mesh's statistics where it defines inside and outside (closed meshes: none, they are the same)."""
+    meaningful = manifest["quality"].get("where_meaningful")
+    if manifest["source"].get("watertight") or not meaningful:
+        return []
+    zero_set = meaningful["zero_set_to_mesh"]
+    return [("where meaningful (open)",
+             f"{100 * meaningful['separating_share']:.1f}% of the surface separates inside from outside: |F| mean "
+             f"{_fmt(meaningful['surface_abs_F']['mean'])}, |F|/|grad F| mean "
+             f"{_fmt(meaningful['surface_distance_estimate']['mean'])}; zero set p99 {_fmt(zero_set['p99'])} "
+             f"without {zero_set['undecided_points']} points where the mesh leaves inside and outside undecided")]
 
 
 def _check_destination(out: Path) -> None:

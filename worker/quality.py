@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from .detail import FieldFunction, project_to_zero_set
-from .sampling import BOX_PADDING, sample_surface, winding_inside
+from .sampling import BOX_PADDING, sample_surface, separates, winding_inside, winding_number
 
 
 def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
@@ -64,6 +64,27 @@ def _stats(values: np.ndarray) -> dict:
 # |F| may exceed the exact distance by this much before a point counts as overestimated (normalised units)
 OVERESTIMATION_SLACK = 1e-3
 
+# Where an open mesh leaves inside and outside undecided: a zero-set point of F where the winding number is
+# within UNDECIDED_WINDING_BAND of 1/2 at the point and WINDING_OFFSET from it along each axis, both ways. F must
+# close a hole there, and the mesh's own distance is no reference for where. Any point of a surface that
+# separates inside from outside has a decided side within the offset (along some axis it crosses the surface),
+# and a stray piece of zero set away from the mesh has a decided winding number (near 0 or 1): both still count.
+UNDECIDED_WINDING_BAND = 0.3
+WINDING_OFFSET = 2e-3
+
+
+def undecided_points(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Points where the mesh leaves inside and outside undecided (see UNDECIDED_WINDING_BAND).
+
+    points : (n, 3) float, normalised -> (n,) bool
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if not len(points):
+        return np.zeros(0, dtype=bool)
+    offsets = np.vstack([np.zeros((1, 3)), WINDING_OFFSET * np.eye(3), -WINDING_OFFSET * np.eye(3)])
+    winding = winding_number(mesh, (points[:, None, :] + offsets[None]).reshape(-1, 3)).reshape(len(points), -1)
+    return (np.abs(winding - 0.5) < UNDECIDED_WINDING_BAND).all(axis=1)
+
 
 def quality_report(
     mesh: trimesh.Trimesh,
@@ -96,10 +117,16 @@ def quality_report(
       ``max_grad_outside_support``, ``overestimation`` (share of uniform
       points where |F| > |SDF| + OVERESTIMATION_SLACK), ``neighbours_near_surface``
       (centres whose support holds a fresh surface point, all levels: the
-      cost of a query there) and ``network_surface_abs_f`` for comparison, all
-      in normalised units.
+      cost of a query there), ``network_surface_abs_f`` for comparison and
+      ``where_meaningful`` (the surface statistics over the samples where the
+      mesh separates inside from outside, and the zero set without the points
+      where it leaves them undecided: on an open mesh the others measure
+      nothing the mesh defines; on a closed one they are nearly all), all in
+      normalised units.
     """
-    surface = sample_surface(mesh, samples, rng)
+    surface, faces = trimesh.sample.sample_surface(mesh, int(samples), seed=rng)
+    surface = np.asarray(surface, dtype=np.float64)
+    separating = separates(mesh, surface, mesh.face_normals[faces], WINDING_OFFSET)
     surface_values, surface_gradients = full_field(surface.astype(np.float32))
     network_values, _ = network_field(surface.astype(np.float32))
 
@@ -113,6 +140,7 @@ def quality_report(
                                      max_steps=120, step_bound=step_bound)
     landed = projection.points[projection.converged]
     zero_set_distance = mesh_distance(mesh, landed) if len(landed) else np.zeros(0)
+    undecided = undecided_points(mesh, landed)
 
     uniform = rng.uniform(-1.0 - BOX_PADDING, 1.0 + BOX_PADDING, size=(samples, 3))
     values, gradients = full_field(uniform.astype(np.float32))
@@ -123,14 +151,15 @@ def quality_report(
     relative = np.abs(values[far] - reference[far]) / np.abs(reference[far])
     outside = ~detail.support_mask(uniform)
     grad_norm = np.linalg.norm(gradients[outside], axis=1)
+    surface_distance_estimate = (np.abs(surface_values)
+                                 / np.maximum(np.linalg.norm(surface_gradients, axis=1), 1e-12))
     return {
         "units": "normalised (longest bbox side = 2)",
         "samples": int(samples),
         "surface_abs_F": _stats(np.abs(surface_values)),
         # |F| / |grad F|: first-order distance to F's zero set; unlike |F| it does
         # not look better for a field that is merely flat near the surface
-        "surface_distance_estimate": _stats(np.abs(surface_values)
-                                            / np.maximum(np.linalg.norm(surface_gradients, axis=1), 1e-12)),
+        "surface_distance_estimate": _stats(surface_distance_estimate),
         "network_surface_abs_f": _stats(np.abs(network_values)),
         "zero_set_to_mesh": {
             **_stats(zero_set_distance),
@@ -143,4 +172,10 @@ def quality_report(
         "overestimation": {"fraction": float(np.mean(np.abs(values) > np.abs(reference) + OVERESTIMATION_SLACK)),
                            "slack_normalised": OVERESTIMATION_SLACK},
         "neighbours_near_surface": _stats(detail.neighbour_count(surface[: min(len(surface), 20_000)])),
+        "where_meaningful": {
+            "separating_share": float(separating.mean()),
+            "surface_abs_F": _stats(np.abs(surface_values[separating])),
+            "surface_distance_estimate": _stats(surface_distance_estimate[separating]),
+            "zero_set_to_mesh": {**_stats(zero_set_distance[~undecided]), "undecided_points": int(undecided.sum())},
+        },
     }

@@ -26,6 +26,18 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) 
     return np.asarray(points, dtype=np.float64)
 
 
+def winding_number(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """The generalized winding number (libigl's fast approximation, Barill et al. 2018).
+
+    points : (n, 3) float -> (n,) float64; about 1 inside, 0 outside, in between where an open mesh leaves
+    inside and outside undecided.
+    """
+    vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    query = np.ascontiguousarray(points, dtype=np.float64)
+    return np.asarray(igl.fast_winding_number(vertices, faces, query), dtype=np.float64)
+
+
 def winding_inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     """Inside test by the generalized winding number (robust to holes and soups).
 
@@ -38,10 +50,19 @@ def winding_inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     inside : (n,) bool
       True where the fast winding number (libigl, Barill et al. 2018) is >= 0.5.
     """
-    vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-    query = np.ascontiguousarray(points, dtype=np.float64)
-    return igl.fast_winding_number(vertices, faces, query) >= 0.5
+    return winding_number(mesh, points) >= 0.5
+
+
+def separates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, offset: float = 2e-3) -> np.ndarray:
+    """Whether the mesh separates inside from outside at surface points.
+
+    points, normals : (n, 3) float (normals of unit length) -> (n,) bool: the winding-number label differs
+    ``offset`` to either side along the normal. False on the sheets of an open or non-manifold mesh that bound
+    nothing (F need not vanish there); true almost everywhere on a closed mesh.
+    """
+    ahead = winding_inside(mesh, points + offset * normals)
+    behind = winding_inside(mesh, points - offset * normals)
+    return ahead != behind
 
 
 def separating_surface_points(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator, *,
@@ -58,10 +79,7 @@ def separating_surface_points(mesh: trimesh.Trimesh, count: int, rng: np.random.
     points : (k, 3) float64, k <= count
     """
     points, faces = trimesh.sample.sample_surface(mesh, int(count), seed=rng)
-    normals = mesh.face_normals[faces]
-    ahead = winding_inside(mesh, points + offset * normals)
-    behind = winding_inside(mesh, points - offset * normals)
-    return np.asarray(points[ahead != behind], dtype=np.float64)
+    return np.asarray(points[separates(mesh, points, mesh.face_normals[faces], offset)], dtype=np.float64)
 
 
 def draw_training_points(
