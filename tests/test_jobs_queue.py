@@ -74,6 +74,8 @@ def test_claims_take_the_oldest_job_and_progress_never_decreases(queue):
     queue.submit(spec("b"))
     job, lease = queue.claim("w", 10)
     assert job.id == first.id and job.state == "running" and lease.attempt == 1 and job.started is not None
+    # claimed, before the worker's first report: in the first stage, never in none
+    assert job.stage == "loading" and queue.get(job.id).to_json()["stage"] == "loading"
     assert queue.update_progress(lease, 10, "training", 0.5, "epoch 1", {"device": "cpu"})
     assert queue.update_progress(lease, 10, "training", 0.3, "late report")
     current = queue.get(job.id)

@@ -140,7 +140,8 @@ local id, worker_id = first[1], ARGV[3]
 local expires = tonumber(now) + tonumber(ARGV[4])
 move(id, 'queued', 'running')
 local attempt = redis.call('HINCRBY', job_key(id), 'attempts', 1)
-redis.call('HSET', job_key(id), 'worker_id', worker_id, 'lease_expires', tostring(expires), 'message', 'starting')
+redis.call('HSET', job_key(id), 'worker_id', worker_id, 'lease_expires', tostring(expires), 'stage', 'loading',
+           'message', 'starting')
 redis.call('HSETNX', job_key(id), 'started', now)
 redis.call('ZADD', p .. ':leases', expires, id)
 redis.call('RPUSH', p .. ':claims',

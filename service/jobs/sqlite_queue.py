@@ -297,8 +297,10 @@ class SQLiteJobQueue(JobQueue):
             row = conn.execute("SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1").fetchone()
             if row is None:
                 return None
+            # a claimed job is in the fit's first stage until its worker reports: never running in no stage
             conn.execute("UPDATE jobs SET state = 'running', worker_id = ?, attempts = attempts + 1, "
-                         "lease_expires = ?, started = COALESCE(started, ?), message = 'starting' WHERE id = ?",
+                         "lease_expires = ?, started = COALESCE(started, ?), stage = 'loading', "
+                         "message = 'starting' WHERE id = ?",
                          (worker_id, now + lease_s, now, row["id"]))
             job = self._fetch(conn, row["id"])
             conn.execute("INSERT INTO claims (job_id, attempt, worker_id, claimed) VALUES (?, ?, ?, ?)",
