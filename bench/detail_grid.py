@@ -1,14 +1,16 @@
-"""The detail field's loops: session 11's against today's, on the same bundles and points.
+"""The detail field's loops: an earlier commit's against today's, on the same bundles and points.
 
-    python bench/detail_grid.py bench/out/s12default/stanford-bunny-default:stanford-bunny ...
+    python bench/detail_grid.py [--baseline REF] bench/out/s12default/stanford-bunny-default:stanford-bunny ...
 
 Each argument is BUNDLE_DIR:MESH_NAME (a mesh of ../shared/meshes). For each bundle the detail field (every
-level, as the service builds it) is built with session 11's service/core/detail.py (``git show`` of that file,
-loaded as a module beside today's) and with today's, then timed on the same near-surface points (surface
-samples + N(0, 0.01^2), in the Morton order the engine sorts queries into), one thread, best of five,
-interleaved: value, value + gradient, the gradient bound on balls of radius 0.005 and the support mask. Also
-reported: the centres a value query visits per point (the cells' contents, not the neighbours). Answers are
-checked against session 11's to rounding. Normalised units.
+level, as the service builds it) is built with the baseline's service/core/detail.py (``git show REF:...``,
+loaded as a module beside today's; session 12 compared with session 11's cd1b9e5, session 13 with session
+12's 732fcfb, the default) and with today's, then timed on the same near-surface points (surface samples +
+N(0, 0.01^2), in the Morton order the engine sorts queries into), one thread, best of five, interleaved:
+value, value + gradient, the gradient bound on balls of radius 0.005 and 0.02 (a last and an early
+sphere-tracing step) and the support mask. Also reported: the centres a value query visits per point (the
+cells' contents, not the neighbours). Answers are checked against the baseline's to rounding (the bounds to
+the slack they now carry). Normalised units.
 
 Session 12 also tried here, and dropped: cells of sigma / 2 and sigma / 3 with each row's z range cut to the
 ball's chord (132 and 120 centres visited per point on the bunny instead of 247, but 1.1-1.2x at best and
@@ -35,18 +37,18 @@ from lipsdf.service.core.mesh_input import load_mesh  # noqa: E402
 from lipsdf.service.core.spatial_order import morton_order  # noqa: E402
 from lipsdf.worker.sampling import sample_surface  # noqa: E402
 
-BASELINE_COMMIT = "cd1b9e5"  # session 11's last commit
+BASELINE_COMMIT = "732fcfb"  # session 12's last commit
 POINTS = 100_000
 REPEATS = 5
 
 
-def _baseline_module():
-    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{BASELINE_COMMIT}:service/core/detail.py"],
+def _baseline_module(ref: str):
+    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{ref}:service/core/detail.py"],
                             check=True, capture_output=True, text=True).stdout
     source = source.replace("from .kernels import", "from lipsdf.service.core.kernels import")
-    path = Path("/tmp") / f"lipsdf_detail_{BASELINE_COMMIT}.py"
+    path = Path("/tmp") / f"lipsdf_detail_{ref}.py"
     path.write_text(source)
-    spec = importlib.util.spec_from_file_location(f"lipsdf_detail_{BASELINE_COMMIT}", path)
+    spec = importlib.util.spec_from_file_location(f"lipsdf_detail_{ref}", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # numba's cache finds a compiled loop's module by name
     spec.loader.exec_module(module)
@@ -91,14 +93,15 @@ def measure(bundle_dir: Path, mesh_name: str, baseline) -> list[dict]:
     rng = np.random.default_rng(0)
     points = sample_surface(mesh.trimesh, POINTS, rng) + rng.normal(0.0, 0.01, size=(POINTS, 3))
     points = np.ascontiguousarray(points[morton_order(points)])
-    variants = {"session 11": _build(bundle, baseline.DetailField), "today": _build(bundle, detail_module.DetailField)}
+    variants = {"baseline": _build(bundle, baseline.DetailField), "today": _build(bundle, detail_module.DetailField)}
     operations = {
         "value": lambda f: f.evaluate(points),
         "value + gradient": lambda f: f.evaluate(points, gradient=True),
         "gradient bound (0.005)": lambda f: f.gradient_bound(points, 0.005),
+        "gradient bound (0.02)": lambda f: f.gradient_bound(points, 0.02),
         "support mask": lambda f: f.support_mask(points),
     }
-    reference = {name: op(variants["session 11"]) for name, op in operations.items()}
+    reference = {name: op(variants["baseline"]) for name, op in operations.items()}
     best = {(v, o): np.inf for v in variants for o in operations}
     for _ in range(REPEATS):
         for variant, field in variants.items():
@@ -111,6 +114,11 @@ def measure(bundle_dir: Path, mesh_name: str, baseline) -> list[dict]:
                     answer, expected = np.column_stack([answer[0], answer[1]]), np.column_stack(expected)
                 if name == "support mask":
                     assert np.array_equal(answer, expected), (variant, name)
+                elif name.startswith("gradient bound"):
+                    # never below the baseline's bound; above it by at most the sums' slack (and rounding)
+                    slack = getattr(detail_module, "BOUND_SUM_SLACK", 0.0)
+                    assert (answer >= expected * (1.0 - 1e-12)).all(), (variant, name)
+                    assert (answer <= expected * (1.0 + 10.0 * slack) + 1e-12).all(), (variant, name)
                 else:
                     np.testing.assert_allclose(answer, expected, rtol=1e-9, atol=1e-12, err_msg=f"{variant} {name}")
     rows = []
@@ -121,23 +129,28 @@ def measure(bundle_dir: Path, mesh_name: str, baseline) -> list[dict]:
 
 
 def main(argv: list[str]) -> int:
+    ref = BASELINE_COMMIT
+    if argv[:1] == ["--baseline"]:
+        ref, argv = argv[1], argv[2:]
     if not argv:
         print(__doc__, file=sys.stderr)
         return 2
-    baseline = _baseline_module()
+    baseline = _baseline_module(ref)
+    print(f"baseline: {ref}")
     print("| mesh | loops | centres visited per point | value M/s | value + gradient M/s | "
-          "gradient bound M/s | support mask M/s |")
-    print("|---|---|---|---|---|---|---|")
+          "gradient bound (0.005) M/s | gradient bound (0.02) M/s | support mask M/s |")
+    print("|---|---|---|---|---|---|---|---|")
     for item in argv:
         bundle_dir, mesh_name = item.rsplit(":", 1)
         rows = measure(Path(bundle_dir), mesh_name, baseline)
         base = rows[0]
         for row in rows:
             ratio = {k: f"{row[k]:.2f} ({row[k] / base[k]:.2f}x)" for k in
-                     ("value", "value + gradient", "gradient bound (0.005)", "support mask")}
+                     ("value", "value + gradient", "gradient bound (0.005)", "gradient bound (0.02)",
+                      "support mask")}
             print(f"| {row['mesh']} | {row['variant']} | {row['visited']:.0f} | "
                   f"{ratio['value']} | {ratio['value + gradient']} | {ratio['gradient bound (0.005)']} | "
-                  f"{ratio['support mask']} |", flush=True)
+                  f"{ratio['gradient bound (0.02)']} | {ratio['support mask']} |", flush=True)
     return 0
 
 

@@ -10,7 +10,7 @@ import onnx
 import pytest
 
 from lipsdf.service.core.bundle import read_bundle
-from lipsdf.service.core.detail import DetailField
+from lipsdf.service.core.detail import BOUND_SUM_SLACK, DetailField
 from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.kernels import MAX_ABS_DPHI
@@ -408,12 +408,15 @@ def test_step_terms_bound_the_gradient_on_every_smaller_ball():
     bounds, nearest, terms = field.step_terms(balls, radii)
     tree_bounds, tree_nearest, tree_terms = tree.step_terms(balls, radii)
     np.testing.assert_allclose(terms, tree_terms, rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(nearest, tree_nearest)
+    np.testing.assert_allclose(nearest, tree_nearest, rtol=1e-14)  # the grid's loop may fuse multiply-adds
     exact = np.linalg.norm(balls[:, None] - centers[None], axis=2).min(axis=1)
     np.testing.assert_allclose(nearest[np.isfinite(nearest)], exact[np.isfinite(nearest)])
     assert (exact[~np.isfinite(nearest)] >= 0.15 + radii[~np.isfinite(nearest)]).all()
     _, gradient_at_centre = field.evaluate(balls, gradient=True)
-    np.testing.assert_allclose(terms[:, 1], np.linalg.norm(gradient_at_centre, axis=1), atol=1e-12)
+    norm_at_centre = np.linalg.norm(gradient_at_centre, axis=1)
+    # |grad d(x)|, rounded up by the slack that covers the sums' order
+    assert (terms[:, 1] >= norm_at_centre - 1e-15).all()
+    assert (terms[:, 1] <= norm_at_centre + BOUND_SUM_SLACK * terms[:, 0] + 1e-15).all()
     for centre, radius, (slope, norm, hessian) in zip(balls, radii, terms):
         for fraction in (1.0, 0.3, 0.05):
             r = radius * fraction

@@ -11,6 +11,7 @@ from lipsdf.service.core.detail import DetailField
 from lipsdf.worker.detail import lipschitz_bound, project_to_zero_set, prune_mask, rbf_matrix, solve_weights
 from lipsdf.worker.export import onnx_session
 from lipsdf.worker.fit import FitCancelled, Reporter, fit_mesh
+from lipsdf.worker.muon import orthogonalisation_dtype
 from lipsdf.worker.quality import mesh_distance
 
 from tests.worker_fixtures import TINY, procedural_mesh, random_surface_points
@@ -71,6 +72,7 @@ def test_bundle_reads_back_and_records_the_fit(torus_fit, tmp_path):
     assert manifest["fit"]["projection"]["converged_fraction"] > 0.99
     assert manifest["source"]["watertight"] is True
     assert set(manifest["fit"]["timings_s"]) >= {"training", "detail", "quality"}
+    assert manifest["fit"]["training"]["newton_schulz_dtype"] == str(orthogonalisation_dtype("cpu")).split(".")[-1]
     png = (bundle.path / "preview.png").read_bytes()
     assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
 

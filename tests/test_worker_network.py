@@ -108,6 +108,18 @@ def test_batched_muon_takes_the_same_steps_as_torch_muon(dtype):
         BatchedMuon([torch.nn.Parameter(torch.zeros(3, 3)), torch.nn.Parameter(torch.zeros(3, 4))])
 
 
+@pytest.mark.parametrize("avx512_bf16, amx, expected", [(False, False, torch.float32), (True, False, torch.bfloat16),
+                                                          (False, True, torch.bfloat16)])
+def test_orthogonalisation_dtype_follows_the_hardware_not_a_timing(monkeypatch, avx512_bf16, amx, expected):
+    """The same CPU gets the same dtype on every call, so the same fit (a timing race used to flip it)."""
+    from lipsdf.worker import muon
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx, raising=False)
+    assert {muon.orthogonalisation_dtype("cpu") for _ in range(20)} == {expected}
+    assert muon.orthogonalisation_dtype("cuda") == torch.bfloat16
+
+
 def test_onnx_stores_each_weight_matrix_once():
     """The value and gradient branches share one copy of W per layer: about 4 bytes per parameter on disk."""
     model = LipschitzSDF(layers=6, width=64)

@@ -33,6 +33,7 @@ from . import detail as detail_fit
 from . import local_supports
 from .coarse_levels import fit_coarse_levels, levels_detail
 from .export import build_onnx, onnx_session, verify_export
+from .muon import orthogonalisation_dtype
 from .quality import mesh_closest_points, quality_report, signed_mesh_distance
 from .sampling import (BOX_PADDING, balance_classes, blue_noise_centers, draw_training_points, sample_surface,
                        separating_surface_points, winding_inside)
@@ -964,6 +965,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "timings_s": {k: round(v, 3) for k, v in timer.seconds.items()},
             "training": {
                 "samples": int(len(points)), "inside_fraction": inside_fraction,
+                "newton_schulz_dtype": str(orthogonalisation_dtype(device)).removeprefix("torch."),
                 "steps": history.steps, "final_loss": history.epoch_loss[-1] if history.epoch_loss else None,
                 "surface_grad_norm": {"mean": float(surface_grad_norm.mean()), "min": float(surface_grad_norm.min()),
                                       "p01": float(np.quantile(surface_grad_norm, 0.01))},

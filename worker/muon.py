@@ -13,14 +13,15 @@ The iteration runs in bf16 where bf16 matmuls are fast (CUDA; CPUs with bf16
 instructions, AVX512-BF16 or AMX) and in float32 elsewhere: on a CPU without
 them (AMD EPYC with AVX2, measured) a bf16 128 x 128 matmul is 45x slower than
 float32 and made the Muon step 200 ms instead of 2 (the whole training 8x
-slower). Which one is fast is measured once per device type
-(:func:`orthogonalisation_dtype`); float32 is the more accurate of the two.
+slower). The choice follows the hardware (:func:`orthogonalisation_dtype`),
+not a timing: an earlier version timed both once per process, and on a CPU
+where the two are close (AMD EPYC with AVX512-BF16) a busy core flipped the
+choice, and with it the fitted model, from one run to the next.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import torch
 
@@ -30,31 +31,18 @@ NS_STEPS = 5
 EPS = 1e-7
 
 
-_DTYPE_BY_DEVICE: dict[str, torch.dtype] = {}
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU multiplies bf16 matrices in hardware (AVX512-BF16 or AMX), as torch reports it."""
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
 
 
 def orthogonalisation_dtype(device: torch.device | str) -> torch.dtype:
-    """bf16 where its batched matmuls are not slower than float32's on ``device`` (always on CUDA), else float32.
-
-    Timed once per device type on a (10, 128, 128) batch, the shape of the
-    network's SLL matrices.
-    """
+    """bf16 on CUDA and on CPUs with bf16 matmul instructions, else float32: the same choice on every run."""
     kind = torch.device(device).type
-    if kind not in _DTYPE_BY_DEVICE:
-        if kind == "cuda":
-            _DTYPE_BY_DEVICE[kind] = torch.bfloat16
-        else:
-            seconds = {}
-            for dtype in (torch.bfloat16, torch.float32):
-                x = torch.randn(10, 128, 128, device=device).to(dtype)
-                torch.bmm(x, x)
-                started = time.perf_counter()
-                for _ in range(3):
-                    torch.baddbmm(x, x, x)
-                seconds[dtype] = time.perf_counter() - started
-            _DTYPE_BY_DEVICE[kind] = torch.bfloat16 if seconds[torch.bfloat16] <= seconds[torch.float32] \
-                else torch.float32
-    return _DTYPE_BY_DEVICE[kind]
+    if kind == "cuda" or (kind == "cpu" and cpu_has_fast_bf16()):
+        return torch.bfloat16
+    return torch.float32
 
 
 def orthogonalise(stacked: torch.Tensor, steps: int = NS_STEPS, eps: float = EPS,

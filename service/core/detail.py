@@ -232,11 +232,83 @@ def _max_hessian_between(r_lo, r_hi, kernel_code):
     return 20.0 * s * s * max(s, abs(4.0 * r_lo - 1.0), abs(4.0 * r_hi - 1.0))
 
 
+# The bounds' sums may be reordered too (what lets them vectorise), for a price that is accounted for: any
+# order of summing n terms is within (n - 1) u of the exact sum of their magnitudes (u = 2^-53), so
+# inflating each sum of magnitudes by BOUND_SUM_SLACK, and the gradient's norm by BOUND_SUM_SLACK times the
+# slope sum (which bounds the sum of the gradient terms' magnitudes), keeps the bounds rigorous for up to
+# 10^6 centres within reach of one point. No flag that assumes away NaN or inf: the quadratic kernel's
+# cone makes the Taylor bound inf (or NaN) on purpose.
+BOUND_FASTMATH = {"reassoc", "contract", "nsz"}
+BOUND_SUM_SLACK = 1e-9
+INF_BITS = np.int64(0x7FF0000000000000)  # +inf as float64 bits
+
+
+@numba.njit(cache=True, nogil=True, fastmath=BOUND_FASTMATH)
+def _span_bound_sums(px, py, pz, rho, reach2, cx, cy, cz, weights, abs_weights, inv_sigmas, start, stop,
+                     kernel_code):
+    """The pieces of the gradient bound on the ball B(p, rho) over centres start..stop-1.
+
+    Returns the slope sum, the Hessian sum, the squared distance to the nearest centre of the span (inf for
+    none) and the gradient of d at p. Branch-free, over slices from index 0 (see :func:`_span_sums`): each
+    centre's terms are computed and selected, so that the loop vectorises.
+    """
+    xs = cx[start:stop]
+    ys = cy[start:stop]
+    zs = cz[start:stop]
+    ws = weights[start:stop]
+    aws = abs_weights[start:stop]
+    inv_span = _radius_span(inv_sigmas, start, stop)
+    slope_total = 0.0
+    hessian_total = 0.0
+    nearest_bits = INF_BITS
+    gx = 0.0
+    gy = 0.0
+    gz = 0.0
+    for j in range(xs.shape[0]):
+        dx = px - xs[j]
+        dy = py - ys[j]
+        dz = pz - zs[j]
+        d2 = dx * dx + dy * dy + dz * dz
+        within = d2 < reach2
+        distance = math.sqrt(d2)
+        inv_sigma = _inverse_radius(inv_span, j)
+        r_lo = max(distance - rho, 0.0) * inv_sigma
+        r_hi = min((distance + rho) * inv_sigma, 1.0)
+        r = distance * inv_sigma
+        s = max(1.0 - r, 0.0)
+        if kernel_code == 0:
+            factor = -2.0 * s / (r if r > 0.0 else 1.0)  # at r = 0 the offsets it multiplies are 0
+        else:
+            factor = -20.0 * s * s * s
+        reached = within and r_lo < 1.0
+        slope = _max_abs_dphi_between(r_lo, r_hi, kernel_code)
+        hessian = _max_hessian_between(r_lo, r_hi, kernel_code)
+        slope_total += aws[j] * slope * inv_sigma if reached else 0.0
+        hessian_total += aws[j] * hessian * (inv_sigma * inv_sigma) if reached else 0.0
+        scale = ws[j] * factor * (inv_sigma * inv_sigma) if reached else 0.0
+        gx += scale * dx
+        gy += scale * dy
+        gz += scale * dz
+    # the nearest as the least bit pattern: for floats >= 0 the order of their bits as integers is theirs,
+    # so this is exact, and an integer minimum vectorises where a float one (NaN rules) does not; in a loop
+    # of its own it costs less than in the one above (bench/results/query.md, session 13)
+    for j in range(xs.shape[0]):
+        dx = px - xs[j]
+        dy = py - ys[j]
+        dz = pz - zs[j]
+        bits = np.float64(dx * dx + dy * dy + dz * dz).view(np.int64)
+        nearest_bits = bits if bits < nearest_bits else nearest_bits
+    return slope_total, hessian_total, np.int64(nearest_bits).view(np.float64), gx, gy, gz
+
+
 @numba.njit(cache=True, nogil=True)
 def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, inv_sigmas, cell_start, origin, cell_size,
                          dims, sigma, kernel_code, out, nearest_out, terms_out):
     ny = dims[1]
     nz = dims[2]
+    cx = coordinates[0]
+    cy = coordinates[1]
+    cz = coordinates[2]
     for q in range(points.shape[0]):
         px = points[q, 0]
         py = points[q, 1]
@@ -256,35 +328,25 @@ def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, inv_s
         for ix in range(x0, x1 + 1):
             for iy in range(y0, y1 + 1):
                 row = (ix * ny + iy) * nz
-                for k in range(cell_start[row + z0], cell_start[row + z1 + 1]):
-                    dx = px - coordinates[0, k]
-                    dy = py - coordinates[1, k]
-                    dz = pz - coordinates[2, k]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < reach2:
-                        if d2 < nearest2:
-                            nearest2 = d2
-                        distance = math.sqrt(d2)
-                        inv_sigma = _inverse_radius(inv_sigmas, k)
-                        r_lo = max(distance - rho, 0.0) * inv_sigma
-                        if r_lo < 1.0:
-                            r_hi = min((distance + rho) * inv_sigma, 1.0)
-                            slope_total += abs_weights[k] * _max_abs_dphi_between(r_lo, r_hi, kernel_code) * inv_sigma
-                            hessian_total += (abs_weights[k] * _max_hessian_between(r_lo, r_hi, kernel_code)
-                                              * (inv_sigma * inv_sigma))
-                            r = distance * inv_sigma
-                            if r < 1.0:
-                                _, factor = kernel_terms(r, kernel_code)
-                                scale = weights[k] * factor * (inv_sigma * inv_sigma)
-                                gx += scale * dx
-                                gy += scale * dy
-                                gz += scale * dz
-        gradient_norm = math.sqrt(gx * gx + gy * gy + gz * gz)
+                start = cell_start[row + z0]
+                stop = cell_start[row + z1 + 1]
+                slope, hessian, near2, sx, sy, sz = _span_bound_sums(px, py, pz, rho, reach2, cx, cy, cz, weights,
+                                                                     abs_weights, inv_sigmas, start, stop,
+                                                                     kernel_code)
+                slope_total += slope
+                hessian_total += hessian
+                nearest2 = min(nearest2, near2)
+                gx += sx
+                gy += sy
+                gz += sz
+        slope_total *= 1.0 + BOUND_SUM_SLACK
+        hessian_total *= 1.0 + BOUND_SUM_SLACK
+        gradient_norm = math.sqrt(gx * gx + gy * gy + gz * gz) + BOUND_SUM_SLACK * slope_total
         # |grad d(y)| <= |grad d(x)| + |y - x| max ||Hess d|| on the ball
         taylor_bound = gradient_norm + hessian_total * rho
         # written out: a NaN Taylor bound (inf * 0, quadratic cone at radius 0) must lose
         out[q] = taylor_bound if taylor_bound < slope_total else slope_total
-        nearest_out[q] = math.sqrt(nearest2)
+        nearest_out[q] = math.sqrt(nearest2) if nearest2 < reach2 else math.inf
         terms_out[q, 0] = slope_total
         terms_out[q, 1] = gradient_norm
         terms_out[q, 2] = hessian_total
@@ -633,10 +695,11 @@ class DetailField:
         nearest : (n,) float64
           As :meth:`step_bound`.
         terms : (n, 3) float64
-          Per point: the slope bound on ``B(x, radius)``, ``|grad d(x)|`` and
-          the bound on the Hessian's norm on ``B(x, radius)`` (inf for the
-          quadratic kernel's cone), so that ``|grad d| <= |grad d(x)| + H r``
-          on every smaller ball ``B(x, r)``, r <= radius.
+          Per point: the slope bound on ``B(x, radius)``, ``|grad d(x)|``
+          (rounded up by ``BOUND_SUM_SLACK`` times the slope bound, for the
+          sums' rounding) and the bound on the Hessian's norm on ``B(x,
+          radius)`` (inf for the quadratic kernel's cone), so that ``|grad d|
+          <= terms[1] + H r`` on every smaller ball ``B(x, r)``, r <= radius.
         """
         points = self._check_points(points)
         radii = self._check_radii(radius, points.shape[0])
@@ -732,8 +795,9 @@ class DetailField:
         np.add.at(hessians, query_index[reached], abs_w[reached] * hessian[reached] * inv_sigma[reached] ** 2)
         values, gradients = np.zeros(len(chunk)), np.zeros((len(chunk), 3))
         self._kdtree_evaluate(chunk, True, values, gradients)
-        gradient_norm = np.linalg.norm(gradients, axis=1)
-        hessian_bound = hessians
+        slopes *= 1.0 + BOUND_SUM_SLACK
+        gradient_norm = np.linalg.norm(gradients, axis=1) + BOUND_SUM_SLACK * slopes
+        hessian_bound = hessians * (1.0 + BOUND_SUM_SLACK)
         with np.errstate(invalid="ignore"):
             taylor = gradient_norm + hessian_bound * radii
         bounds = np.minimum(slopes, np.where(np.isnan(taylor), np.inf, taylor))
