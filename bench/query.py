@@ -46,6 +46,11 @@ from lipsdf.service.core.multilevel import MultilevelDetail  # noqa: E402
 from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_network  # noqa: E402
 
 
+# Certified-free spheres checked against the model itself, and the points sampled in each (its centre first).
+CERTIFICATE_CHECKS = 20_000
+CERTIFICATE_SAMPLES = 32
+
+
 def timed(function, *args, repeat: int = 1, **kwargs):
     """(result, best seconds over ``repeat`` runs)."""
     best, result = np.inf, None
@@ -296,9 +301,21 @@ def main(argv=None) -> int:
     (flags, margin), t_collision = timed(model.collision, spheres)
     exact, t_o3d_sdf = timed(scene.compute_signed_distance, Tensor(mix.astype(np.float32)))
     truly_free = exact.numpy() > spheres[:, 3]
+    # the certificate is about the model: no certified sphere may hold a point where F <= 0 (checked on
+    # samples in each of a subset); against the mesh a certified sphere may still disagree where the fit
+    # errs or where Open3D's ray-parity sign does (an open mesh's holes)
+    certified_spheres = np.flatnonzero(free | flags)
+    checked = rng.choice(certified_spheres, size=min(len(certified_spheres), CERTIFICATE_CHECKS), replace=False)
+    offsets = rng.normal(size=(len(checked), CERTIFICATE_SAMPLES, 3))
+    offsets *= (rng.uniform(size=(len(checked), CERTIFICATE_SAMPLES, 1)) ** (1 / 3)
+                / np.linalg.norm(offsets, axis=2, keepdims=True))
+    offsets[:, 0] = 0.0
+    inside = spheres[checked, None, :3] + spheres[checked, None, 3:] * offsets
+    lowest = model.value(inside.reshape(-1, 3)).reshape(len(checked), -1).min(axis=1)
     report["clearance"] = dict(ours=rate(len(spheres), t_clear), without_cover=rate(len(spheres), t_clear_ref),
                                collision=rate(len(spheres), t_collision), o3d=rate(len(spheres), t_o3d_sdf),
-                               violations=int((free & ~truly_free).sum() + (flags & ~truly_free).sum()),
+                               model_violations=int((lowest <= 0.0).sum()), checked=len(checked),
+                               mesh_disagreements=int((free & ~truly_free).sum() + (flags & ~truly_free).sum()),
                                certified=np.mean(free[truly_free]), certified_ref=np.mean(free_ref[truly_free]),
                                same_flags=bool(np.array_equal(flags, free)))
 
@@ -416,8 +433,12 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"than 1e-3 normalised) {ray['overshoot']:.3%}; median |t - t_Open3D| {ray['t_err_median']:.2e} normalised.",
         f"- Clearance (robotics mix: half uniform in the padded box, half surface samples + N(0, 0.02^2), radii "
         f"uniform in [0.01, 0.05], normalised): {cl['certified']:.1%} of the truly free spheres (Open3D signed "
-        f"distance > r) certified free with the cover, {cl['certified_ref']:.1%} without; violations (certified "
-        f"but not free) {cl['violations']}; collision flags equal clearance's: {cl['same_flags']}.",
+        f"distance > r) certified free with the cover, {cl['certified_ref']:.1%} without; certificate violations "
+        f"(a certified sphere holding a point with F <= 0, {CERTIFICATE_SAMPLES} samples in each of "
+        f"{cl['checked']:,} certified spheres) {cl['model_violations']}; certified spheres that Open3D's signed "
+        f"distance calls not free (the fit's error, or its ray-parity sign at an open mesh's holes, counted for "
+        f"clearance and the flags) {cl['mesh_disagreements']}; collision flags equal clearance's: "
+        f"{cl['same_flags']}.",
         f"- Raycast with the cover: hits equal the reference marcher's on {ray['same_hits']:.2%} of rays, largest "
         f"|t - t_reference| {ray['dt_max']:.1e} normalised.",
         f"- Zero-set cover: built in {cv['wall']:.2f} s, {cv['nodes']:,} nodes, {cv['free_leaves']:,} free and "

@@ -69,7 +69,14 @@ def test_rays_towards_the_box_hit_it_from_outside(fitted):
         direction = targets[index] - origins[index]
         samples = origins[index] + np.linspace(0.0, 1.5, 5000)[:, None] * direction
         assert model.value(samples).min() > 0.0
-    # a conservative march never goes past the first crossing, so never beyond the surface point aimed at
-    # (by more than the fit's surface error), and it stops on the zero set
-    assert (t[hit] <= np.linalg.norm(targets - origins, axis=1)[hit] + 0.03 * mesh.scale).all()
+    # a conservative march never goes past the first crossing: F keeps the origin's sign all along [0, t)
+    lengths = np.linalg.norm(targets - origins, axis=1)
+    units = (targets - origins) / lengths[:, None]
+    for index in np.flatnonzero(hit)[::5]:
+        samples = origins[index] + np.linspace(0.0, t[index], 2000, endpoint=False)[:, None] * units[index]
+        assert model.value(samples).min() > 0.0
+    # so it ends near the surface point aimed at, unless the fit's zero set lies behind the mesh's face there
+    # (F > 0 at that point: the first crossing comes later); and it stops on the zero set
+    beyond = hit & (t > lengths + 0.01 * mesh.scale)
+    assert beyond.mean() < 0.05 and (model.value(targets[beyond]) > 0.0).all()
     assert np.abs(model.value(points[hit])).max() < 1e-3 * mesh.scale

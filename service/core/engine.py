@@ -711,6 +711,11 @@ class SdfModel:
             length = np.minimum(relax[idx] * radius[idx], room)
             candidate = t[idx] + length
             x = o[idx] + candidate[:, None] * u[idx]
+            if len(idx) >= MIN_ORDERED_ROWS:
+                # rays drift apart as they march: taken in Morton order of where they are now, their lookups
+                # share centres in cache (bench/results/query.md, session 13)
+                order = morton_order(x)
+                idx, length, candidate, x = idx[order], length[order], candidate[order], x[order]
             new_value = self.field(x)
             new_radius = self.zero_free_radius(x, np.abs(new_value))
             same = np.sign(new_value) == start_sign[idx]
