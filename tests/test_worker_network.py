@@ -108,8 +108,8 @@ def test_batched_muon_takes_the_same_steps_as_torch_muon(dtype):
         BatchedMuon([torch.nn.Parameter(torch.zeros(3, 3)), torch.nn.Parameter(torch.zeros(3, 4))])
 
 
-@pytest.mark.parametrize("avx512_bf16, amx, expected", [(False, False, torch.float32), (True, False, torch.bfloat16),
-                                                          (False, True, torch.bfloat16)])
+@pytest.mark.parametrize("avx512_bf16, amx, expected", [(False, False, torch.float32), (True, False, torch.float32),
+                                                          (True, True, torch.bfloat16)])
 def test_orthogonalisation_dtype_follows_the_hardware_not_a_timing(monkeypatch, avx512_bf16, amx, expected):
     """The same CPU gets the same dtype on every call, so the same fit (a timing race used to flip it)."""
     from lipsdf.worker import muon

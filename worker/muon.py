@@ -9,14 +9,16 @@ adjustment, no weight decay) to all matrices at once with batched matmuls.
 bench/train_step.py measures both; tests/test_worker_network.py checks that
 its updates match torch's.
 
-The iteration runs in bf16 where bf16 matmuls are fast (CUDA; CPUs with bf16
-instructions, AVX512-BF16 or AMX) and in float32 elsewhere: on a CPU without
-them (AMD EPYC with AVX2, measured) a bf16 128 x 128 matmul is 45x slower than
-float32 and made the Muon step 200 ms instead of 2 (the whole training 8x
-slower). The choice follows the hardware (:func:`orthogonalisation_dtype`),
-not a timing: an earlier version timed both once per process, and on a CPU
-where the two are close (AMD EPYC with AVX512-BF16) a busy core flipped the
-choice, and with it the fitted model, from one run to the next.
+The iteration runs in bf16 where bf16 matmuls are much faster (CUDA; CPUs with
+AMX tiles) and in float32, the more accurate, elsewhere: on a CPU without bf16
+instructions (AMD EPYC with AVX2, measured) a bf16 128 x 128 matmul is 45x
+slower than float32 and made the Muon step 200 ms instead of 2 (the whole
+training 8x slower); with AVX512-BF16 but no AMX (AMD EPYC, session 13) the two
+are even (Muon step 0.74 ms in bf16, 0.63 in float32; training step 7.2 and
+7.6 ms; bench/train_step.py). The choice follows the hardware
+(:func:`orthogonalisation_dtype`), not a timing: an earlier version timed both
+once per process, and where the two are even a busy core flipped the choice,
+and with it the fitted model, from one run to the next.
 """
 
 from __future__ import annotations
@@ -31,16 +33,15 @@ NS_STEPS = 5
 EPS = 1e-7
 
 
-def cpu_has_fast_bf16() -> bool:
-    """Whether this CPU multiplies bf16 matrices in hardware (AVX512-BF16 or AMX), as torch reports it."""
-    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
-    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX tiles (bf16 matrix products in hardware), as torch reports it."""
+    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
 
 
 def orthogonalisation_dtype(device: torch.device | str) -> torch.dtype:
-    """bf16 on CUDA and on CPUs with bf16 matmul instructions, else float32: the same choice on every run."""
+    """bf16 on CUDA and on CPUs with AMX, else float32: the same choice on every run of one machine."""
     kind = torch.device(device).type
-    if kind == "cuda" or (kind == "cpu" and cpu_has_fast_bf16()):
+    if kind == "cuda" or (kind == "cpu" and cpu_has_amx()):
         return torch.bfloat16
     return torch.float32
 
