@@ -458,6 +458,12 @@ def test_levels_add_up_and_their_bounds_hold_on_every_ball():
                   for (s, _, n), a in zip(levels, np.cumsum([0] + [n for _, _, n in levels]))]
     exact_free = np.maximum(np.minimum(*to_centres), 0.0)
     np.testing.assert_allclose(field.support_distance(points), exact_free, atol=1e-6)
+    # within a reach: exact below it, the reach itself (a lower bound) beyond; the same with either index
+    tree = MultilevelDetail(centers, weights, [Level(*level) for level in levels], index="kdtree")
+    for reach in (0.02, 0.1, rng.uniform(0.0, 0.1, size=len(points))):
+        assert (exact_free > reach).any() and (exact_free < reach).any()
+        np.testing.assert_allclose(field.support_distance(points, reach), np.minimum(exact_free, reach), atol=1e-6)
+        np.testing.assert_allclose(tree.support_distance(points, reach), np.minimum(exact_free, reach), atol=1e-6)
     assert (field.support_distance_lower_bound(points) <= exact_free + 1e-6).all()
     np.testing.assert_array_equal(field.support_mask(points), exact_free == 0.0)
     balls, radii = points[:60], rng.uniform(0.0, 0.2, size=60)

@@ -260,7 +260,6 @@ def _span_bound_sums(px, py, pz, rho, reach2, cx, cy, cz, weights, abs_weights, 
     inv_span = _radius_span(inv_sigmas, start, stop)
     slope_total = 0.0
     hessian_total = 0.0
-    nearest_bits = INF_BITS
     gx = 0.0
     gy = 0.0
     gz = 0.0
@@ -289,16 +288,55 @@ def _span_bound_sums(px, py, pz, rho, reach2, cx, cy, cz, weights, abs_weights, 
         gx += scale * dx
         gy += scale * dy
         gz += scale * dz
-    # the nearest as the least bit pattern: for floats >= 0 the order of their bits as integers is theirs,
-    # so this is exact, and an integer minimum vectorises where a float one (NaN rules) does not; in a loop
-    # of its own it costs less than in the one above (bench/results/query.md, session 13)
+    # in a loop of its own the nearest costs less than in the one above (bench/results/query.md, session 13)
+    nearest2 = _span_nearest2(px, py, pz, cx, cy, cz, start, stop)
+    return slope_total, hessian_total, nearest2, gx, gy, gz
+
+
+@numba.njit(cache=True, nogil=True, fastmath=BOUND_FASTMATH)
+def _span_nearest2(px, py, pz, cx, cy, cz, start, stop):
+    """The least squared distance from p to the centres start..stop-1 (inf for none), exactly.
+
+    Taken as the least bit pattern: for floats >= 0 the order of their bits as integers is theirs, so the
+    minimum is exact, and an integer minimum vectorises where a float one (NaN rules) does not.
+    """
+    xs = cx[start:stop]
+    ys = cy[start:stop]
+    zs = cz[start:stop]
+    nearest_bits = INF_BITS
     for j in range(xs.shape[0]):
         dx = px - xs[j]
         dy = py - ys[j]
         dz = pz - zs[j]
         bits = np.float64(dx * dx + dy * dy + dz * dz).view(np.int64)
         nearest_bits = bits if bits < nearest_bits else nearest_bits
-    return slope_total, hessian_total, np.int64(nearest_bits).view(np.float64), gx, gy, gz
+    return np.int64(nearest_bits).view(np.float64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_nearest(points, reaches, coordinates, cell_start, origin, cell_size, dims, out):
+    """Distance from each point to its nearest centre when that is below the point's reach, else inf."""
+    ny = dims[1]
+    nz = dims[2]
+    cx = coordinates[0]
+    cy = coordinates[1]
+    cz = coordinates[2]
+    for q in range(points.shape[0]):
+        reach = reaches[q]
+        reach2 = reach * reach
+        px = points[q, 0]
+        py = points[q, 1]
+        pz = points[q, 2]
+        x0, x1 = _cell_range(px, reach, origin[0], cell_size, dims[0])
+        y0, y1 = _cell_range(py, reach, origin[1], cell_size, dims[1])
+        z0, z1 = _cell_range(pz, reach, origin[2], cell_size, dims[2])
+        nearest2 = math.inf
+        for ix in range(x0, x1 + 1):
+            for iy in range(y0, y1 + 1):
+                row = (ix * ny + iy) * nz
+                nearest2 = min(nearest2, _span_nearest2(px, py, pz, cx, cy, cz, cell_start[row + z0],
+                                                        cell_start[row + z1 + 1]))
+        out[q] = math.sqrt(nearest2) if nearest2 < reach2 else math.inf
 
 
 @numba.njit(cache=True, nogil=True)
@@ -596,7 +634,7 @@ class DetailField:
                 out[start + query_index] = True
         return out
 
-    def nearest_center_distance(self, points) -> np.ndarray:
+    def nearest_center_distance(self, points, reach=None) -> np.ndarray:
         """Distance from each point to its nearest centre (inf when N = 0).
 
         ``d`` vanishes with its gradient on the open ball of radius
@@ -607,6 +645,12 @@ class DetailField:
         ----------
         points : (n, 3) float
           Normalised coordinates.
+        reach : float or (n,) float, optional
+          Only distances below it are wanted: the others come back inf. Far
+          cheaper for points far from every centre (the grid walks the cells
+          within reach; a k-d tree's nearest-neighbour search over centres on
+          a surface visits many leaves from afar, 150 us a point on the
+          bunny's 300k centres).
 
         Returns
         -------
@@ -616,8 +660,19 @@ class DetailField:
         points = self._check_points(points)
         if not self.count:
             return np.full(points.shape[0], np.inf)
-        distances, _ = self._tree.query(np.asarray(points, dtype=np.float64), k=1)
-        return distances
+        if reach is None:
+            distances, _ = self._tree.query(np.asarray(points, dtype=np.float64), k=1)
+            return distances
+        reaches = self._check_radii(reach, points.shape[0])
+        if self.index != "grid":
+            distances, _ = self._tree.query(np.asarray(points, dtype=np.float64), k=1,
+                                            distance_upper_bound=float(reaches.max(initial=0.0)))
+            return np.where(distances < reaches, distances, np.inf)
+        out = np.empty(points.shape[0])
+        for start, stop, chunk in self._chunks(points):
+            _grid_nearest(chunk, np.ascontiguousarray(reaches[start:stop]), self._coordinates, *self._grid_args(),
+                          out[start:stop])
+        return out
 
     def neighbour_count(self, points) -> np.ndarray:
         """(n,) int64: centres whose support holds each point (the non-zero terms a query there sums)."""

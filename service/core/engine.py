@@ -916,7 +916,12 @@ class SdfModel:
         idx = np.flatnonzero(candidates)
         if idx.size:
             free[idx] = True
-            support_free = self.detail.support_distance(c[idx]) if self.detail.count else np.full(idx.size, np.inf)
+            # the support's distance matters up to the radius (the proof) and a little beyond (the margin):
+            # a lookup within that reach, not a nearest-neighbour search from afar; per sphere, so that an
+            # answer does not depend on the spheres it was sent with
+            reach = radius[idx] + BOUND_REACH_SIGMAS * self.detail.finest_sigma
+            support_free = (self.detail.support_distance(c[idx], reach) if self.detail.count
+                            else np.full(idx.size, np.inf))
             margin[idx] = np.maximum(np.minimum(value[idx], support_free) - radius[idx], 0.0)
             reaches_support = radius[idx] > support_free
             if reaches_support.any():

@@ -148,7 +148,7 @@ class MultilevelDetail:
             inside |= field.support_mask(points)
         return inside
 
-    def support_distance(self, points) -> np.ndarray:
+    def support_distance(self, points, reach=None) -> np.ndarray:
         """Distance from each point to the support, ``min_l max(|x - nearest c in l| - sigma_l, 0)``.
 
         ``d`` vanishes with its gradient on the open ball of that radius.
@@ -157,16 +157,24 @@ class MultilevelDetail:
         ----------
         points : (n, 3) float
           Normalised coordinates.
+        reach : float or (n,) float, optional
+          Distances beyond it come back as ``reach`` (a lower bound: the
+          support is at least that far), exact below it; far cheaper for
+          points far from the surface.
 
         Returns
         -------
         distances : (n,) float64
-          Normalised units, >= 0; inf without centres.
+          Normalised units, >= 0; inf without centres (and without ``reach``).
         """
         points = DetailField._check_points(points)
         distance = np.full(points.shape[0], np.inf)
+        if reach is not None:
+            distance[:] = DetailField._check_radii(reach, points.shape[0])
         for field in self.fields:
-            distance = np.minimum(distance, np.maximum(field.nearest_center_distance(points) - field.sigma, 0.0))
+            nearest = field.nearest_center_distance(points, None if reach is None else field.sigma + reach)
+            with np.errstate(invalid="ignore"):
+                distance = np.minimum(distance, np.maximum(nearest - field.sigma, 0.0))
         return distance
 
     def support_distance_lower_bound(self, points) -> np.ndarray:
