@@ -897,8 +897,9 @@ class SdfModel:
                       cover: ZeroSetCover | None, with_margin: bool = False):
         """Which spheres ``B(c, radius)`` (normalised) are proven to hold only F > 0, given ``value = F(c)``.
 
-        Proven either by the cover (the centre in a positive free leaf whose
-        bound exceeds the radius) or by ``F(c) > min(r, a) + Lambda (r - a)_+``.
+        Proven by ``F(c) > min(r, a) + Lambda (r - a)_+`` or, for the spheres
+        that fails on, by the cover (the centre in a positive free leaf whose
+        bound exceeds the radius).
         With ``with_margin``, also return a certified lower bound on the gap
         between each free sphere and the zero set from the same proof (0 where
         not free): ``bound - r`` from the cover; ``min(F(c), a) - r`` where the
@@ -907,13 +908,7 @@ class SdfModel:
         """
         free = np.zeros(len(c), dtype=bool)
         margin = np.zeros(len(c))
-        candidates = value > radius
-        if cover is not None and len(c):
-            leaves = cover.locate(c)
-            free = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius)
-            margin[free] = leaves.bound[free] - radius[free]
-            candidates &= ~free
-        idx = np.flatnonzero(candidates)
+        idx = np.flatnonzero(value > radius)
         if idx.size:
             free[idx] = True
             # the support's distance matters up to the radius (the proof) and a little beyond (the margin):
@@ -930,4 +925,12 @@ class SdfModel:
                 bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
                 free[near] = value[near] > a + bound * (radius[near] - a)
                 margin[near] = 0.0
+        # the cover last, for the spheres F's own proof left (where F underestimates the distance): looking
+        # every sphere up first cost more than the proofs it spared (bench/results/query.md, session 13)
+        rest = np.flatnonzero(~free)
+        if cover is not None and rest.size:
+            leaves = cover.locate(c[rest])
+            settled = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius[rest])
+            free[rest[settled]] = True
+            margin[rest[settled]] = leaves.bound[settled] - radius[rest[settled]]
         return (free, margin) if with_margin else free

@@ -28,10 +28,12 @@ Everything is in normalised coordinates.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 # |F| is reduced by this much before a certificate is computed: about 100x the
@@ -126,30 +128,68 @@ class ZeroSetCover:
         points : (n, 3) float
           Normalised coordinates.
         """
-        x = np.asarray(points, dtype=np.float64)
-        dims = np.array(self.root_nodes.shape)
-        index = np.floor((x - self.lo) / self.root_cell)
-        inside = np.all((index >= 0) & (index < dims), axis=1)
-        index = np.where(inside[:, None], index, 0).astype(np.int64)
-        node = self.root_nodes[index[:, 0], index[:, 1], index[:, 2]].astype(np.int64)
-        lower = self.lo + index * self.root_cell
-        size = np.full(len(x), self.root_cell)
-        for _ in range(self.levels - 1):
-            child = self.first_child[node]
-            deeper = np.flatnonzero(child >= 0)
-            if deeper.size == 0:
-                break
-            half = size[deeper] * 0.5
-            upper_half = x[deeper] >= lower[deeper] + half[:, None]
-            octant = upper_half[:, 0] + 2 * upper_half[:, 1] + 4 * upper_half[:, 2]
-            node[deeper] = child[deeper] + octant
-            lower[deeper] += upper_half * half[:, None]
-            size[deeper] = half
+        x = np.ascontiguousarray(points, dtype=np.float64)
+        node = np.empty(len(x), dtype=np.int64)
+        lower = np.empty((len(x), 3))
+        size = np.empty(len(x))
+        inside = np.empty(len(x), dtype=np.bool_)
+        _descend(x, np.asarray(self.lo, dtype=np.float64), float(self.root_cell), self.root_nodes, self.first_child,
+                 int(self.levels), node, lower, size, inside)
         sign = self.sign[node].astype(np.float64)
         free = inside & (sign != 0.0)
         return Leaves(node=np.where(inside, node, -1), free=free,
                       bound=np.where(free, self.bound[node].astype(np.float64), 0.0),
                       sign=np.where(free, sign, 0.0), lower=lower, upper=lower + size[:, None])
+
+
+@numba.njit(cache=True, nogil=True)
+def _descend(x, lo, root_cell, root_nodes, first_child, levels, node_out, lower_out, size_out, inside_out):
+    """Per point, the leaf that holds it: node, its lower corner and side, and whether the point is in the box.
+
+    One loop, free of the GIL: the same arithmetic as a vectorised descent, which under two query threads
+    spent its time on numpy's per-call overhead holding the GIL (bench/results/query.md, session 13).
+    """
+    nx, ny, nz = root_nodes.shape
+    for q in range(x.shape[0]):
+        px = x[q, 0]
+        py = x[q, 1]
+        pz = x[q, 2]
+        ix = math.floor((px - lo[0]) / root_cell)
+        iy = math.floor((py - lo[1]) / root_cell)
+        iz = math.floor((pz - lo[2]) / root_cell)
+        inside = 0.0 <= ix < nx and 0.0 <= iy < ny and 0.0 <= iz < nz
+        if not inside:
+            ix = 0.0
+            iy = 0.0
+            iz = 0.0
+        node = np.int64(root_nodes[int(ix), int(iy), int(iz)])
+        cx = lo[0] + ix * root_cell
+        cy = lo[1] + iy * root_cell
+        cz = lo[2] + iz * root_cell
+        size = root_cell
+        for _ in range(levels - 1):
+            child = first_child[node]
+            if child < 0:
+                break
+            half = size * 0.5
+            octant = 0
+            if px >= cx + half:
+                octant += 1
+                cx += half
+            if py >= cy + half:
+                octant += 2
+                cy += half
+            if pz >= cz + half:
+                octant += 4
+                cz += half
+            node = np.int64(child) + octant
+            size = half
+        node_out[q] = node
+        lower_out[q, 0] = cx
+        lower_out[q, 1] = cy
+        lower_out[q, 2] = cz
+        size_out[q] = size
+        inside_out[q] = inside
 
 
 def _certify(centers: np.ndarray, half_diagonal: float, value: Callable, zero_free_radius: Callable):
