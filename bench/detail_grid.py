@@ -26,19 +26,24 @@ visited, no change in speed); bench/results/query.md, session 12.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import inspect
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 
 from lipsdf.service.core import detail as detail_module  # noqa: E402
 from lipsdf.service.core import multilevel  # noqa: E402
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.engine import EngineConfig, SdfModel  # noqa: E402
 from lipsdf.service.core.mesh_input import load_mesh  # noqa: E402
 from lipsdf.service.core.spatial_order import morton_order  # noqa: E402
 from lipsdf.worker.sampling import sample_surface  # noqa: E402
@@ -58,16 +63,36 @@ def _baseline_module(ref: str):
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # numba's cache finds a compiled loop's module by name
     spec.loader.exec_module(module)
+    if "reach" not in inspect.signature(module.DetailField.nearest_center_distance).parameters:
+        module.DetailField = _with_reach(module.DetailField)
     return module
 
 
-def _build(bundle, field_class):
+def _with_reach(field_class):
+    """An older DetailField whose nearest_center_distance takes today's ``reach`` (the same answers, found
+    from afar as that version did), so that today's engine runs over it."""
+    class WithReach(field_class):
+        def nearest_center_distance(self, points, reach=None):
+            distances = super().nearest_center_distance(points)
+            return distances if reach is None else np.where(distances < reach, distances, np.inf)
+
+    return WithReach
+
+
+@contextlib.contextmanager
+def _detail_class(field_class):
+    """Build detail fields with ``field_class`` (a baseline's DetailField) inside the block."""
     original = multilevel.DetailField
     multilevel.DetailField = field_class
     try:
-        return multilevel.MultilevelDetail(bundle.centers, bundle.weights, bundle.levels, index="grid")
+        yield
     finally:
         multilevel.DetailField = original
+
+
+def _build(bundle, field_class):
+    with _detail_class(field_class):
+        return multilevel.MultilevelDetail(bundle.centers, bundle.weights, bundle.levels, index="grid")
 
 
 def _visited(field, points) -> float:
@@ -145,23 +170,13 @@ QUERY_CLOSEST = 20_000
 
 
 def _engine(bundle, field_class, executor):
-    from lipsdf.service.core.engine import EngineConfig, SdfModel
-
-    original = multilevel.DetailField
-    multilevel.DetailField = field_class
-    try:
+    with _detail_class(field_class):
         model = SdfModel(bundle, executor, EngineConfig())
-    finally:
-        multilevel.DetailField = original
     model.warm(timeout=None)
     return model
 
 
 def measure_queries(bundle_dir: Path, mesh_name: str, baseline) -> list[dict]:
-    from concurrent.futures import ThreadPoolExecutor
-
-    import trimesh
-
     mesh = load_mesh(ROOT.parent / "shared" / "meshes" / f"{mesh_name}.obj")
     world = trimesh.Trimesh(mesh.to_world(mesh.vertices), mesh.faces, process=False)
     bundle = read_bundle(bundle_dir)

@@ -173,8 +173,7 @@ class MultilevelDetail:
             distance[:] = DetailField._check_radii(reach, points.shape[0])
         for field in self.fields:
             nearest = field.nearest_center_distance(points, None if reach is None else field.sigma + reach)
-            with np.errstate(invalid="ignore"):
-                distance = np.minimum(distance, np.maximum(nearest - field.sigma, 0.0))
+            distance = np.minimum(distance, np.maximum(nearest - field.sigma, 0.0))
         return distance
 
     def support_distance_lower_bound(self, points) -> np.ndarray:
