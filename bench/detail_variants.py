@@ -74,20 +74,27 @@ def measure(bundle_dir: Path, mesh_name: str, preset_name: str, variant: dict, s
         "distance": quality["surface_distance_estimate"]["mean"],
         "overestimation": quality["overestimation"]["fraction"], "sign": quality["sign_agreement"],
         "neighbours": quality["neighbours_near_surface"]["mean"], "K": fit.lipschitz_bound,
+        "meaningful_mean": quality["where_meaningful"]["surface_abs_F"]["mean"],
+        "meaningful_distance": quality["where_meaningful"]["surface_distance_estimate"]["mean"],
+        "meaningful_zero_set_p99": quality["where_meaningful"]["zero_set_to_mesh"]["p99"],
+        "coarse": [(level.record["sigma_normalised"], level.record["count"]) for level in fit.coarse_levels],
     }
 
 
 def report(rows: list[dict], preset_name: str, path: Path) -> None:
     lines = [
         "| mesh | bundle | variant | detail s | centres | anchors | mean / p99 \\|F\\| | zero set p99 / max | "
-        "\\|F\\|/\\|grad F\\| | overest. | neigh. near | K |",
-        "|" + "---|" * 12,
+        "\\|F\\|/\\|grad F\\| | where meaningful: mean \\|F\\| / \\|F\\|/\\|grad F\\| / zero set p99 | "
+        "coarse levels: sigma (centres) | overest. | neigh. near | K |",
+        "|" + "---|" * 14,
     ]
     for r in rows:
         lines.append(
             f"| {r['mesh']} | {Path(r['bundle']).name} | `{json.dumps(r['variant'])}` | {r['detail_s']:.0f} | "
             f"{r['centres']:,} | {r['anchors']} | {r['mean']:.2g} / {r['p99']:.2g} | "
             f"{r['zero_set_p99']:.2g} / {r['zero_set_max']:.2g} | {r['distance']:.2g} | "
+            f"{r['meaningful_mean']:.2g} / {r['meaningful_distance']:.2g} / {r['meaningful_zero_set_p99']:.2g} | "
+            f"{', '.join(f'{sigma:.3g} ({count:,})' for sigma, count in r['coarse']) or '-'} | "
             f"{100 * r['overestimation']:.3f}% | {r['neighbours']:.0f} | {r['K']:.0f} |")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(f"`python bench/detail_variants.py --preset {preset_name}` (detail field refitted on each "

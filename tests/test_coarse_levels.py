@@ -146,3 +146,57 @@ def test_every_bound_holds_under_dense_sampling(fits, tmp_path):
     for point, v, r in zip(x, value, radius):
         samples = ball_samples(point, r, 300, rng)
         assert (np.sign(oracle_field(samples, centers, weights, levels=levels)) == np.sign(v)).all()
+
+
+SHORT_SPIKE_LENGTH = 0.15  # beyond the finest support's reach, under half the long spike's length
+
+
+def _two_spiked_sphere() -> NormalisedMesh:
+    """The spiked sphere with a second, shorter spike at the opposite pole (-z)."""
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=SPHERE_RADIUS)
+    vertices = sphere.vertices.copy()
+    cosine = np.clip(vertices[:, 2] / SPHERE_RADIUS, -1.0, 1.0)
+    lift = (SPIKE_LENGTH * np.clip(1.0 - np.arccos(cosine) / SPIKE_HALF_ANGLE, 0.0, None) ** 1.5
+            + SHORT_SPIKE_LENGTH * np.clip(1.0 - np.arccos(-cosine) / SPIKE_HALF_ANGLE, 0.0, None) ** 1.5)
+    vertices *= ((SPHERE_RADIUS + lift) / SPHERE_RADIUS)[:, None]
+    return NormalisedMesh(vertices=vertices, faces=np.asarray(sphere.faces), center=np.zeros(3), scale=1.0,
+                          source={"file_name": "two-spikes.obj", "faces": len(sphere.faces)})
+
+
+@pytest.fixture(scope="module")
+def two_spike_fits(network_field):
+    mesh = _two_spiked_sphere()
+    ladder = fit_detail_field(mesh, network_field, CONFIG.replace(coarse_level_ratio=2.0),
+                              np.random.default_rng(0), Reporter())
+    at_once = fit_detail_field(mesh, network_field, CONFIG.replace(coarse_level_ratio=0.0),
+                               np.random.default_rng(0), Reporter())
+    surface = sample_surface(mesh.trimesh, 40_000, np.random.default_rng(4))
+    return ladder, at_once, surface, surface[_on_spike(-surface)], surface[_on_spike(surface)]
+
+
+def test_a_level_ladder_gives_the_short_spike_a_support_of_its_own(two_spike_fits, network_field):
+    ladder, at_once, surface, short_spike, long_spike = two_spike_fits
+
+    def nearest(level, points):
+        return np.linalg.norm(level.centers[:, None] - points[None, ::7], axis=2).min(axis=1)
+
+    # all at once, the long spike's support covers the short spike too
+    assert nearest(at_once.coarse_levels[0], short_spike).min() < 0.02
+    # as a ladder, the widest level stays at the long spike; a level of at most half its radius serves the short one
+    widest = ladder.coarse_levels[0]
+    assert widest.sigma == pytest.approx(at_once.coarse_levels[0].sigma)
+    assert widest.record["served_centers"] < widest.record["far_centers"]
+    assert nearest(widest, short_spike).min() > widest.sigma
+    serving_short = [level for level in ladder.coarse_levels if nearest(level, short_spike).min() < 0.02]
+    assert serving_short and all(level.sigma <= 0.5 * widest.sigma for level in serving_short)
+    assert serving_short[0].sigma >= CONFIG.support_scale * SHORT_SPIKE_LENGTH * 0.9
+    # the wide support no longer spreads over the sphere around the short spike: fewer centres in reach of a
+    # surface point on average (59.8 -> 46.6 when written), both spikes restored, the finest support unchanged
+    assert ladder.detail().neighbour_count(surface).mean() < 0.9 * at_once.detail().neighbour_count(surface).mean()
+    for fit in (ladder, at_once):
+        for spike, length in ((short_spike, SHORT_SPIKE_LENGTH), (long_spike, SPIKE_LENGTH)):
+            points = spike.astype(np.float32)
+            error = np.abs(network_field.values(points) + fit.detail().evaluate(points))
+            assert error.mean() < 0.01 * length
+    assert ladder.sigma == pytest.approx(at_once.sigma)
+    assert ladder.fine_distances.max() * CONFIG.support_scale <= ladder.sigma * 1.0001

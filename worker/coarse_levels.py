@@ -9,9 +9,13 @@ farther than ``min_support_spacing x spacing / support_scale`` from the zero
 set, get coarse levels first:
 
 1. sigma_l = ``support_scale`` x the largest distance among those far centres
-   (the paper's rule, applied to them only);
+   (the paper's rule, applied to them only); with ``coarse_level_ratio`` > 0,
+   a level other than the last serves only the far centres within that factor
+   of the largest distance (a ladder of sigmas: the rest wait for a level whose
+   smaller sigma suits them, rather than the worst centre's support spreading
+   over every region that is merely a little too far);
 2. the level's surface centres are the fine centres within REGION_SPACINGS
-   of its spacing of a far one, thinned to one per cell of that spacing,
+   of its spacing of a served one, thinned to one per cell of that spacing,
    sigma_l / SPACINGS_PER_SIGMA, so they stay where the need is; each also
    gets two off-surface centres, at +-OFFSET x sigma_l along the mesh normal;
 3. its weights solve the usual SPD system on the residual of the field so far,
@@ -149,9 +153,13 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
         far = distances > reach
         if not far.any():
             break
-        sigma = config.support_scale * float(distances[far].max())
+        farthest = float(distances[far].max())
+        served = far
+        if config.coarse_level_ratio > 0.0 and number < config.coarse_levels - 1:
+            served = distances > max(reach, farthest / config.coarse_level_ratio)
+        sigma = config.support_scale * farthest
         cell = sigma / SPACINGS_PER_SIGMA
-        near_far = np.isfinite(cKDTree(centers[far]).query(centers, distance_upper_bound=REGION_SPACINGS * cell)[0])
+        near_far = np.isfinite(cKDTree(centers[served]).query(centers, distance_upper_bound=REGION_SPACINGS * cell)[0])
         candidates = centers[near_far]
         on_surface = candidates[thin_to_cells(candidates, cell)]
         if len(on_surface) < 2:
@@ -184,7 +192,7 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
             "sigma_normalised": sigma, "kernel": kernel, "kernel_rule": kernel_rule, "count": int(len(level_centers)),
             "surface_centers": int(len(on_surface)), "offset_normalised": offset,
             "offsets_left_out": int((~clear).sum()),
-            "spacing_normalised": level_spacing, "far_centers": int(far.sum()),
+            "spacing_normalised": level_spacing, "far_centers": int(far.sum()), "served_centers": int(served.sum()),
             "region_centers": int(near_far.sum()), "reach_normalised": reach,
             "max_distance_before_normalised": float(distances.max()),
             "mean_neighbours": system.mean_neighbours, "iterations": solve.iterations,

@@ -46,6 +46,7 @@ class FitConfig:
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
     min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
     coarse_levels: int = 0  # up to this many coarser levels under the finest, only where centres are too far from f = 0 for it (0 = the paper's one sigma)
+    coarse_level_ratio: float = 0.0  # each coarse level but the last corrects only the centres within this factor of the farthest one's distance, so a smaller sigma serves the rest (0 = every far centre in the first level)
     fine_neighbours: float = 0.0  # finest level: supports shrink, in classes, where a centre's support holds more than about this many centres (0 = one sigma)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
@@ -108,6 +109,9 @@ class FitConfig:
         if isinstance(self.coarse_levels, bool) or not isinstance(self.coarse_levels, int) \
                 or not 0 <= self.coarse_levels <= 8:
             raise ValueError(f"coarse_levels must be an integer in [0, 8], got {self.coarse_levels!r}")
+        if not (isinstance(self.coarse_level_ratio, (int, float)) and not isinstance(self.coarse_level_ratio, bool)
+                and (self.coarse_level_ratio == 0.0 or 1.0 < self.coarse_level_ratio <= 100.0)):
+            raise ValueError(f"coarse_level_ratio must be 0 or a number in (1, 100], got {self.coarse_level_ratio!r}")
         if isinstance(self.zero_set_rounds, bool) or not isinstance(self.zero_set_rounds, int) \
                 or self.zero_set_rounds < 0:
             raise ValueError(f"zero_set_rounds must be a non-negative integer, got {self.zero_set_rounds!r}")
@@ -227,7 +231,7 @@ USER_OPTIONS = {
     "network_fallback": list, "network_fallback_above": float,
     "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
