@@ -5,7 +5,8 @@
 
 Each BUNDLE:MESH pairs a bundle directory with a mesh of ../shared/meshes. The network is read from the bundle
 and kept; the detail field is fitted again with the preset plus each variant (same seed), then measured with
-the fit's quality report. Training is the costly part of a fit, so this isolates what a detail-field setting
+the fit's quality report (a variant's "_constants" sets module constants of the fit for its run, to study a
+design constant before it becomes an option). Training is the costly part of a fit, so this isolates what a detail-field setting
 buys in a fraction of the time. Prints one JSON line per (bundle, variant) and writes a table. With ``--save
 DIR`` each refitted field is also written as a bundle, DIR/<bundle>-<variant number>, on the source bundle's
 network and manifest (its detail section and K replaced; quality figures are the source's), for
@@ -16,6 +17,8 @@ Normalised units (longest bbox side = 2).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib
 import json
 import sys
 import time
@@ -33,6 +36,29 @@ from lipsdf.worker import detail as detail_fit  # noqa: E402
 from lipsdf.worker.export import onnx_session  # noqa: E402
 from lipsdf.worker.fit import Reporter, _onnx_field, _step_bound, bundle_levels, fit_detail_field  # noqa: E402
 from lipsdf.worker.quality import quality_report  # noqa: E402
+
+
+# A variant's key for module constants of the fit to set for its run ({"module.NAME": value}): a study of a
+# design constant before it becomes an option, e.g. {"_constants": {"lipsdf.worker.coarse_levels.OFFSET": 0.4}}.
+CONSTANTS_KEY = "_constants"
+
+
+@contextlib.contextmanager
+def module_constants(constants: dict):
+    """Set ``{"package.module.NAME": value}`` for the duration, then restore each."""
+    saved = []
+    try:
+        for dotted, value in constants.items():
+            module_name, name = dotted.rsplit(".", 1)
+            module = importlib.import_module(module_name)
+            if not hasattr(module, name):
+                raise SystemExit(f"{module_name} has no constant {name}")
+            saved.append((module, name, getattr(module, name)))
+            setattr(module, name, value)
+        yield
+    finally:
+        for module, name, value in reversed(saved):
+            setattr(module, name, value)
 
 
 def save_refitted(source, fit, destination: Path) -> None:
@@ -54,10 +80,12 @@ def measure(bundle_dir: Path, mesh_name: str, preset_name: str, variant: dict, s
     source = read_bundle(bundle_dir)
     network = source.network
     field = _onnx_field(onnx_session(network, threads=2), onnx_session(build_value_only_network(network), threads=2))
-    config = preset(preset_name).replace(**variant)
+    options = {key: value for key, value in variant.items() if key != CONSTANTS_KEY}
+    config = preset(preset_name).replace(**options)
     rng = np.random.default_rng(config.seed)
     started = time.perf_counter()
-    fit = fit_detail_field(mesh, field, config, rng, Reporter())
+    with module_constants(variant.get(CONSTANTS_KEY, {})):
+        fit = fit_detail_field(mesh, field, config, rng, Reporter())
     detail_s = time.perf_counter() - started
     detail = fit.detail()
     quality = quality_report(mesh.trimesh, detail_fit.plus_detail(field, detail), field, detail,

@@ -237,7 +237,7 @@ class AsyncClient(BaseClient):
           so a retried upload never queues a second job.
         **options
           ``lipsdf fit`` options: preset, centers, epochs, kernel,
-          support_scale, prune, refine_rounds, refine_target, refine_cap, zero_set_rounds, coarse_levels,
+          support_scale, prune, refine_rounds, refine_target, refine_cap, zero_set_rounds, coarse_levels, coarse_level_ratio,
           fine_neighbours, solver_regularisation,
           detail_encoding,
           region_box, seed (validated by the server).

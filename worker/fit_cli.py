@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--coarse-levels", type=int,
                         help="up to this many coarser detail levels where centres are too far from f = 0 for the "
                              "finest support (default preset 3; 0 = the paper's single sigma)")
+    parser.add_argument("--coarse-level-ratio", type=float,
+                        help="each coarse level but the last corrects only the centres within this factor of the "
+                             "farthest one's distance, a ladder of sigmas (0 = all far centres in the first level)")
     parser.add_argument("--fine-neighbours", type=float,
                         help="finest level: supports shrink, in classes, where a centre's support holds more than "
                              "about this many centres (e.g. 52; 0 = one sigma, the presets')")
