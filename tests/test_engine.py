@@ -142,6 +142,68 @@ def test_gradient_bound_is_rigorous_and_tighter_than_weight_sum(kernel):
         assert np.linalg.norm(gradients, axis=1).max() <= limit + 1e-12
 
 
+@pytest.mark.parametrize("kernel", ["quadratic", "wendland-c2"])
+def test_ball_range_bounds_d_on_every_ball_and_is_exact_for_one_centre(kernel):
+    rng = np.random.default_rng(13)
+    centers = rng.uniform(-0.3, 0.3, size=(300, 3))
+    weights = rng.normal(scale=0.02, size=300)
+    grid = DetailField(centers, weights, 0.15, kernel)
+    tree = DetailField(centers, weights, 0.15, kernel, index="kdtree")
+    balls = np.vstack([centers[:10], rng.uniform(-0.5, 0.5, size=(50, 3))])
+    radii = np.concatenate([np.zeros(5), rng.uniform(0.0, 0.2, size=55)])
+    lower, upper = grid.ball_range(balls, radii)
+    for a, b in zip((lower, upper), tree.ball_range(balls, radii)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
+    for centre, radius, low, high in zip(balls, radii, lower, upper):
+        values = grid.evaluate(np.vstack([centre, ball_samples(centre, radius, 2000, rng)]))
+        assert low <= values.min() and values.max() <= high
+    # no centre within sigma + radius: exactly 0
+    assert grid.ball_range(np.array([[3.0, 0.0, 0.0]]), 0.5) == (0.0, 0.0)
+    # one centre: the bounds are its values at the ball's nearest and farthest points from it
+    single = DetailField(np.zeros((1, 3)), np.array([-0.3]), 0.2, kernel)
+    offset, radius = 0.12, 0.05
+    low, high = single.ball_range(np.array([[offset, 0.0, 0.0]]), radius)
+    at_far, at_near = single.evaluate(np.array([[offset + radius, 0.0, 0.0], [offset - radius, 0.0, 0.0]]))
+    assert low[0] == pytest.approx(at_near, abs=1e-9) and high[0] == pytest.approx(at_far, abs=1e-9)
+
+
+def test_clearance_value_bound_certifies_through_oscillating_weights(tmp_path, executor):
+    """Weights alternating in sign on the sphere: the slopes add up, the values cancel."""
+    rng = np.random.default_rng(14)
+    directions = rng.normal(size=(4000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    centers = SPHERE_RADIUS * directions
+    weights = np.where(np.arange(4000) % 2 == 0, 2e-3, -2e-3) * rng.uniform(0.5, 1.0, size=4000)
+    sigma = 0.08
+    bundle = read_bundle(make_sphere_bundle(tmp_path / "oscillating", center=CENTER, scale=SCALE, centers=centers,
+                                            weights=weights, sigma=sigma, kernel="wendland-c2").path)
+    model = SdfModel(bundle, executor)
+    # spheres whose radius reaches well into the support from outside it
+    normal = rng.normal(size=(300, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    gap = rng.uniform(0.1, 0.16, size=300)
+    centres = normal * (SPHERE_RADIUS + gap[:, None])
+    radii = gap - rng.uniform(0.01, 0.03, size=300)
+    levels = [(sigma, "wendland-c2", len(centers))]
+    value = oracle_field(centres, centers, weights.astype(np.float32), levels=levels)
+    _, free = model.clearance(np.column_stack([CENTER + SCALE * centres, SCALE * radii]))
+    # what the slope proof alone proves: F(c) > a + Lambda (r - a)
+    a = np.maximum(np.linalg.norm(centres[:, None] - centers[None], axis=2).min(axis=1) - sigma, 0.0)
+    slope_proof = value > a + (1.0 + model.detail.gradient_bound(centres, radii)) * (radii - a)
+    assert slope_proof.mean() < 0.2 and free.mean() > 0.9
+    for centre, radius in zip(centres[free][:60], radii[free][:60]):
+        samples = ball_samples(centre, radius, 1500, rng)
+        assert (oracle_field(samples, centers, weights.astype(np.float32), levels=levels) > 0.0).all()
+    # the collision mode gives the same flags, and a margin the value proof backs: B(c, r + margin) holds no zero
+    flags, margin = model.collision(np.column_stack([CENTER + SCALE * centres, SCALE * radii]))
+    np.testing.assert_array_equal(flags, free)
+    by_value = free & ~slope_proof
+    assert (margin[by_value] > 0.0).all()
+    for centre, radius in zip(centres[by_value][:30], radii[by_value][:30] + margin[by_value][:30] / SCALE):
+        samples = ball_samples(centre, radius, 1500, rng)
+        assert (oracle_field(samples, centers, weights.astype(np.float32), levels=levels) > 0.0).all()
+
+
 def test_empty_detail_field_is_zero():
     field = DetailField(np.zeros((0, 3)), np.zeros(0), 0.1, "quadratic")
     points = np.random.default_rng(0).normal(size=(5, 3))

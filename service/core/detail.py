@@ -390,6 +390,81 @@ def _grid_gradient_bound(points, radii, coordinates, weights, abs_weights, inv_s
         terms_out[q, 2] = hessian_total
 
 
+@numba.njit(cache=True, nogil=True, fastmath=BOUND_FASTMATH)
+def _span_ball_range(px, py, pz, rho, cx, cy, cz, weights, inv_sigmas, start, stop, kernel_code):
+    """Bounds of centres start..stop-1's terms on the ball B(p, rho), and their reached |w| (for the slack).
+
+    phi decreases on [0, 1], so over the ball a centre's term lies between its weight times phi at the ball's
+    nearest point to it and at its farthest; each term is bounded on its own, whatever the signs of the
+    others. Branch-free over slices from 0 (see :func:`_span_sums`).
+    """
+    xs = cx[start:stop]
+    ys = cy[start:stop]
+    zs = cz[start:stop]
+    ws = weights[start:stop]
+    inv_span = _radius_span(inv_sigmas, start, stop)
+    low = 0.0
+    high = 0.0
+    mass = 0.0
+    for j in range(xs.shape[0]):
+        dx = px - xs[j]
+        dy = py - ys[j]
+        dz = pz - zs[j]
+        distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+        inv_sigma = _inverse_radius(inv_span, j)
+        near = max(distance - rho, 0.0) * inv_sigma
+        far = (distance + rho) * inv_sigma
+        s_near = max(1.0 - near, 0.0)
+        s_far = max(1.0 - far, 0.0)
+        if kernel_code == 0:
+            phi_near = s_near * s_near
+            phi_far = s_far * s_far
+        else:
+            phi_near = s_near * s_near * s_near * s_near * (4.0 * near + 1.0)
+            phi_far = s_far * s_far * s_far * s_far * (4.0 * far + 1.0)
+        at_near = ws[j] * phi_near
+        at_far = ws[j] * phi_far
+        low += min(at_near, at_far)
+        high += max(at_near, at_far)
+        mass += abs(ws[j]) if near < 1.0 else 0.0
+    return low, high, mass
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_ball_range(points, radii, coordinates, weights, inv_sigmas, cell_start, origin, cell_size, dims, sigma,
+                     kernel_code, low_out, high_out):
+    ny = dims[1]
+    nz = dims[2]
+    cx = coordinates[0]
+    cy = coordinates[1]
+    cz = coordinates[2]
+    for q in range(points.shape[0]):
+        px = points[q, 0]
+        py = points[q, 1]
+        pz = points[q, 2]
+        rho = radii[q]
+        reach = sigma + rho
+        x0, x1 = _cell_range(px, reach, origin[0], cell_size, dims[0])
+        y0, y1 = _cell_range(py, reach, origin[1], cell_size, dims[1])
+        z0, z1 = _cell_range(pz, reach, origin[2], cell_size, dims[2])
+        low = 0.0
+        high = 0.0
+        mass = 0.0
+        for ix in range(x0, x1 + 1):
+            for iy in range(y0, y1 + 1):
+                row = (ix * ny + iy) * nz
+                span_low, span_high, span_mass = _span_ball_range(px, py, pz, rho, cx, cy, cz, weights, inv_sigmas,
+                                                                  cell_start[row + z0], cell_start[row + z1 + 1],
+                                                                  kernel_code)
+                low += span_low
+                high += span_high
+                mass += span_mass
+        # every term is at most |w| in size: any rounding of the terms and of their sum in any order stays
+        # far below BOUND_SUM_SLACK x the reached weights
+        low_out[q] = low - BOUND_SUM_SLACK * mass
+        high_out[q] = high + BOUND_SUM_SLACK * mass
+
+
 @numba.njit(cache=True, nogil=True)
 def _grid_support(points, coordinates, inv_sigmas, cell_start, origin, cell_size, dims, sigma, out):
     ny = dims[1]
@@ -857,6 +932,59 @@ class DetailField:
             taylor = gradient_norm + hessian_bound * radii
         bounds = np.minimum(slopes, np.where(np.isnan(taylor), np.inf, taylor))
         return bounds, np.stack([slopes, gradient_norm, hessian_bound], axis=1)
+
+    def ball_range(self, points, radius) -> tuple[np.ndarray, np.ndarray]:
+        """Rigorous bounds of ``d`` on each closed ball ``B(x, radius)``: ``lower <= d(y) <= upper`` there.
+
+        Each term ``w phi(|y - c| / sigma_c)`` is bounded on its own by its
+        values at the ball's nearest and farthest points from ``c`` (phi
+        decreases), so, unlike the slope and Taylor bounds of
+        :meth:`gradient_bound`, oscillating weights cost nothing beyond their
+        terms' own sizes: where a ball is large beside sigma, ``d(x) - radius
+        * |grad d| bound`` is far looser than these. Rounding is accounted for
+        (``BOUND_SUM_SLACK`` times the sum of the reached ``|w|``). Both are 0
+        where no centre is within ``sigma + radius``.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Ball centres, normalised coordinates.
+        radius : float or (n,) float
+          Ball radii, normalised units, >= 0.
+
+        Returns
+        -------
+        lower, upper : (n,) float64
+          Normalised distance units.
+        """
+        points = self._check_points(points)
+        n = points.shape[0]
+        radii = self._check_radii(radius, n)
+        lower = np.zeros(n)
+        upper = np.zeros(n)
+        if not (self.count and n):
+            return lower, upper
+        for start, stop, chunk in self._chunks(points):
+            chunk_radii = np.ascontiguousarray(radii[start:stop])
+            if self.index == "grid":
+                _grid_ball_range(chunk, chunk_radii, self._coordinates, self.weights, self._loop_inv_sigmas,
+                                 *self._grid_args(), self.sigma, KERNEL_CODES[self.kernel], lower[start:stop],
+                                 upper[start:stop])
+            else:
+                query_index, centre_index = self._kdtree_pairs(chunk, self.sigma + chunk_radii)
+                distance = np.linalg.norm(chunk[query_index] - self.centers[centre_index], axis=1)
+                inv_sigma = self._inv_sigmas[centre_index]
+                near = np.maximum(distance - chunk_radii[query_index], 0.0) * inv_sigma
+                far = (distance + chunk_radii[query_index]) * inv_sigma
+                w = self.weights[centre_index]
+                at_near = w * np.where(near < 1.0, phi(np.minimum(near, 1.0), self.kernel), 0.0)
+                at_far = w * np.where(far < 1.0, phi(np.minimum(far, 1.0), self.kernel), 0.0)
+                mass = np.bincount(query_index, np.where(near < 1.0, np.abs(w), 0.0), minlength=len(chunk))
+                lower[start:stop] = (np.bincount(query_index, np.minimum(at_near, at_far), minlength=len(chunk))
+                                     - BOUND_SUM_SLACK * mass)
+                upper[start:stop] = (np.bincount(query_index, np.maximum(at_near, at_far), minlength=len(chunk))
+                                     + BOUND_SUM_SLACK * mass)
+        return lower, upper
 
     def local_weight_sum(self, points, radius) -> np.ndarray:
         """Sum of ``|w_i|`` over centres within ``radius`` of each point.

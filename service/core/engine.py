@@ -781,8 +781,9 @@ class SdfModel:
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
             radius = chunk[:, 3] / self.scale
-            value = self.field(c)
-            return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, cover)
+            network = self._network(c, False)
+            value = network + self.detail.evaluate(c)
+            return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, network, cover)
 
         return self._map_chunks(run, spheres, locality=spheres[:, :3])
 
@@ -826,7 +827,9 @@ class SdfModel:
                 undecided = ~settled & ~(leaves.free & (leaves.sign < 0.0))
             rest = np.flatnonzero(undecided)
             if rest.size:
-                free[rest], margin[rest] = self._certify_free(c[rest], radius[rest], self.field(c[rest]), None,
+                network = self._network(c[rest], False)
+                value = network + self.detail.evaluate(c[rest])
+                free[rest], margin[rest] = self._certify_free(c[rest], radius[rest], value, network, None,
                                                               with_margin=True)
             return free, margin * self.scale
 
@@ -893,17 +896,21 @@ class SdfModel:
             raise InvalidInput("sphere radii must be non-negative")
         return rows
 
-    def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray,
+    def _certify_free(self, c: np.ndarray, radius: np.ndarray, value: np.ndarray, network: np.ndarray,
                       cover: ZeroSetCover | None, with_margin: bool = False):
-        """Which spheres ``B(c, radius)`` (normalised) are proven to hold only F > 0, given ``value = F(c)``.
+        """Which spheres ``B(c, radius)`` (normalised) are proven to hold only F > 0.
 
-        Proven by ``F(c) > min(r, a) + Lambda (r - a)_+`` or, for the spheres
-        that fails on, by the cover (the centre in a positive free leaf whose
-        bound exceeds the radius).
+        ``value = F(c)`` and ``network = f(c)``. Proven by ``F(c) > min(r, a) +
+        Lambda (r - a)_+``; for the spheres that fails on, by the value bound
+        ``m = f(c) - r + lower > 0`` (f is 1-Lipschitz, ``lower`` bounds d on
+        the ball: :meth:`MultilevelDetail.ball_range`), which sees through
+        oscillating weights where the slopes do not; then by the cover (the
+        centre in a positive free leaf whose bound exceeds the radius).
         With ``with_margin``, also return a certified lower bound on the gap
         between each free sphere and the zero set from the same proof (0 where
         not free): ``bound - r`` from the cover; ``min(F(c), a) - r`` where the
         sphere stays out of the support (``B(c, min(F(c), a))`` holds no zero);
+        ``m / K`` from the value bound (F >= m on the ball, ``|grad F| <= K``);
         0 where the proof used the support's bound for this radius only.
         """
         free = np.zeros(len(c), dtype=bool)
@@ -925,6 +932,13 @@ class SdfModel:
                 bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
                 free[near] = value[near] > a + bound * (radius[near] - a)
                 margin[near] = 0.0
+                left = near[~free[near]]
+                if left.size:
+                    lower, _ = self.detail.ball_range(c[left], radius[left])
+                    least = network[left] - radius[left] + lower
+                    proven = least > 0.0
+                    free[left[proven]] = True
+                    margin[left[proven]] = least[proven] / self.lipschitz_bound
         # the cover last, for the spheres F's own proof left (where F underestimates the distance): looking
         # every sphere up first cost more than the proofs it spared (bench/results/query.md, session 13)
         rest = np.flatnonzero(~free)

@@ -198,6 +198,18 @@ class MultilevelDetail:
             counts += field.neighbour_count(points)
         return counts
 
+    def ball_range(self, points, radius) -> tuple[np.ndarray, np.ndarray]:
+        """Rigorous bounds of ``d`` on each closed ball ``B(x, radius)``: the sums of the lookups' bounds
+        (:meth:`DetailField.ball_range`)."""
+        points = DetailField._check_points(points)
+        lower = np.zeros(points.shape[0])
+        upper = np.zeros(points.shape[0])
+        for field in self.fields:
+            low, high = field.ball_range(points, radius)
+            lower += low
+            upper += high
+        return lower, upper
+
     def gradient_bound(self, points, radius) -> np.ndarray:
         """Rigorous upper bound of ``|grad d|`` on each ball ``B(x, radius)``: the sum of the levels' bounds."""
         return self.step_terms(points, radius)[0]
