@@ -69,6 +69,19 @@ def bumpy_detail(count: int = 200, sigma: float = 0.15, amplitude: float = 0.03,
     return centers.astype(np.float32), weights.astype(np.float32), sigma
 
 
+def oscillating_detail(count: int = 4000, sigma: float = 0.08, amplitude: float = 2e-3, seed: int = 14):
+    """Centres on the sphere whose weights alternate in sign (Wendland C2): the slopes add up, the values cancel.
+
+    A fitted field's weights oscillate like this; the slope bounds of its gradient see none of the
+    cancellation, the value bounds of each term on a ball do.
+    """
+    rng = np.random.default_rng(seed)
+    centers = rng.normal(size=(count, 3))
+    centers *= SPHERE_RADIUS / np.linalg.norm(centers, axis=1, keepdims=True)
+    weights = np.where(np.arange(count) % 2 == 0, amplitude, -amplitude) * rng.uniform(0.5, 1.0, size=count)
+    return centers.astype(np.float32), weights.astype(np.float32), sigma
+
+
 def make_sphere_bundle(
     destination: Path,
     *,

@@ -15,7 +15,8 @@ from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.kernels import MAX_ABS_DPHI
 from tests.service_fixtures import (BUMPY_KINDS, SPHERE_RADIUS, ball_samples, bumpy_detail, bumpy_model,
-                                    make_sphere_bundle, oracle_field, sphere_network, two_level_detail)
+                                    make_sphere_bundle, oracle_field, oscillating_detail, sphere_network,
+                                    two_level_detail)
 
 CENTER = np.array([1.0, -2.0, 0.5])
 SCALE = 2.0
@@ -170,11 +171,7 @@ def test_ball_range_bounds_d_on_every_ball_and_is_exact_for_one_centre(kernel):
 def test_clearance_value_bound_certifies_through_oscillating_weights(tmp_path, executor):
     """Weights alternating in sign on the sphere: the slopes add up, the values cancel."""
     rng = np.random.default_rng(14)
-    directions = rng.normal(size=(4000, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    centers = SPHERE_RADIUS * directions
-    weights = np.where(np.arange(4000) % 2 == 0, 2e-3, -2e-3) * rng.uniform(0.5, 1.0, size=4000)
-    sigma = 0.08
+    centers, weights, sigma = oscillating_detail()
     bundle = read_bundle(make_sphere_bundle(tmp_path / "oscillating", center=CENTER, scale=SCALE, centers=centers,
                                             weights=weights, sigma=sigma, kernel="wendland-c2").path)
     model = SdfModel(bundle, executor)
@@ -185,7 +182,7 @@ def test_clearance_value_bound_certifies_through_oscillating_weights(tmp_path, e
     centres = normal * (SPHERE_RADIUS + gap[:, None])
     radii = gap - rng.uniform(0.01, 0.03, size=300)
     levels = [(sigma, "wendland-c2", len(centers))]
-    value = oracle_field(centres, centers, weights.astype(np.float32), levels=levels)
+    value = oracle_field(centres, centers, weights, levels=levels)
     _, free = model.clearance(np.column_stack([CENTER + SCALE * centres, SCALE * radii]))
     # what the slope proof alone proves: F(c) > a + Lambda (r - a)
     a = np.maximum(np.linalg.norm(centres[:, None] - centers[None], axis=2).min(axis=1) - sigma, 0.0)
@@ -193,7 +190,7 @@ def test_clearance_value_bound_certifies_through_oscillating_weights(tmp_path, e
     assert slope_proof.mean() < 0.2 and free.mean() > 0.9
     for centre, radius in zip(centres[free][:60], radii[free][:60]):
         samples = ball_samples(centre, radius, 1500, rng)
-        assert (oracle_field(samples, centers, weights.astype(np.float32), levels=levels) > 0.0).all()
+        assert (oracle_field(samples, centers, weights, levels=levels) > 0.0).all()
     # the collision mode gives the same flags, and a margin the value proof backs: B(c, r + margin) holds no zero
     flags, margin = model.collision(np.column_stack([CENTER + SCALE * centres, SCALE * radii]))
     np.testing.assert_array_equal(flags, free)
@@ -201,7 +198,7 @@ def test_clearance_value_bound_certifies_through_oscillating_weights(tmp_path, e
     assert (margin[by_value] > 0.0).all()
     for centre, radius in zip(centres[by_value][:30], radii[by_value][:30] + margin[by_value][:30] / SCALE):
         samples = ball_samples(centre, radius, 1500, rng)
-        assert (oracle_field(samples, centers, weights.astype(np.float32), levels=levels) > 0.0).all()
+        assert (oracle_field(samples, centers, weights, levels=levels) > 0.0).all()
 
 
 def test_empty_detail_field_is_zero():

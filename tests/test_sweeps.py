@@ -10,7 +10,9 @@ import pytest
 from lipsdf.service.core.engine import EngineConfig, SdfModel
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.sweeps import sweep_segments
-from tests.service_fixtures import SPHERE_RADIUS, bumpy_model, make_sphere_bundle
+from lipsdf.service.core import engine
+from tests.service_fixtures import (SPHERE_RADIUS, ball_samples, bumpy_model, make_sphere_bundle, oracle_field,
+                                    oscillating_detail)
 
 CENTER = np.array([1.0, 0.5, -0.5])
 SCALE = 2.0
@@ -123,6 +125,34 @@ def test_certified_sweeps_of_the_bumpy_sphere_hold_no_point_of_the_model(tmp_pat
         along = start[i] + np.linspace(0, contact[i], 60)[:-1, None] * (end[i] - start[i])
         samples = (along[:, None, :] + radius[i] * shells * directions).reshape(-1, 3)
         assert oracle(samples).min() > 0.0
+
+
+def test_the_value_bound_certifies_sweeps_past_oscillating_weights(tmp_path, executor, monkeypatch):
+    centers, weights, sigma = oscillating_detail()
+    levels = [(sigma, "wendland-c2", len(centers))]
+    bundle = make_sphere_bundle(tmp_path / "oscillating", center=CENTER, scale=SCALE, centers=centers,
+                                weights=weights, sigma=sigma, kernel="wendland-c2")
+    model = SdfModel(bundle, executor, EngineConfig(zero_set_cover=False))
+    rng = np.random.default_rng(15)
+    # short motions 0.1-0.16 outside the sphere, spheres of 0.02-0.04 less than that: free, in the support
+    normal = rng.normal(size=(200, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    gap = rng.uniform(0.1, 0.16, size=200)
+    start = normal * (SPHERE_RADIUS + gap[:, None])
+    tangent = np.cross(normal, rng.normal(size=(200, 3)))
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    end = start + 0.05 * tangent
+    radius = gap - rng.uniform(0.03, 0.05, size=200)
+    segments = np.column_stack([CENTER + SCALE * start, CENTER + SCALE * end, SCALE * radius])
+    free, _, clearance = model.sweep(segments)
+    monkeypatch.setattr(engine, "VALUE_BOUND_SHARES", ())
+    free_by_slopes, _, _ = model.sweep(segments)
+    assert free_by_slopes.mean() < 0.5 and free.mean() > 0.9 and not (free_by_slopes & ~free).any()
+    for i in np.flatnonzero(free)[:25]:
+        along = start[i] + np.linspace(0, 1, 40)[:, None] * (end[i] - start[i])
+        samples = np.concatenate([ball_samples(point, radius[i] + clearance[i] / SCALE, 200, rng)
+                                  for point in along])
+        assert oracle_field(samples, centers, weights, levels=levels).min() > 0.0
 
 
 def test_sweep_segments_with_an_exact_radius_function():

@@ -67,6 +67,13 @@ DOMAIN_PADDING = 0.1
 # Safe steps look for the local bound on balls at most this many sigmas
 # beyond the support-free radius, keeping grid lookups small.
 BOUND_REACH_SIGMAS = 2.0
+# Where the slopes prove less than this share of |F|, zero-free balls of these shares of |F| are tried with the
+# value bound of d on the ball (MultilevelDetail.ball_range), largest first; each try is one lookup pass. Sweeps
+# use it (spot's default bundle: 62% -> 76% of the roomy segments certified); the raycast does not: its
+# over-relaxed steps already reach past the certified ball, so on the ogre it saved 15% of the evaluations
+# (15.7 -> 13.4 a ray) for 19 extra passes a ray (bench/results/query.md, session 14).
+VALUE_BOUND_BELOW = 0.75
+VALUE_BOUND_SHARES = (0.8, 0.5)
 # requests with fewer rows run in the caller's order: there the sort costs more than it saves
 # (value near the surface: +7-20% time at 32-128 rows, -16% at 512, -32% at 8192; spot, 2 threads)
 MIN_ORDERED_ROWS = 256
@@ -311,7 +318,7 @@ class SdfModel:
             return f + d, grad_f + grad_d
         return self._network(x, False) + self.detail.evaluate(x)
 
-    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray) -> np.ndarray:
+    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray, parts=None) -> np.ndarray:
         """Radius of a ball around each point certified to hold no zero of F.
 
         With ``a = max(nearest-centre distance - sigma, 0)`` (support-free,
@@ -319,6 +326,11 @@ class SdfModel:
         ``|F(y)| >= |F(x)| - min(|y - x|, a) - Lambda (|y - x| - a)_+``, so
         ``s = min(a + (|F| - a) / Lambda, rho)`` is safe (``s = |F|`` when
         ``|F| <= a``). Outside the support this is the plain 1-Lipschitz step.
+        With ``parts``, a ball of radius ``rho`` is also proven zero-free by
+        the value bound: ``f(x) - rho + lower > 0`` where F(x) > 0 (``f(x) +
+        rho + upper < 0`` where F(x) < 0), ``lower`` and ``upper`` bounding d
+        on the ball; tried where the slopes prove less than
+        ``VALUE_BOUND_BELOW |F|``, at the shares ``VALUE_BOUND_SHARES`` of |F|.
 
         Parameters
         ----------
@@ -326,6 +338,8 @@ class SdfModel:
           Normalised points.
         abs_value : (m,) float
           ``|F(x)|``, normalised units.
+        parts : tuple of (m,) float, optional
+          ``(F(x), f(x))``: the signed value and the network's part of it.
 
         Returns
         -------
@@ -348,6 +362,27 @@ class SdfModel:
             slope, gradient_norm, hessian = terms.T
             by_slope = np.minimum(free + excess / np.minimum(1.0 + slope, self.lipschitz_bound), rho)
             radius[near] = np.maximum(by_slope, np.minimum(_taylor_radius(free, excess, gradient_norm, hessian), rho))
+            if parts is not None:
+                rows = np.flatnonzero(near)
+                rows = rows[radius[rows] < VALUE_BOUND_BELOW * abs_value[rows]]
+                radius[rows] = self._value_bound_radius(x[rows], parts[0][rows], parts[1][rows], radius[rows])
+        return radius
+
+    def _value_bound_radius(self, x: np.ndarray, value: np.ndarray, network: np.ndarray,
+                            radius: np.ndarray) -> np.ndarray:
+        """``radius`` raised to the largest share of |F| whose ball the value bound proves zero-free."""
+        radius = radius.copy()
+        rows = np.arange(len(x))
+        for share in VALUE_BOUND_SHARES:
+            rows = rows[share * np.abs(value[rows]) > radius[rows]]
+            if rows.size == 0:
+                break
+            rho = share * np.abs(value[rows])
+            lower, upper = self.detail.ball_range(x[rows], rho)
+            proven = np.where(value[rows] > 0.0, network[rows] - rho + lower > 0.0,
+                              network[rows] + rho + upper < 0.0)
+            radius[rows[proven]] = rho[proven]
+            rows = rows[~proven]
         return radius
 
     # -------------------------------------------------------------- helpers
@@ -882,9 +917,11 @@ class SdfModel:
             undecided = ~roomy & ~(leaves.free & (leaves.sign < 0.0))
         rows = np.flatnonzero(undecided)
         if rows.size:
-            value = self.field(x[rows])
+            network = self._network(x[rows], False)
+            value = network + self.detail.evaluate(x[rows])
             outside = value > 0.0
-            radius[rows[outside]] = self.zero_free_radius(x[rows[outside]], value[outside])
+            radius[rows[outside]] = self.zero_free_radius(x[rows[outside]], value[outside],
+                                                          (value[outside], network[outside]))
         return radius
 
     def _check_spheres(self, rows, columns: int = 4, name: str = "spheres") -> np.ndarray:
