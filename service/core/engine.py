@@ -365,19 +365,20 @@ class SdfModel:
             if parts is not None:
                 rows = np.flatnonzero(near)
                 rows = rows[radius[rows] < VALUE_BOUND_BELOW * abs_value[rows]]
-                radius[rows] = self._value_bound_radius(x[rows], parts[0][rows], parts[1][rows], radius[rows])
+                radius[rows] = self._value_bound_radius(x[rows], abs_value[rows], parts[0][rows], parts[1][rows],
+                                                        radius[rows])
         return radius
 
-    def _value_bound_radius(self, x: np.ndarray, value: np.ndarray, network: np.ndarray,
+    def _value_bound_radius(self, x: np.ndarray, abs_value: np.ndarray, value: np.ndarray, network: np.ndarray,
                             radius: np.ndarray) -> np.ndarray:
-        """``radius`` raised to the largest share of |F| whose ball the value bound proves zero-free."""
+        """``radius`` raised to the largest share of ``abs_value`` whose ball the value bound proves zero-free."""
         radius = radius.copy()
         rows = np.arange(len(x))
         for share in VALUE_BOUND_SHARES:
-            rows = rows[share * np.abs(value[rows]) > radius[rows]]
+            rows = rows[share * abs_value[rows] > radius[rows]]
             if rows.size == 0:
                 break
-            rho = share * np.abs(value[rows])
+            rho = share * abs_value[rows]
             lower, upper = self.detail.ball_range(x[rows], rho)
             proven = np.where(value[rows] > 0.0, network[rows] - rho + lower > 0.0,
                               network[rows] + rho + upper < 0.0)
@@ -652,8 +653,12 @@ class SdfModel:
         def value(x):
             return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
 
+        def chunk_radius(chunk, abs_value):
+            network = self._network(chunk, False)
+            return (self.zero_free_radius(chunk, abs_value, (network + self.detail.evaluate(chunk), network)),)
+
         def radius(x, abs_value):
-            return self._map_chunks(lambda chunk, v: (self.zero_free_radius(chunk, v),), x, abs_value)[0]
+            return self._map_chunks(chunk_radius, x, abs_value)[0]
 
         with no_deadline():  # shared by every later query: not cut short by one query's deadline
             return build_cover(self._domain_lo, self._domain_hi, value, radius, levels=self._cover_levels)
