@@ -200,6 +200,11 @@ class EngineConfig:
     cover_levels : int
       Depth of the cover, root included (finest cells: the domain's longest
       side / (16 * 2^(levels - 1))); each level costs about 4x the last to build.
+    value_bound : bool
+      Prove balls free with the value bound of d on the ball as well as with
+      the slopes of its gradient (clearance, collision, sweeps, the cover's
+      cells); off, the slopes alone (the reference bench/value_bound.py
+      measures against).
     """
 
     onnx_threads: int = 1
@@ -209,6 +214,7 @@ class EngineConfig:
     zero_set_cover: bool = True
     cover_levels: int = COVER_LEVELS
     chunks_per_request: int = 4
+    value_bound: bool = True
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -266,6 +272,7 @@ class SdfModel:
         self._use_cover = bool(config.zero_set_cover)
         self._cover_levels = max(1, int(config.cover_levels))
         self._chunks_per_request = max(1, int(config.chunks_per_request))
+        self._value_bound = bool(config.value_bound)
         # built off the request path, started by the first query that needs them (or a warm-up)
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
         self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
@@ -362,7 +369,7 @@ class SdfModel:
             slope, gradient_norm, hessian = terms.T
             by_slope = np.minimum(free + excess / np.minimum(1.0 + slope, self.lipschitz_bound), rho)
             radius[near] = np.maximum(by_slope, np.minimum(_taylor_radius(free, excess, gradient_norm, hessian), rho))
-            if parts is not None:
+            if parts is not None and self._value_bound:
                 rows = np.flatnonzero(near)
                 rows = rows[radius[rows] < VALUE_BOUND_BELOW * abs_value[rows]]
                 radius[rows] = self._value_bound_radius(x[rows], abs_value[rows], parts[0][rows], parts[1][rows],
@@ -974,7 +981,7 @@ class SdfModel:
                 bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
                 free[near] = value[near] > a + bound * (radius[near] - a)
                 margin[near] = 0.0
-                left = near[~free[near]]
+                left = near[~free[near]] if self._value_bound else near[:0]
                 if left.size:
                     lower, _ = self.detail.ball_range(c[left], radius[left])
                     least = network[left] - radius[left] + lower
