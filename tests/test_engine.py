@@ -188,6 +188,9 @@ def test_clearance_value_bound_certifies_through_oscillating_weights(tmp_path, e
     a = np.maximum(np.linalg.norm(centres[:, None] - centers[None], axis=2).min(axis=1) - sigma, 0.0)
     slope_proof = value > a + (1.0 + model.detail.gradient_bound(centres, radii)) * (radii - a)
     assert slope_proof.mean() < 0.2 and free.mean() > 0.9
+    slopes_alone = SdfModel(bundle, executor, EngineConfig(zero_set_cover=False, value_bound=False))
+    np.testing.assert_array_equal(slopes_alone.clearance(np.column_stack([CENTER + SCALE * centres,
+                                                                           SCALE * radii]))[1], slope_proof)
     for centre, radius in zip(centres[free][:60], radii[free][:60]):
         samples = ball_samples(centre, radius, 1500, rng)
         assert (oracle_field(samples, centers, weights, levels=levels) > 0.0).all()

@@ -10,7 +10,6 @@ import pytest
 from lipsdf.service.core.engine import EngineConfig, SdfModel
 from lipsdf.service.core.errors import InvalidInput
 from lipsdf.service.core.sweeps import sweep_segments
-from lipsdf.service.core import engine
 from tests.service_fixtures import (SPHERE_RADIUS, ball_samples, bumpy_model, make_sphere_bundle, oracle_field,
                                     oscillating_detail)
 
@@ -127,7 +126,7 @@ def test_certified_sweeps_of_the_bumpy_sphere_hold_no_point_of_the_model(tmp_pat
         assert oracle(samples).min() > 0.0
 
 
-def test_the_value_bound_certifies_sweeps_past_oscillating_weights(tmp_path, executor, monkeypatch):
+def test_the_value_bound_certifies_sweeps_past_oscillating_weights(tmp_path, executor):
     centers, weights, sigma = oscillating_detail()
     levels = [(sigma, "wendland-c2", len(centers))]
     bundle = make_sphere_bundle(tmp_path / "oscillating", center=CENTER, scale=SCALE, centers=centers,
@@ -145,8 +144,8 @@ def test_the_value_bound_certifies_sweeps_past_oscillating_weights(tmp_path, exe
     radius = gap - rng.uniform(0.03, 0.05, size=200)
     segments = np.column_stack([CENTER + SCALE * start, CENTER + SCALE * end, SCALE * radius])
     free, _, clearance = model.sweep(segments)
-    monkeypatch.setattr(engine, "VALUE_BOUND_SHARES", ())
-    free_by_slopes, _, _ = model.sweep(segments)
+    slopes_alone = SdfModel(bundle, executor, EngineConfig(zero_set_cover=False, value_bound=False))
+    free_by_slopes, _, _ = slopes_alone.sweep(segments)
     assert free_by_slopes.mean() < 0.5 and free.mean() > 0.9 and not (free_by_slopes & ~free).any()
     for i in np.flatnonzero(free)[:25]:
         along = start[i] + np.linspace(0, 1, 40)[:, None] * (end[i] - start[i])
