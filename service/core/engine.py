@@ -325,7 +325,7 @@ class SdfModel:
             return f + d, grad_f + grad_d
         return self._network(x, False) + self.detail.evaluate(x)
 
-    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray, parts=None) -> np.ndarray:
+    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray, parts=None, floor=None) -> np.ndarray:
         """Radius of a ball around each point certified to hold no zero of F.
 
         With ``a = max(nearest-centre distance - sigma, 0)`` (support-free,
@@ -336,8 +336,9 @@ class SdfModel:
         With ``parts``, a ball of radius ``rho`` is also proven zero-free by
         the value bound: ``f(x) - rho + lower > 0`` where F(x) > 0 (``f(x) +
         rho + upper < 0`` where F(x) < 0), ``lower`` and ``upper`` bounding d
-        on the ball; tried where the slopes prove less than
-        ``VALUE_BOUND_BELOW |F|``, at the shares ``VALUE_BOUND_SHARES`` of |F|.
+        on the ball; tried where the slopes prove less than ``floor +
+        VALUE_BOUND_BELOW (|F| - floor)``, at ``floor + share (|F| - floor)``
+        for the shares ``VALUE_BOUND_SHARES``.
 
         Parameters
         ----------
@@ -347,6 +348,9 @@ class SdfModel:
           ``|F(x)|``, normalised units.
         parts : tuple of (m,) float, optional
           ``(F(x), f(x))``: the signed value and the network's part of it.
+        floor : (m,) float, optional
+          The radius below which a ball is of no use to the caller (a sweep's
+          sphere radius), 0 by default: the value bound's balls lie above it.
 
         Returns
         -------
@@ -370,22 +374,24 @@ class SdfModel:
             by_slope = np.minimum(free + excess / np.minimum(1.0 + slope, self.lipschitz_bound), rho)
             radius[near] = np.maximum(by_slope, np.minimum(_taylor_radius(free, excess, gradient_norm, hessian), rho))
             if parts is not None and self._value_bound:
-                rows = np.flatnonzero(near)
-                rows = rows[radius[rows] < VALUE_BOUND_BELOW * abs_value[rows]]
+                least = np.zeros(len(x)) if floor is None else np.asarray(floor, dtype=np.float64)
+                rows = np.flatnonzero(near & (abs_value > least))
+                rows = rows[radius[rows] < least[rows] + VALUE_BOUND_BELOW * (abs_value[rows] - least[rows])]
                 radius[rows] = self._value_bound_radius(x[rows], abs_value[rows], parts[0][rows], parts[1][rows],
-                                                        radius[rows])
+                                                        radius[rows], least[rows])
         return radius
 
     def _value_bound_radius(self, x: np.ndarray, abs_value: np.ndarray, value: np.ndarray, network: np.ndarray,
-                            radius: np.ndarray) -> np.ndarray:
-        """``radius`` raised to the largest share of ``abs_value`` whose ball the value bound proves zero-free."""
+                            radius: np.ndarray, floor: np.ndarray) -> np.ndarray:
+        """``radius`` raised to the largest ``floor + share (abs_value - floor)`` whose ball the value bound proves
+        zero-free."""
         radius = radius.copy()
         rows = np.arange(len(x))
         for share in VALUE_BOUND_SHARES:
-            rows = rows[share * abs_value[rows] > radius[rows]]
+            rows = rows[floor[rows] + share * (abs_value[rows] - floor[rows]) > radius[rows]]
             if rows.size == 0:
                 break
-            rho = share * abs_value[rows]
+            rho = floor[rows] + share * (abs_value[rows] - floor[rows])
             lower, upper = self.detail.ball_range(x[rows], rho)
             proven = np.where(value[rows] > 0.0, network[rows] - rho + lower > 0.0,
                               network[rows] + rho + upper < 0.0)
@@ -933,7 +939,7 @@ class SdfModel:
             value = network + self.detail.evaluate(x[rows])
             outside = value > 0.0
             radius[rows[outside]] = self.zero_free_radius(x[rows[outside]], value[outside],
-                                                          (value[outside], network[outside]))
+                                                          (value[outside], network[outside]), sphere[rows[outside]])
         return radius
 
     def _check_spheres(self, rows, columns: int = 4, name: str = "spheres") -> np.ndarray:
