@@ -69,7 +69,8 @@ DOMAIN_PADDING = 0.1
 BOUND_REACH_SIGMAS = 2.0
 # Where the slopes prove less than this share of |F|, zero-free balls of these shares of |F| are tried with the
 # value bound of d on the ball (MultilevelDetail.ball_range), largest first; each try is one lookup pass. Sweeps
-# use it (spot's default bundle: 62% -> 76% of the roomy segments certified); the raycast does not: its
+# use it between the sphere's radius and |F| (spot's default bundle: 64% -> 78% of the roomy segments
+# certified, 4x the segments a second), the zero-set cover between 0 and |F|; the raycast does not: its
 # over-relaxed steps already reach past the certified ball, so on the ogre it saved 15% of the evaluations
 # (15.7 -> 13.4 a ray) for 19 extra passes a ray (bench/results/query.md, session 14).
 VALUE_BOUND_BELOW = 0.75
