@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 LEVEL_CELLS = 16
@@ -92,22 +93,7 @@ class FarFieldBound:
         lower : (n,) float64
           ``lower <= F(x)`` (as computed) wherever it is finite.
         """
-        x = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        lower = np.full(len(x), -np.inf)
-        offset = x - self.center
-        reach = np.abs(offset).max(axis=1) / self.base_half
-        outside = (x < self.box_lo).any(axis=1) | (x > self.box_hi).any(axis=1)
-        # the finest level whose cube holds the point: half-side R_0 2^l > reach R_0
-        with np.errstate(divide="ignore"):
-            level = np.where(reach < 1.0, 0, np.floor(np.log2(np.maximum(reach, 1.0))) + 1).astype(np.int64)
-        rows = np.flatnonzero(outside & (level < self.levels))
-        if rows.size:
-            level = level[rows]
-            half = self.base_half * np.exp2(level)
-            cell = np.floor((offset[rows] + half[:, None]) / (2.0 * half[:, None]) * LEVEL_CELLS).astype(np.int64)
-            cell = np.clip(cell, 0, LEVEL_CELLS - 1)
-            lower[rows] = self.lower[level, cell[:, 0], cell[:, 1], cell[:, 2]]
-        return lower
+        return self.bounds(points)[0]
 
     def free_radius(self, points) -> np.ndarray:
         """Radius of a ball around each point on which F > 0 is proven (0 where none).
@@ -125,15 +111,60 @@ class FarFieldBound:
         radius : (n,) float64
           Normalised units, >= 0.
         """
-        x = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        gap = np.maximum(np.maximum(self.box_lo - x, x - self.box_hi), 0.0)
-        to_box = np.linalg.norm(gap, axis=1)
-        return np.maximum(np.minimum(self.lower_bound(x), to_box), 0.0)
+        return self.bounds(points)[1]
+
+    def bounds(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`lower_bound` and :meth:`free_radius` from one lookup.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+          Normalised coordinates.
+
+        Returns
+        -------
+        lower, radius : (n,) float64
+          Normalised units.
+        """
+        x = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        lower = np.empty(len(x))
+        radius = np.empty(len(x))
+        _bounds(x, self.box_lo, self.box_hi, self.center, float(self.base_half), self.lower, lower, radius)
+        return lower, radius
 
     def describe(self) -> dict:
         """Levels, cells, reach (normalised), bytes and build seconds, for reports."""
         return {"levels": self.levels, "cells": int(self.lower.size), "bytes": self.nbytes,
                 "reach": self.base_half * 2 ** (self.levels - 1), "build_seconds": self.build_seconds}
+
+
+@numba.njit(cache=True, nogil=True)
+def _bounds(x, box_lo, box_hi, center, base_half, table, lower_out, radius_out):
+    """Per point: the cell's lower bound (-inf inside the box or beyond the last level) and the free radius."""
+    levels = table.shape[0]
+    for q in range(x.shape[0]):
+        reach = 0.0
+        outside = False
+        gap2 = 0.0
+        for axis in range(3):
+            value = x[q, axis]
+            reach = max(reach, abs(value - center[axis]))
+            outside = outside or value < box_lo[axis] or value > box_hi[axis]
+            gap = max(box_lo[axis] - value, value - box_hi[axis], 0.0)
+            gap2 += gap * gap
+        reach /= base_half
+        # the finest level whose cube holds the point: half-side R_0 2^l > reach R_0
+        level = 0 if reach < 1.0 else int(math.floor(math.log2(reach))) + 1
+        lower = -math.inf
+        if outside and level < levels:
+            half = base_half * 2.0 ** level
+            cells = table.shape[1]
+            i = min(max(int(math.floor((x[q, 0] - center[0] + half) / (2.0 * half) * cells)), 0), cells - 1)
+            j = min(max(int(math.floor((x[q, 1] - center[1] + half) / (2.0 * half) * cells)), 0), cells - 1)
+            k = min(max(int(math.floor((x[q, 2] - center[2] + half) / (2.0 * half) * cells)), 0), cells - 1)
+            lower = float(table[level, i, j, k])
+        lower_out[q] = lower
+        radius_out[q] = max(min(lower, math.sqrt(gap2)), 0.0)
 
 
 def build_far_field_bound(lo, hi, network_value: Callable[[np.ndarray], np.ndarray], reach: float) -> FarFieldBound:

@@ -86,36 +86,43 @@ class SceneField:
         model = self.models[k]
         return (self.to_model(k, world) - model.center) / model.scale
 
-    def _lower_bounds(self, world: np.ndarray) -> np.ndarray:
-        """(n, k) lower bounds on each object's F (world units) at world points; -inf where none."""
+    def _far_field(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, k) lower bounds on each object's F at world points (-inf where none) and (n, k) radii of balls
+        around them on which its F > 0 is proven (0 where none), world units, from one lookup per object."""
         lower = np.full((len(world), self.count), -np.inf)
-        for k, (model, bound) in enumerate(zip(self.models, self._bounds or ())):
-            if bound is not None:
-                lower[:, k] = bound.lower_bound(self._normalised(k, world)) * model.scale
-        return lower
-
-    def _free_radii(self, world: np.ndarray) -> np.ndarray:
-        """(n, k) radii (world units) of balls around world points on which each object's F > 0 is proven."""
         radii = np.zeros((len(world), self.count))
         for k, (model, bound) in enumerate(zip(self.models, self._bounds or ())):
             if bound is not None:
-                radii[:, k] = bound.free_radius(self._normalised(k, world)) * model.scale
-        return radii
+                low, radius = bound.bounds(self._normalised(k, world))
+                lower[:, k] = low * model.scale
+                radii[:, k] = radius * model.scale
+        return lower, radii
+
+    def _lower_bounds(self, world: np.ndarray) -> np.ndarray:
+        """(n, k) lower bounds on each object's F (world units) at world points; -inf where none."""
+        return self._far_field(world)[0]
+
+    def _free_radii(self, world: np.ndarray) -> np.ndarray:
+        """(n, k) radii (world units) of balls around world points on which each object's F > 0 is proven."""
+        return self._far_field(world)[1]
 
     # ------------------------------------------------------------ the union's minimum
-    def _minimum(self, world: np.ndarray, evaluate, offset=0.0) -> tuple[np.ndarray, np.ndarray, dict]:
+    def _minimum(self, world: np.ndarray, evaluate, offset=0.0, lower=None) -> tuple[np.ndarray, np.ndarray,
+                                                                                     np.ndarray]:
         """The least of ``F_k - offset`` over the objects at world points, skipping objects whose bound exceeds it.
 
         ``evaluate(k, rows, local)`` returns ``F_k - offset[rows]`` of object k
         (world units) at ``local`` (its model frame, the world points
-        ``rows``) and may keep other outputs of its own. Returns (the least,
-        its object, the rows each object evaluated). Ties go to the lowest index.
+        ``rows``) and may keep other outputs of its own. ``lower``: the (n, k)
+        far-field lower bounds of F_k when the caller has them. Returns (the
+        least, its object, an (n, k) mask of the rows each object evaluated).
+        Ties go to the lowest index.
         """
         n = len(world)
-        lower = self._lower_bounds(world) - np.reshape(offset, (-1, 1))
+        lower = (self._lower_bounds(world) if lower is None else lower) - np.reshape(offset, (-1, 1))
         best = np.full(n, np.inf)
         winner = np.full(n, -1, dtype=np.int64)
-        evaluated: dict[int, np.ndarray] = {}
+        evaluated = np.zeros((n, self.count), dtype=bool)
         first = np.argmin(lower, axis=1) if n else np.zeros(0, dtype=np.int64)
         # pass 1: each point's nearest object by bound; pass 2: every object that bound cannot rule out
         for stage in (0, 1):
@@ -130,7 +137,7 @@ class SceneField:
                 better = (value < best[rows]) | ((value == best[rows]) & (k < winner[rows]))
                 best[rows[better]] = value[better]
                 winner[rows[better]] = k
-                evaluated[k] = np.union1d(evaluated.get(k, np.zeros(0, dtype=np.int64)), rows)
+                evaluated[rows, k] = True
         return best, winner, evaluated
 
     # ------------------------------------------------------------ queries
@@ -265,13 +272,11 @@ class SceneField:
             free[rows] &= certified
             return clearance
 
-        clearance, winner, evaluated = self._minimum(centers, evaluate, offset=radius)
+        lower, radii = self._far_field(centers)
+        clearance, winner, evaluated = self._minimum(centers, evaluate, offset=radius, lower=lower)
         # objects skipped for the value must still be proven free where the sphere may be free
-        radii = self._free_radii(centers)
         for k in range(self.count):
-            unproven = free & ~(radii[:, k] > radius)
-            unproven[evaluated.get(k, [])] = False
-            rows = np.flatnonzero(unproven)
+            rows = np.flatnonzero(free & ~(radii[:, k] > radius) & ~evaluated[:, k])
             if rows.size:
                 local = np.column_stack([self.to_model(k, centers[rows]), radius[rows]])
                 free[rows] &= self.models[k].collision(local)[0]
