@@ -394,8 +394,10 @@ class SdfModel:
                 break
             rho = floor[rows] + share * (abs_value[rows] - floor[rows])
             lower, upper = self.detail.ball_range(x[rows], rho)
-            proven = np.where(value[rows] > 0.0, network[rows] - rho + lower > 0.0,
-                              network[rows] + rho + upper < 0.0)
+            # what the caller held back from |F| (the cover's float32 margin) is held back from f too
+            held_back = np.abs(value[rows]) - abs_value[rows]
+            proven = np.where(value[rows] > 0.0, network[rows] - held_back - rho + lower > 0.0,
+                              network[rows] + held_back + rho + upper < 0.0)
             radius[rows[proven]] = rho[proven]
             rows = rows[~proven]
         return radius
