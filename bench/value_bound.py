@@ -140,18 +140,14 @@ def measure(bundle_path: Path, mesh_path: Path, args) -> list[str]:
         "| truly free spheres certified | roomy segments certified | violations (spheres / segments) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    # clearance and collision in M spheres/s, sweeps in k segments/s, raycasts in k rays/s
+    work = {"clearance": len(spheres) / 1e6, "collision": len(spheres) / 1e6, "sweep": len(segments) / 1e3,
+            "raycast": len(origins) / 1e3}
     for label, model in models.items():
         free, flags, swept_free, hit, distance = answers[label]
         bad = violations(model, spheres, free, segments, swept_free, np.random.default_rng(1))
-        rate = {"clearance": len(spheres) / best[label]["clearance"] / 1e6,
-                "collision": len(spheres) / best[label]["collision"] / 1e6,
-                "sweep": len(segments) / best[label]["sweep"] / 1e3,
-                "raycast": len(origins) / best[label]["raycast"] / 1e3}
-        base_rate = {key: (len(spheres) if key in ("clearance", "collision") else len(segments) if key == "sweep"
-                           else len(origins)) / best[base_label][key] / (1e6 if key in ("clearance", "collision")
-                                                                         else 1e3)
-                     for key in rate}
-        ratio = {key: rate[key] / base_rate[key] for key in rate}
+        rate = {key: amount / best[label][key] for key, amount in work.items()}
+        ratio = {key: best[base_label][key] / best[label][key] for key in work}
         cover, build = covers[label]
         lines.append(
             f"| {label} | {build:.1f} | {cover['crossed_leaves']:,} | {rate['clearance']:.3g} "

@@ -159,7 +159,8 @@ def test_ball_range_bounds_d_on_every_ball_and_is_exact_for_one_centre(kernel):
         values = grid.evaluate(np.vstack([centre, ball_samples(centre, radius, 2000, rng)]))
         assert low <= values.min() and values.max() <= high
     # no centre within sigma + radius: exactly 0
-    assert grid.ball_range(np.array([[3.0, 0.0, 0.0]]), 0.5) == (0.0, 0.0)
+    far_lower, far_upper = grid.ball_range(np.array([[3.0, 0.0, 0.0]]), 0.5)
+    assert far_lower[0] == 0.0 and far_upper[0] == 0.0
     # one centre: the bounds are its values at the ball's nearest and farthest points from it
     single = DetailField(np.zeros((1, 3)), np.array([-0.3]), 0.2, kernel)
     offset, radius = 0.12, 0.05

@@ -172,7 +172,7 @@ def test_build_cover_on_an_exact_sphere_certifies_all_but_a_shell():
     def value(x):
         return np.linalg.norm(x, axis=1) - 0.5
 
-    cover = build_cover(-np.ones(3), np.ones(3), value, lambda x, v: v, root_cells=8, levels=4)
+    cover = build_cover(-np.ones(3), np.ones(3), value, lambda x, margin, v: margin, root_cells=8, levels=4)
     rng = np.random.default_rng(5)
     x = rng.uniform(-1, 1, size=(50000, 3))
     leaves = cover.locate(x)
@@ -183,7 +183,7 @@ def test_build_cover_on_an_exact_sphere_certifies_all_but_a_shell():
     # every point farther than two finest diagonals (plus the rounding allowance) from the sphere is certified
     assert leaves.free[np.abs(exact) > 4 * finest_half_diagonal + 1e-4].all()
     with pytest.raises(ValueError):
-        build_cover(-np.ones(3), np.ones(3), value, lambda x, v: v, levels=0)
+        build_cover(-np.ones(3), np.ones(3), value, lambda x, margin, v: margin, levels=0)
 
 
 def test_queries_arriving_during_the_build_run_without_the_cover_instead_of_waiting(tmp_path, executor,

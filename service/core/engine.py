@@ -326,6 +326,11 @@ class SdfModel:
             return f + d, grad_f + grad_d
         return self._network(x, False) + self.detail.evaluate(x)
 
+    def _field_parts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(F, f) at normalised points: the value and the network's part of it (the value bound needs both)."""
+        network = self._network(x, False)
+        return network + self.detail.evaluate(x), network
+
     def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray, parts=None, floor=None) -> np.ndarray:
         """Radius of a ball around each point certified to hold no zero of F.
 
@@ -669,12 +674,12 @@ class SdfModel:
         def value(x):
             return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
 
-        def chunk_radius(chunk, abs_value):
-            network = self._network(chunk, False)
-            return (self.zero_free_radius(chunk, abs_value, (network + self.detail.evaluate(chunk), network)),)
+        def chunk_radius(chunk, abs_value, value):
+            # F is the cover's own value at the cell centres; only the network's part is evaluated again
+            return (self.zero_free_radius(chunk, abs_value, (value, self._network(chunk, False))),)
 
-        def radius(x, abs_value):
-            return self._map_chunks(chunk_radius, x, abs_value)[0]
+        def radius(x, abs_value, value):
+            return self._map_chunks(chunk_radius, x, abs_value, value)[0]
 
         with no_deadline():  # shared by every later query: not cut short by one query's deadline
             return build_cover(self._domain_lo, self._domain_hi, value, radius, levels=self._cover_levels)
@@ -837,8 +842,7 @@ class SdfModel:
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
             radius = chunk[:, 3] / self.scale
-            network = self._network(c, False)
-            value = network + self.detail.evaluate(c)
+            value, network = self._field_parts(c)
             return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, network, cover)
 
         return self._map_chunks(run, spheres, locality=spheres[:, :3])
@@ -883,8 +887,7 @@ class SdfModel:
                 undecided = ~settled & ~(leaves.free & (leaves.sign < 0.0))
             rest = np.flatnonzero(undecided)
             if rest.size:
-                network = self._network(c[rest], False)
-                value = network + self.detail.evaluate(c[rest])
+                value, network = self._field_parts(c[rest])
                 free[rest], margin[rest] = self._certify_free(c[rest], radius[rest], value, network, None,
                                                               with_margin=True)
             return free, margin * self.scale
@@ -938,8 +941,7 @@ class SdfModel:
             undecided = ~roomy & ~(leaves.free & (leaves.sign < 0.0))
         rows = np.flatnonzero(undecided)
         if rows.size:
-            network = self._network(x[rows], False)
-            value = network + self.detail.evaluate(x[rows])
+            value, network = self._field_parts(x[rows])
             outside = value > 0.0
             radius[rows[outside]] = self.zero_free_radius(x[rows[outside]], value[outside],
                                                           (value[outside], network[outside]), sphere[rows[outside]])
@@ -990,8 +992,8 @@ class SdfModel:
                 bound = np.minimum(1.0 + self.detail.gradient_bound(c[near], radius[near]), self.lipschitz_bound)
                 free[near] = value[near] > a + bound * (radius[near] - a)
                 margin[near] = 0.0
-                left = near[~free[near]] if self._value_bound else near[:0]
-                if left.size:
+                left = near[~free[near]]
+                if self._value_bound and left.size:
                     lower, _ = self.detail.ball_range(c[left], radius[left])
                     least = network[left] - radius[left] + lower
                     proven = least > 0.0

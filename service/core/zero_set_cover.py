@@ -200,7 +200,7 @@ def _certify(centers: np.ndarray, half_diagonal: float, value: Callable, zero_fr
         c = centers[start:start + BUILD_BATCH]
         v = value(c)
         margin = np.maximum(np.abs(v) - ROUNDING, 0.0)
-        radius = zero_free_radius(c, margin)
+        radius = zero_free_radius(c, margin, v)
         slack = radius - half_diagonal
         # float32 rounding down keeps the stored bound a lower bound
         stored = np.nextafter(slack.astype(np.float32), np.float32(-np.inf))
@@ -211,7 +211,7 @@ def _certify(centers: np.ndarray, half_diagonal: float, value: Callable, zero_fr
 
 
 def build_cover(lo, hi, value: Callable[[np.ndarray], np.ndarray],
-                zero_free_radius: Callable[[np.ndarray, np.ndarray], np.ndarray], *,
+                zero_free_radius: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *,
                 root_cells: int = ROOT_CELLS, levels: int = LEVELS) -> ZeroSetCover:
     """Certify the cells of ``[lo, hi]`` level by level.
 
@@ -223,8 +223,9 @@ def build_cover(lo, hi, value: Callable[[np.ndarray], np.ndarray],
     value : callable
       ``value(x)`` -> (m,) F at (m, 3) normalised points.
     zero_free_radius : callable
-      ``zero_free_radius(x, abs_value)`` -> (m,) radius of a ball around each
-      point that holds no zero of F, given a lower bound on ``|F(x)|``.
+      ``zero_free_radius(x, abs_value, value)`` -> (m,) radius of a ball
+      around each point that holds no zero of F, given a lower bound on
+      ``|F(x)|`` and F(x) itself as ``value`` returned it.
     root_cells : int
       Root cells along the longest side of the box.
     levels : int
