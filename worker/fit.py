@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 from scipy.spatial import cKDTree
 
 from lipsdf.service.core.bundle import (ENCODING_FLOAT32, ENCODING_QUANTISED, ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE,
@@ -72,6 +73,14 @@ ZERO_SET_STARTS = 40_000
 ZERO_SET_DEVIATION = 2e-4
 ZERO_SET_SEPARATION = 0.5
 ZERO_SET_MAX_SHARE = 0.05
+# The slope round samples this many x its cap of fresh surface points (see _slope_round)...
+SLOPE_CANDIDATES = 4
+# ...places its anchors this many median centre spacings off the surface, on both sides...
+SLOPE_OFFSET_SPACINGS = 1.0
+# ...keeps a pair only where the mesh is at least this share of the offset from both anchors (not across a thin part)...
+SLOPE_MIN_CLEARANCE = 0.8
+# ...and places at most this share of `centers` pairs.
+SLOPE_MAX_SHARE = 0.05
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
 # Local supports: a zero-set point this far from the mesh restores the full support around it...
@@ -252,6 +261,7 @@ class DetailFit:
     thinned: dict | None  # centres dropped to respect the matrix memory cap, if any
     refinement: dict | None  # centres added where |F| was largest, per round, if any
     zero_set_refinement: dict | None  # centres added where F's zero set strayed from the mesh, if any
+    slope_anchors: dict | None = None  # off-surface anchor pairs placed where F was flat across the surface, if any
     total_iterations: int = 0  # CG iterations of every solve (rounds, final, pruning)
     coarse_levels: list = field(default_factory=list)  # CoarseLevel, coarse first, under the finest level
     fine_distances: np.ndarray | None = None  # the placed centres' distances to the zero set of f + coarse levels
@@ -406,6 +416,68 @@ def _zero_set_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunctio
         "anchors": int(len(anchors)),
         "max_deviation_normalised": float(deviation.max()) if len(deviation) else None,
         "dropped_far_from_zero_set": int((~near).sum()),
+    }
+
+
+def _slope_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, centers: np.ndarray,
+                 weights: np.ndarray, sigma: float, kernel: str, config: FitConfig, region, separation: float,
+                 count: int, offset: float, rng: np.random.Generator):
+    """Pairs of off-surface anchors where F is flat across the surface: |grad F| < ``config.slope_anchors``.
+
+    Surface centres pin only F = 0. Where the network's zero set lies far
+    from the mesh, the detail field that moves it there also cancels the
+    network's slope (on suzanne 10% of the surface has |grad F| < 0.3, the
+    detail's gradient opposite the network's), and a flat F passes for an
+    accurate one: |F| is small, the distance to its zero set is not. At the
+    flattest of fresh surface samples, two anchors at ``+-offset`` along the
+    face normal are pinned to the mesh's exact signed distance (off-surface
+    constraints, as in Carr et al. 2001's RBF surfaces), so F climbs at the
+    true distance's rate across the surface there. A pair is kept only where
+    the winding number puts its anchors on opposite sides and the mesh is at
+    least SLOPE_MIN_CLEARANCE x ``offset`` from both (not across a thin part
+    or near a hole's rim).
+
+    Returns
+    -------
+    added : (k, 3) float64
+      The anchors (k even: pairs).
+    network_at_added : (k,) float64
+      ``f - target`` at them.
+    targets : (k,) float64
+      The exact signed distance at each.
+    record : dict
+      ``centers``, ``flat_share`` (of the candidates) and ``dropped_far_from_zero_set`` (0: anchors need no
+      projection).
+    """
+    c32, w32 = centers.astype(np.float32), weights.astype(np.float32)
+    detail = DetailField(c32, w32, sigma, kernel)
+    points, faces = trimesh.sample.sample_surface(mesh.trimesh, SLOPE_CANDIDATES * count, seed=rng)
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(mesh.trimesh.face_normals[faces], dtype=np.float64)
+    if region is not None:
+        inside = np.all((points >= region[0]) & (points <= region[1]), axis=1)
+        points, normals = points[inside], normals[inside]
+    gradients = network_field(points)[1] + detail.evaluate(points.astype(np.float32), gradient=True)[1]
+    slope = np.linalg.norm(gradients, axis=1)
+    flat = np.flatnonzero(slope < config.slope_anchors)
+    outer = points[flat] + offset * normals[flat]
+    inner = points[flat] - offset * normals[flat]
+    outer_target = signed_mesh_distance(mesh.trimesh, outer)
+    inner_target = signed_mesh_distance(mesh.trimesh, inner)
+    # the face normal may point inward on a mesh with flipped faces: the sides are the winding number's
+    kept = np.flatnonzero((np.sign(outer_target) == -np.sign(inner_target))
+                          & (np.minimum(np.abs(outer_target), np.abs(inner_target)) >= SLOPE_MIN_CLEARANCE * offset))
+    # flattest first; the outer anchors keep ``separation`` from the centres and from each other (the inner ones
+    # mirror them)
+    chosen = kept[detail_fit.select_refinement(outer[kept], config.slope_anchors - slope[flat][kept], centers,
+                                               separation, count)]
+    added = np.concatenate([outer[chosen], inner[chosen]])
+    targets = np.concatenate([outer_target[chosen], inner_target[chosen]])
+    return added, network_field.values(added) - targets, targets, {
+        "centers": int(len(added)),
+        "flat_share": float(len(flat) / max(len(points), 1)),
+        "clear_pairs": int(len(kept)),
+        "dropped_far_from_zero_set": 0,
     }
 
 
@@ -568,7 +640,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     cap = min(int(round(config.refine_cap * config.centers)) if targeting else config.centers, memory_max)
     extra_rounds = max(0, math.ceil((cap - config.centers) / per_round)) if targeting else 0
     zero_set_rounds = config.zero_set_rounds
-    planned = rounds + extra_rounds + zero_set_rounds
+    planned = rounds + extra_rounds + zero_set_rounds + (1 if config.slope_anchors > 0.0 else 0)
     # A round's solve only scores the field to place the next centres, so it
     # stops at a looser residual (at 300k centres 117 instead of 315 CG
     # iterations); the last system is then solved to solver_tolerance.
@@ -639,6 +711,17 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             done += 1
         return record
 
+    slope = None
+    if config.slope_anchors > 0.0:
+        offset = SLOPE_OFFSET_SPACINGS * spacing
+        separation = ZERO_SET_SEPARATION * spacing
+        slope = add_rounds(
+            lambda c, w: _slope_round(mesh, network_field, c, w, sigma, kernel, config, region, separation,
+                                      max(1, int(SLOPE_MAX_SHARE * config.centers)), offset, rng),
+            1,
+            {"kind": "slope anchors", "rounds": 1, "added": [], "dropped_far_from_zero_set": 0,
+             "below_gradient": config.slope_anchors, "offset_normalised": offset},
+            limit=max(memory_max, len(centers)))
     refinement = None
     if rounds:
         separation = REFINE_SEPARATION * spacing
@@ -741,6 +824,7 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                      kernel_rule=kernel_rule,
                      lipschitz_bound=bound, mean_neighbours=neighbours, projection=projection, solve=solve,
                      pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set,
+                     slope_anchors=slope,
                      total_iterations=total_iterations, coarse_levels=coarse.levels,
                      fine_distances=distances, fine_classes=fine_classes, local_supports=supports_record)
 
@@ -987,6 +1071,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "thinned_for_memory": detail_result.thinned,
             "refinement": detail_result.refinement,
             "zero_set_refinement": detail_result.zero_set_refinement,
+            "slope_anchors": detail_result.slope_anchors,
             "centers_placed": int(len(projection.points)),
             "max_abs_F_at_centers_normalised": float(residual_at_centers.max()),
         },

@@ -41,6 +41,7 @@ class FitConfig:
     refine_cap: float = 1.5  # ...until the centres reach this x `centers`
     zero_set_rounds: int = 0  # then rounds that add centres where F's zero set strays from the mesh (0 = off)
     zero_set_anchors: bool = False  # ...and also pin F to the mesh's exact signed distance at the stray zero-set points themselves (off-surface centres)
+    slope_anchors: float = 0.0  # then one round of off-surface anchor pairs (one centre spacing out, exact signed distance) where |grad F| on fresh surface samples is below this (0 = off)
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
@@ -115,6 +116,9 @@ class FitConfig:
         if isinstance(self.zero_set_rounds, bool) or not isinstance(self.zero_set_rounds, int) \
                 or self.zero_set_rounds < 0:
             raise ValueError(f"zero_set_rounds must be a non-negative integer, got {self.zero_set_rounds!r}")
+        if not (isinstance(self.slope_anchors, (int, float)) and not isinstance(self.slope_anchors, bool)
+                and 0.0 <= self.slope_anchors <= 1.0):
+            raise ValueError(f"slope_anchors must be a number in [0, 1], got {self.slope_anchors!r}")
         if not (isinstance(self.fine_neighbours, (int, float)) and not isinstance(self.fine_neighbours, bool)
                 and (self.fine_neighbours == 0.0 or 8.0 <= self.fine_neighbours <= 1000.0)):
             raise ValueError(f"fine_neighbours must be 0 or a number in [8, 1000], got {self.fine_neighbours!r}")
@@ -231,7 +235,7 @@ USER_OPTIONS = {
     "network_fallback": list, "network_fallback_above": float,
     "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "zero_set_anchors": bool, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
