@@ -71,7 +71,7 @@ def test_a_steep_field_gets_no_anchors(sphere):
     added, _, _, record = _slope_round(sphere, _flat_field(1.0), centers, np.zeros(len(centers)), 0.1,
                                        "wendland-c2", CONFIG.replace(slope_anchors=0.7), None, 0.01, 200, 0.02,
                                        np.random.default_rng(2))
-    assert record["flat_share"] == 0.0 and len(added) == 0
+    assert record["flat_share"] == 0.0 and len(added) == 0 and "not flat anywhere" in record["skipped"]
 
 
 def test_no_pair_is_placed_across_a_thin_part():

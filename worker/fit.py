@@ -79,8 +79,12 @@ SLOPE_CANDIDATES = 4
 SLOPE_OFFSET_SPACINGS = 1.0
 # ...keeps a pair only where the mesh is at least this share of the offset from both anchors (not across a thin part)...
 SLOPE_MIN_CLEARANCE = 0.8
-# ...and places at most this share of `centers` pairs.
+# ...and places at most this share of `centers` pairs. It runs only on a field that is flat somewhere: where
+# more than SLOPE_MIN_FLAT_SHARE of the samples have |grad F| below SLOPE_FLAT_GRADIENT (session 15, after the
+# first solve of the `default` fits: suzanne 9.5%, the ogre 13.1%, beast 5.4%; the bunny 0.2%, spot 0.0%).
 SLOPE_MAX_SHARE = 0.05
+SLOPE_FLAT_GRADIENT = 0.3
+SLOPE_MIN_FLAT_SHARE = 0.01
 # Fresh surface candidates scored per centre a refinement round adds.
 REFINE_CANDIDATES = 8
 # Local supports: a zero-set point this far from the mesh restores the full support around it...
@@ -437,6 +441,10 @@ def _slope_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, 
     least SLOPE_MIN_CLEARANCE x ``offset`` from both (not across a thin part
     or near a hole's rim).
 
+    The round is skipped (nothing added) on a field flat nowhere: where fewer
+    than SLOPE_MIN_FLAT_SHARE of the samples have |grad F| below
+    SLOPE_FLAT_GRADIENT.
+
     Returns
     -------
     added : (k, 3) float64
@@ -446,8 +454,9 @@ def _slope_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, 
     targets : (k,) float64
       The exact signed distance at each.
     record : dict
-      ``centers``, ``flat_share`` (of the candidates) and ``dropped_far_from_zero_set`` (0: anchors need no
-      projection).
+      ``centers``, ``flat_share`` (of the candidates, below ``config.slope_anchors``), ``flattest_share``
+      (below SLOPE_FLAT_GRADIENT), ``clear_pairs``, ``skipped`` (why, when it is) and
+      ``dropped_far_from_zero_set`` (0: anchors need no projection).
     """
     c32, w32 = centers.astype(np.float32), weights.astype(np.float32)
     detail = DetailField(c32, w32, sigma, kernel)
@@ -459,6 +468,14 @@ def _slope_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, 
         points, normals = points[inside], normals[inside]
     gradients = network_field(points)[1] + detail.evaluate(points.astype(np.float32), gradient=True)[1]
     slope = np.linalg.norm(gradients, axis=1)
+    flattest_share = float((slope < SLOPE_FLAT_GRADIENT).mean()) if len(slope) else 0.0
+    if flattest_share < SLOPE_MIN_FLAT_SHARE:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0), {
+            "centers": 0, "flat_share": float((slope < config.slope_anchors).mean()) if len(slope) else 0.0,
+            "flattest_share": flattest_share, "clear_pairs": 0,
+            "skipped": f"{flattest_share:.2%} of the surface has |grad F| < {SLOPE_FLAT_GRADIENT} "
+                       f"(< {SLOPE_MIN_FLAT_SHARE:.0%}): not flat anywhere",
+            "dropped_far_from_zero_set": 0}
     flat = np.flatnonzero(slope < config.slope_anchors)
     outer = points[flat] + offset * normals[flat]
     inner = points[flat] - offset * normals[flat]
@@ -476,6 +493,7 @@ def _slope_round(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, 
     return added, network_field.values(added) - targets, targets, {
         "centers": int(len(added)),
         "flat_share": float(len(flat) / max(len(points), 1)),
+        "flattest_share": flattest_share,
         "clear_pairs": int(len(kept)),
         "dropped_far_from_zero_set": 0,
     }
@@ -715,9 +733,11 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     if config.slope_anchors > 0.0:
         offset = SLOPE_OFFSET_SPACINGS * spacing
         separation = ZERO_SET_SEPARATION * spacing
+        slope_rng = rng.spawn(1)[0]
         slope = add_rounds(
+            # its own generator, spawned: where it is skipped, the fit draws exactly what it would without it
             lambda c, w: _slope_round(mesh, network_field, c, w, sigma, kernel, config, region, separation,
-                                      max(1, int(SLOPE_MAX_SHARE * config.centers)), offset, rng),
+                                      max(1, int(SLOPE_MAX_SHARE * config.centers)), offset, slope_rng),
             1,
             {"kind": "slope anchors", "rounds": 1, "added": [], "dropped_far_from_zero_set": 0,
              "below_gradient": config.slope_anchors, "offset_normalised": offset},

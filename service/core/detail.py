@@ -495,6 +495,27 @@ def _grid_support(points, coordinates, inv_sigmas, cell_start, origin, cell_size
         out[q] = inside
 
 
+@numba.njit(cache=True, nogil=True)
+def _coarse_lower_bound(points, lo, hi, cell, dims, distances, box_lo, box_hi, out):
+    """``out[i]``: max(D(cell of x) - |x - cell centre|, distance from x to the centres' box, 0); see
+    :meth:`DetailField.nearest_center_lower_bound`."""
+    for i in range(points.shape[0]):
+        outside = 0.0
+        to_centre = 0.0
+        index = np.empty(3, dtype=np.int64)
+        for axis in range(3):
+            x = points[i, axis]
+            gap = x - min(max(x, box_lo[axis]), box_hi[axis])
+            outside += gap * gap
+            cell_index = min(np.int64(math.floor((min(max(x, lo[axis]), hi[axis]) - lo[axis]) / cell)),
+                             dims[axis] - 1)
+            index[axis] = cell_index
+            offset = x - (lo[axis] + (cell_index + 0.5) * cell)
+            to_centre += offset * offset
+        lower = distances[index[0], index[1], index[2]] - math.sqrt(to_centre)
+        out[i] = max(max(lower, math.sqrt(outside)), 0.0)
+
+
 class DetailField:
     """Sum of compactly supported radial basis functions.
 
@@ -568,6 +589,8 @@ class DetailField:
         # self.sigmas): it answers nearest-centre distances at any range, where the grid is fast only for balls
         # of radius about sigma.
         self._tree = cKDTree(self.centers) if self.count else None
+        self._box_lo = np.asarray(self._tree.mins, dtype=np.float64) if self.count else np.zeros(3)
+        self._box_hi = np.asarray(self._tree.maxes, dtype=np.float64) if self.count else np.zeros(3)
 
     def _build_grid(self, centers: np.ndarray, weights: np.ndarray, sigmas: np.ndarray) -> None:
         if self.count == 0:
@@ -877,12 +900,12 @@ class DetailField:
             if self._coarse is None:
                 self._coarse = self._build_coarse_distances()
         lo, hi, cell, dims, distances = self._coarse
-        clamped = np.clip(points, lo, hi)
-        outside = np.linalg.norm(points - np.clip(points, self._tree.mins, self._tree.maxes), axis=1)
-        index = np.minimum(np.floor((clamped - lo) / cell).astype(np.int64), dims - 1)
-        centre = lo + (index + 0.5) * cell
-        lower = distances[index[:, 0], index[:, 1], index[:, 2]] - np.linalg.norm(points - centre, axis=1)
-        return np.maximum(np.maximum(lower, outside), 0.0)
+        lower = np.empty(points.shape[0])
+        # one compiled pass: the march asks this of every step's few points, where numpy's calls cost more than
+        # the arithmetic (the same operations in the same order as the array form it replaced, bit for bit)
+        _coarse_lower_bound(np.ascontiguousarray(points), lo, hi, cell, dims, distances, self._box_lo, self._box_hi,
+                            lower)
+        return lower
 
     def _build_coarse_distances(self):
         # padded so that queries around the model (rays, clearance) fall inside it
