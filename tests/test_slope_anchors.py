@@ -126,7 +126,8 @@ def test_the_option_reaches_the_config_from_the_cli_and_a_job():
     args = build_parser().parse_args(["mesh.obj", "--out", "x", "--slope-anchors", "0.7"])
     assert config_from_args(args).slope_anchors == 0.7
     assert config_from_options({"slope_anchors": 0.5}).slope_anchors == 0.5
-    assert config_from_options({"preset": "default"}).slope_anchors == 0.0
+    assert config_from_options({"preset": "default"}).slope_anchors == 0.7
+    assert config_from_options({"preset": "fast"}).slope_anchors == 0.0
     for bad in (-0.1, 1.5, True, "much"):
         with pytest.raises(ValueError, match="slope_anchors"):
             config_from_options({"slope_anchors": bad})

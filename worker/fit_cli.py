@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="zero-set rounds also pin F to the mesh's signed distance at the stray points")
     parser.add_argument("--slope-anchors", type=float,
                         help="one round of off-surface anchor pairs (exact signed distance, one centre spacing out) "
-                             "where |grad F| on the surface is below this (e.g. 0.7; 0 = off, the presets')")
+                             "where |grad F| on the surface is below this, on a field flat somewhere (default "
+                             "preset 0.7; 0 = off)")
     parser.add_argument("--coarse-levels", type=int,
                         help="up to this many coarser detail levels where centres are too far from f = 0 for the "
                              "finest support (default preset 3; 0 = the paper's single sigma)")

@@ -41,7 +41,7 @@ class FitConfig:
     refine_cap: float = 1.5  # ...until the centres reach this x `centers`
     zero_set_rounds: int = 0  # then rounds that add centres where F's zero set strays from the mesh (0 = off)
     zero_set_anchors: bool = False  # ...and also pin F to the mesh's exact signed distance at the stray zero-set points themselves (off-surface centres)
-    slope_anchors: float = 0.0  # then one round of off-surface anchor pairs (one centre spacing out, exact signed distance) where |grad F| on fresh surface samples is below this (0 = off)
+    slope_anchors: float = 0.0  # then one round of off-surface anchor pairs (one centre spacing out, exact signed distance) where |grad F| on fresh surface samples is below this, if over 1% of them are below 0.3 (0 = off)
     blue_noise: bool = True  # thin random surface samples to well-spread centres (False: plain random samples)
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
@@ -197,8 +197,8 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
                         width=64, layers=6, network_fallback=((64, 10),), network_fallback_above=1.2e-3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
-                        zero_set_anchors=True, coarse_levels=3, surface_weight=0.3, surface_phases=1,
-                        solver_regularisation=0.01)
+                        zero_set_anchors=True, slope_anchors=0.7, coarse_levels=3, surface_weight=0.3,
+                        surface_phases=1, solver_regularisation=0.01)
 # Local supports on the finest level (fine_neighbours, e.g. 52) are not in the presets: they cut the bunny's
 # neighbours near the surface 78 -> 57 and K 101 -> 82 at unchanged accuracy, but a query still visits the
 # centres of cells sized for the largest radius: with the classes in one lookup the bunny's queries ran
@@ -211,7 +211,7 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
 # overestimation 0% -> 0.15% and K higher where anchors land (bench/results/fit.md, session 11). 10 x 64 without
 # the zero-set round left stray zero-set pieces on the thin meshes (suzanne 3.3e-2, the ogre 4.6e-2).
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
-                       width=64, layers=10, network_fallback=())
+                       width=64, layers=10, network_fallback=(), slope_anchors=0.0)
 
 PRESETS: dict[str, FitConfig] = {
     # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, batch 1000, Muon lr 1e-4,
