@@ -106,6 +106,12 @@ def test_fit_writes_bundle_and_prints_summary(tmp_path, sphere_file):
     assert refinement["stopped"] == "centre cap 1200 reached" and len(bundle.centers) <= 1200 + 40
     assert "refinement target" in result.stdout and "centre cap 1200 reached" in result.stdout
     assert bundle.manifest["fit"]["zero_set_refinement"]["rounds"] == 1
+    # the default preset's slope round ran: placed anchors or said why not, in the manifest and the summary
+    slope = bundle.manifest["fit"]["slope_anchors"]
+    assert slope["below_gradient"] == 0.7 and len(slope["added"]) == 1
+    placed = slope["added"][0]
+    summary = placed.get("skipped") or f"+{placed['centers']} off-surface centres"
+    assert "slope anchors" in result.stdout and summary in result.stdout
     assert bundle.kernel == "wendland-c2"
     assert bundle.manifest["fit"]["config"]["seed"] == 3
     assert np.isfinite(bundle.lipschitz_bound)

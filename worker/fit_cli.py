@@ -188,6 +188,11 @@ def summary_lines(manifest: dict) -> list[str]:
     if fit.get("thinned_for_memory"):
         thinned = fit["thinned_for_memory"]
         rows.append(("centres thinned", f"{thinned['placed']} -> {thinned['kept']}: {thinned['reason']}"))
+    if fit.get("slope_anchors") and fit["slope_anchors"]["added"]:
+        slope = fit["slope_anchors"]["added"][0]
+        rows.append(("slope anchors", slope.get("skipped") or
+                     f"+{slope['centers']} off-surface centres where |grad F| < "
+                     f"{_fmt(fit['slope_anchors']['below_gradient'])} ({slope['flat_share']:.1%} of the surface)"))
     if fit.get("refinement"):
         refine = fit["refinement"]
         added = ", ".join(str(r["centers"]) for r in refine["added"])
