@@ -499,10 +499,10 @@ def _grid_support(points, coordinates, inv_sigmas, cell_start, origin, cell_size
 def _coarse_lower_bound(points, lo, hi, cell, dims, distances, box_lo, box_hi, out):
     """``out[i]``: max(D(cell of x) - |x - cell centre|, distance from x to the centres' box, 0); see
     :meth:`DetailField.nearest_center_lower_bound`."""
+    index = np.empty(3, dtype=np.int64)
     for i in range(points.shape[0]):
         outside = 0.0
         to_centre = 0.0
-        index = np.empty(3, dtype=np.int64)
         for axis in range(3):
             x = points[i, axis]
             gap = x - min(max(x, box_lo[axis]), box_hi[axis])
@@ -589,8 +589,6 @@ class DetailField:
         # self.sigmas): it answers nearest-centre distances at any range, where the grid is fast only for balls
         # of radius about sigma.
         self._tree = cKDTree(self.centers) if self.count else None
-        self._box_lo = np.asarray(self._tree.mins, dtype=np.float64) if self.count else np.zeros(3)
-        self._box_hi = np.asarray(self._tree.maxes, dtype=np.float64) if self.count else np.zeros(3)
 
     def _build_grid(self, centers: np.ndarray, weights: np.ndarray, sigmas: np.ndarray) -> None:
         if self.count == 0:
@@ -903,8 +901,8 @@ class DetailField:
         lower = np.empty(points.shape[0])
         # one compiled pass: the march asks this of every step's few points, where numpy's calls cost more than
         # the arithmetic (the same operations in the same order as the array form it replaced, bit for bit)
-        _coarse_lower_bound(np.ascontiguousarray(points), lo, hi, cell, dims, distances, self._box_lo, self._box_hi,
-                            lower)
+        _coarse_lower_bound(np.ascontiguousarray(points), lo, hi, cell, dims, distances, self._tree.mins,
+                            self._tree.maxes, lower)
         return lower
 
     def _build_coarse_distances(self):
