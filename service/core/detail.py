@@ -516,6 +516,39 @@ def _coarse_lower_bound(points, lo, hi, cell, dims, distances, box_lo, box_hi, o
         out[i] = max(max(lower, math.sqrt(outside)), 0.0)
 
 
+class GridLookup:
+    """A grid-indexed :class:`DetailField`'s compiled loops, called on arrays already checked.
+
+    For callers that run them many times on a few points each (the compiled ray march): the field's
+    own methods check and chunk their inputs on every call, which on a march step of a few rays costs
+    more than the loops. Every array is float64 and C-contiguous; ``points`` are finite.
+    """
+
+    def __init__(self, field: "DetailField"):
+        if field.index != "grid" or not field.count:
+            raise ValueError("a GridLookup needs a grid-indexed field with centres")
+        self.sigma = field.sigma
+        self._value_args = (field._coordinates, field.weights, field._loop_inv_sigmas, *field._grid_args(),
+                            field.sigma, KERNEL_CODES[field.kernel])
+        self._bound_args = (field._coordinates, field.weights, field._abs_weights, field._loop_inv_sigmas,
+                            *field._grid_args(), field.sigma, KERNEL_CODES[field.kernel])
+        lo, hi, cell, dims, distances = field.coarse_distances()
+        self._lower_args = (lo, hi, cell, dims, distances, field._tree.mins, field._tree.maxes)
+        self._no_gradient = np.zeros((0, 3))
+
+    def value_into(self, points: np.ndarray, out: np.ndarray) -> None:
+        """``out[:] = d(points)``, as :meth:`DetailField.evaluate`."""
+        _grid_evaluate(points, *self._value_args, False, out, self._no_gradient)
+
+    def nearest_lower_bound_into(self, points: np.ndarray, out: np.ndarray) -> None:
+        """``out[:]``: :meth:`DetailField.nearest_center_lower_bound`."""
+        _coarse_lower_bound(points, *self._lower_args, out)
+
+    def step_terms_into(self, points: np.ndarray, radii: np.ndarray, nearest: np.ndarray, terms: np.ndarray) -> None:
+        """``nearest`` and ``terms`` of :meth:`DetailField.step_terms` on the balls ``B(points, radii)``."""
+        _grid_gradient_bound(points, radii, *self._bound_args, np.empty(points.shape[0]), nearest, terms)
+
+
 class DetailField:
     """Sum of compactly supported radial basis functions.
 
@@ -894,16 +927,20 @@ class DetailField:
         points = np.asarray(self._check_points(points), dtype=np.float64)
         if not self.count:
             return np.full(points.shape[0], np.inf)
-        with self._coarse_lock:
-            if self._coarse is None:
-                self._coarse = self._build_coarse_distances()
-        lo, hi, cell, dims, distances = self._coarse
+        lo, hi, cell, dims, distances = self.coarse_distances()
         lower = np.empty(points.shape[0])
         # one compiled pass: the march asks this of every step's few points, where numpy's calls cost more than
         # the arithmetic (the same operations in the same order as the array form it replaced, bit for bit)
         _coarse_lower_bound(np.ascontiguousarray(points), lo, hi, cell, dims, distances, self._tree.mins,
                             self._tree.maxes, lower)
         return lower
+
+    def coarse_distances(self):
+        """(lo, hi, cell, dims, distances): the grid of :meth:`nearest_center_lower_bound`, built on first use."""
+        with self._coarse_lock:
+            if self._coarse is None:
+                self._coarse = self._build_coarse_distances()
+        return self._coarse
 
     def _build_coarse_distances(self):
         # padded so that queries around the model (rays, clearance) fall inside it

@@ -32,7 +32,9 @@ import numpy as np
 from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import check_deadline, no_deadline
+from .detail import GridLookup
 from .multilevel import MultilevelDetail
+from .ray_march import march
 from .spatial_order import morton_order
 from .sweeps import sweep_segments
 from .errors import InvalidInput
@@ -206,6 +208,10 @@ class EngineConfig:
       the slopes of its gradient (clearance, collision, sweeps, the cover's
       cells); off, the slopes alone (the reference bench/value_bound.py
       measures against).
+    compiled_march : bool
+      Run the raycast's steps as compiled loops (:mod:`.ray_march`: the
+      same arithmetic, a few calls a step) where every detail lookup is
+      grid-indexed; off, as numpy calls (the reference).
     """
 
     onnx_threads: int = 1
@@ -216,6 +222,7 @@ class EngineConfig:
     cover_levels: int = COVER_LEVELS
     chunks_per_request: int = 4
     value_bound: bool = True
+    compiled_march: bool = True
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -274,6 +281,9 @@ class SdfModel:
         self._cover_levels = max(1, int(config.cover_levels))
         self._chunks_per_request = max(1, int(config.chunks_per_request))
         self._value_bound = bool(config.value_bound)
+        self._compiled_march = bool(config.compiled_march) and self.detail.count > 0 and all(
+            field.index == "grid" and field.count for field in self.detail.fields)
+        self._grid_lookups = None  # GridLookup per detail lookup, for the compiled march, built on first use
         # built off the request path, started by the first query that needs them (or a warm-up)
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
         self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
@@ -759,6 +769,15 @@ class SdfModel:
             close = np.abs(value[idx]) <= tol
             hit[idx[close]] = True
             active[idx[close]] = False
+        if self._compiled_march:
+            state = dict(value=value, radius=radius, relax=relax, start_sign=start_sign, hit=hit, active=active)
+            march(np.ascontiguousarray(o, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64), t, t_exit,
+                  state, network=lambda x: self._network(x, False), lookups=self._lookups(),
+                  lipschitz_bound=self.lipschitz_bound, reach=BOUND_REACH_SIGMAS * self.detail.finest_sigma,
+                  tol=tol, max_steps=MAX_RAY_STEPS, relax_max=RAY_OVERRELAXATION, relax_margin=RAY_RELAX_MARGIN,
+                  ordered_rows=MIN_ORDERED_ROWS, bisect=self._bisect_crossing)
+            with np.errstate(invalid="ignore"):
+                return hit, t, o + t[:, None] * u
         for _ in range(MAX_RAY_STEPS):
             idx = np.flatnonzero(active)
             if idx.size == 0:
@@ -805,6 +824,11 @@ class SdfModel:
             active[rays[landed]] = False
         with np.errstate(invalid="ignore"):  # a miss may end at t = inf: its point (inf * 0 = NaN) is not used
             return hit, t, o + t[:, None] * u
+
+    def _lookups(self) -> list[GridLookup]:
+        if self._grid_lookups is None:  # a race builds two equal lists; either is kept
+            self._grid_lookups = [GridLookup(field) for field in self.detail.fields]
+        return self._grid_lookups
 
     def _bisect_crossing(self, o, u, t_near, t_far, start_sign):
         """Shrink brackets [t_near, t_far] around a sign change; return the near end (never beyond it)."""

@@ -278,7 +278,7 @@ def skip_free_leaves(cover: ZeroSetCover, o: np.ndarray, u: np.ndarray, t: np.nd
     From a point of a free leaf, the ray runs in the leaf up to its exit and
     then at most the leaf's bound beyond it, all of it farther from the zero
     set than zero; it stops at the first possibly crossed leaf (or beyond
-    ``t_exit``).
+    ``t_exit``), or after ``MAX_SKIPS`` leaves.
 
     Parameters
     ----------
@@ -295,22 +295,42 @@ def skip_free_leaves(cover: ZeroSetCover, o: np.ndarray, u: np.ndarray, t: np.nd
       The rays whose ``t`` changed.
     """
     moved = np.zeros(len(t), dtype=bool)
-    moving = rays[t[rays] <= t_exit[rays]]
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for _ in range(MAX_SKIPS):
-            if moving.size == 0:
-                break
-            leaves = cover.locate(o[moving] + t[moving, None] * u[moving])
-            moving, free = moving[leaves.free], np.flatnonzero(leaves.free)
-            if moving.size == 0:
-                break
-            direction = u[moving]
-            wall = np.where(direction > 0.0, leaves.upper[free], leaves.lower[free])
-            to_wall = np.where(direction != 0.0, (wall - o[moving]) / direction, np.inf).min(axis=1)
-            ahead = to_wall + leaves.bound[free]
-            progress = ahead > t[moving]
-            moving = moving[progress]
-            t[moving] = ahead[progress]
-            moved[moving] = True
-            moving = moving[t[moving] <= t_exit[moving]]
+    _skip_free_leaves(np.ascontiguousarray(o, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64), t,
+                      np.asarray(t_exit, dtype=np.float64), np.asarray(rays, dtype=np.int64),
+                      np.asarray(cover.lo, dtype=np.float64), float(cover.root_cell), cover.root_nodes,
+                      cover.first_child, cover.bound, cover.sign, int(cover.levels), MAX_SKIPS, moved)
     return moved
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _skip_free_leaves(o, u, t, t_exit, rays, lo, root_cell, root_nodes, first_child, bound, sign, levels, max_skips,
+                      moved):
+    """Each ray on its own, leaf after leaf: one compiled loop instead of numpy calls per leaf for every ray
+    still moving (a request of 100 rays spent 5 ms of its 50 in those calls)."""
+    point = np.empty((1, 3))
+    node = np.empty(1, dtype=np.int64)
+    lower = np.empty((1, 3))
+    size = np.empty(1)
+    inside = np.empty(1, dtype=np.bool_)
+    for ray in rays:
+        if not t[ray] <= t_exit[ray]:
+            continue
+        for _ in range(max_skips):
+            for axis in range(3):
+                point[0, axis] = o[ray, axis] + t[ray] * u[ray, axis]
+            _descend(point, lo, root_cell, root_nodes, first_child, levels, node, lower, size, inside)
+            if not (inside[0] and sign[node[0]] != 0):
+                break
+            to_wall = np.inf
+            for axis in range(3):
+                direction = u[ray, axis]
+                wall = lower[0, axis] + size[0] if direction > 0.0 else lower[0, axis]
+                along = (wall - o[ray, axis]) / direction if direction != 0.0 else np.inf
+                to_wall = min(to_wall, along)
+            ahead = to_wall + np.float64(bound[node[0]])
+            if not ahead > t[ray]:
+                break
+            t[ray] = ahead
+            moved[ray] = True
+            if not t[ray] <= t_exit[ray]:
+                break
