@@ -225,6 +225,8 @@ def main(argv=None) -> int:
     model = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points))
     # the same bundle with the zero-set cover off: the reference marcher and certificates, same process
     without_cover = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, zero_set_cover=False))
+    # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
+    numpy_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, compiled_march=False))
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     Tensor = o3d.core.Tensor
     o3d_threads = args.threads  # Open3D uses all cores it is given; the machine has args.threads
@@ -277,6 +279,8 @@ def main(argv=None) -> int:
     units = (targets - origins) / np.linalg.norm(targets - origins, axis=1, keepdims=True)
     (hit, t, _, _), t_ray = timed(model.raycast, origins, units)
     (hit_ref, t_ref, _, _), t_ray_ref = timed(without_cover.raycast, origins, units)
+    numpy_steps.zero_set_cover()
+    (hit_np, t_np, _, _), t_ray_np = timed(numpy_steps.raycast, origins, units)
     both_ref = hit & hit_ref
     answer, t_o3d_ray = timed(scene.cast_rays, Tensor(np.hstack([origins, units]).astype(np.float32)))
     t_o3d = answer["t_hit"].numpy().astype(np.float64)
@@ -285,6 +289,8 @@ def main(argv=None) -> int:
     tolerance = 1e-3 * bundle.scale
     overshoot = np.mean(t[both] > t_o3d[both] + tolerance) if both.any() else 0.0
     report["raycast"] = dict(ours=len(origins) / t_ray, o3d=len(origins) / t_o3d_ray,
+                             numpy_steps=len(origins) / t_ray_np,
+                             same_as_numpy_steps=bool(np.array_equal(t, t_np, equal_nan=True)),
                              without_cover=len(origins) / t_ray_ref, same_hits=np.mean(hit == hit_ref),
                              dt_max=np.abs(t[both_ref] - t_ref[both_ref]).max() / bundle.scale if both_ref.any() else 0,
                              agreement=np.mean(hit == o3d_hit), overshoot=overshoot,
@@ -418,6 +424,9 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         + f" | {ray['o3d'] / 1e3:.1f} k/s | {ratio(ray['ours'], ray['o3d'])} |",
         f"| raycast, zero-set cover off (reference) | same rays | {ray['without_cover'] / 1e3:.1f} k/s | - | - | "
         f"cover on: {ratio(ray['ours'], ray['without_cover'])} |",
+        f"| raycast, numpy march steps (reference), cover on | same rays | {ray['numpy_steps'] / 1e3:.1f} k/s | - | - | "
+        f"compiled: {ratio(ray['ours'], ray['numpy_steps'])}, "
+        f"{'same answers' if ray['same_as_numpy_steps'] else 'ANSWERS DIFFER'} |",
         f"| clearance | robotics mix | {cl['ours']:.3f} | - | {cl['o3d']:.3f} (signed distance) | "
         f"{ratio(cl['ours'], cl['o3d'])} |",
         f"| clearance, cover off (reference) | robotics mix | {cl['without_cover']:.3f} | - | - | "

@@ -2,11 +2,11 @@
 
     python bench/raycast_batches.py BUNDLE_DIR [BUNDLE_DIR ...] [--batches 1 100 10000]
 
-A march runs until its slowest ray ends, at a fixed cost of numpy calls per step whatever the number of rays
-still marching, so small requests pay for the bookkeeping, not for the arithmetic. Each bundle's engine runs
-its chunks inline (one thread, cover built first); rays from N(0, 2^2) origins toward the model's centre.
-The baseline is session 14's `DetailField.nearest_center_lower_bound` (numpy calls on the step's points),
-swapped in and out in the same process, interleaved, best of three; the hits must be identical.
+A march runs until its slowest ray ends, so small requests pay for each step's fixed cost, not for the
+arithmetic. Each bundle's engine runs its chunks inline (one thread, cover built first); rays from N(0, 2^2)
+origins toward the model's centre. The baseline is the reference marcher (numpy calls per step,
+``EngineConfig(compiled_march=False)``) on the same bundle in the same process, interleaved with the compiled
+march (service/core/ray_march.py), best of three; the answers must be identical.
 """
 
 from __future__ import annotations
@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lipsdf.service.core import detail as detail_module
 from lipsdf.service.core.bundle import read_bundle
-from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.engine import EngineConfig, SdfModel
 
 
 class InlineExecutor(Executor):
@@ -31,35 +30,19 @@ class InlineExecutor(Executor):
         return future
 
 
-def numpy_lower_bound(self, points):
-    """Session 14's form of DetailField.nearest_center_lower_bound (the baseline)."""
-    points = np.asarray(self._check_points(points), dtype=np.float64)
-    if not self.count:
-        return np.full(points.shape[0], np.inf)
-    with self._coarse_lock:
-        if self._coarse is None:
-            self._coarse = self._build_coarse_distances()
-    lo, hi, cell, dims, distances = self._coarse
-    clamped = np.clip(points, lo, hi)
-    outside = np.linalg.norm(points - np.clip(points, self._tree.mins, self._tree.maxes), axis=1)
-    index = np.minimum(np.floor((clamped - lo) / cell).astype(np.int64), dims - 1)
-    centre = lo + (index + 0.5) * cell
-    lower = distances[index[:, 0], index[:, 1], index[:, 2]] - np.linalg.norm(points - centre, axis=1)
-    return np.maximum(np.maximum(lower, outside), 0.0)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("bundles", nargs="+", type=Path)
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 100, 10_000])
     args = parser.parse_args(argv)
-    today = detail_module.DetailField.nearest_center_lower_bound
-    print("| bundle | rays a request | baseline ms | today ms | ratio |")
+    print("| bundle | rays a request | reference ms | compiled ms | ratio |")
     print("|---|---|---|---|---|")
     for path in args.bundles:
         bundle = read_bundle(path)
-        model = SdfModel(bundle, InlineExecutor())
-        model.warm(timeout=None)
+        models = {label: SdfModel(bundle, InlineExecutor(), EngineConfig(compiled_march=compiled))
+                  for label, compiled in (("reference", False), ("compiled", True))}
+        for model in models.values():
+            model.warm(timeout=None)
         rng = np.random.default_rng(0)
         rays = {}
         for n in args.batches:
@@ -68,8 +51,7 @@ def main(argv=None) -> int:
         best: dict[tuple[str, int], float] = {}
         reference = {}
         for _ in range(3):
-            for label, implementation in (("baseline", numpy_lower_bound), ("today", today)):
-                detail_module.DetailField.nearest_center_lower_bound = implementation
+            for label, model in models.items():
                 for n, (origins, directions) in rays.items():
                     repeats = max(1, 2000 // n)
                     started = time.perf_counter()
@@ -77,12 +59,12 @@ def main(argv=None) -> int:
                         answer = model.raycast(origins, directions)
                     seconds = (time.perf_counter() - started) / repeats
                     best[label, n] = min(best.get((label, n), np.inf), seconds)
-                    if n in reference and not np.array_equal(reference[n], answer[1], equal_nan=True):
-                        raise SystemExit(f"{path}: {label} hits differ from the baseline's at {n} rays")
-                    reference.setdefault(n, answer[1])
-        detail_module.DetailField.nearest_center_lower_bound = today
+                    if n in reference and not all(np.array_equal(a, b, equal_nan=True)
+                                                  for a, b in zip(reference[n], answer)):
+                        raise SystemExit(f"{path}: {label} answers differ from the reference's at {n} rays")
+                    reference.setdefault(n, answer)
         for n in args.batches:
-            base, now = best["baseline", n], best["today", n]
+            base, now = best["reference", n], best["compiled", n]
             print(f"| {path.name} | {n:,} | {base * 1e3:.2f} | {now * 1e3:.2f} | {base / now:.2f}x |")
     return 0
 
