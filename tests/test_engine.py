@@ -460,6 +460,29 @@ def test_zero_free_radius_is_rigorous_and_beats_the_global_bound(bumpy):
     assert np.median(radius[in_support] / np.abs(value[in_support])) > 2.0 / model.lipschitz_bound
 
 
+def test_a_smaller_ball_for_the_slopes_stays_rigorous_and_within_the_cap(bumpy):
+    """``ball`` (what the raycast passes: a few times its last radius) caps the proof and keeps it sound."""
+    model, oracle = bumpy
+    rng = np.random.default_rng(17)
+    x_world = random_points(rng, 600, spread=0.9)
+    x = (x_world - CENTER) / SCALE
+    value = oracle(x_world) / SCALE
+    full = model.zero_free_radius(x, np.abs(value))
+    ball = np.abs(value) * rng.uniform(0.05, 1.5, size=len(x))
+    radius = model.zero_free_radius(x, np.abs(value), ball=ball)
+    near = np.abs(value) > model.detail.support_distance_lower_bound(x)
+    assert (radius[near] <= ball[near] + 1e-15).all() and (radius <= np.abs(value) + 1e-15).all()
+    directions = rng.normal(size=(800, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    shells = np.concatenate([np.ones(400), rng.uniform(0, 1, size=400) ** (1 / 3)])
+    for point, v, r in zip(x, value, radius):
+        samples = point + directions * (r * shells)[:, None]
+        assert (np.sign(oracle(CENTER + SCALE * samples)) == np.sign(v)).all()
+    # a ball well below |F| but above the radius it proves reaches fewer centres: the proof can only grow
+    roomy = near & (ball >= full) & (ball < np.abs(value))
+    assert roomy.sum() > 20 and (radius[roomy] >= full[roomy] - 1e-15).all()
+
+
 def test_step_terms_bound_the_gradient_on_every_smaller_ball():
     rng = np.random.default_rng(14)
     centers = rng.uniform(-0.3, 0.3, size=(200, 3))

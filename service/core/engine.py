@@ -62,6 +62,13 @@ BISECTION_STEPS = 40
 # otherwise the ray falls back to one certified step.
 RAY_OVERRELAXATION = 1.9  # the largest factor tried
 RAY_RELAX_MARGIN = 0.9
+# A step's slopes are bounded on a ball of at most this many times the ray's last certified radius (and |F|),
+# and on the ball of |F| only where that cap binds: where the slopes bind (|F| about a support's size), the
+# ball of |F| reaches centres a step never gets near, and its bound is looser. Network evaluations a ray on
+# the default bundles: 5-27% fewer (ogre 26.7 -> 19.5, suzanne 23.0 -> 17.4, spot 14.0 -> 13.1), bound
+# passes 2-24% fewer, second passes included (bench/results/query.md, session 16; 1.5 and 2 did a little
+# less, 0.75 more passes).
+RAY_BALL_GROWTH = 1.25
 # Hits are searched in the model's domain: the box around the mesh bounds
 # (or [-1, 1]^3 and the centres) padded by this much plus sigma, normalised.
 DOMAIN_PADDING = 0.1
@@ -341,7 +348,7 @@ class SdfModel:
         network = self._network(x, False)
         return network + self.detail.evaluate(x), network
 
-    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray, parts=None, floor=None) -> np.ndarray:
+    def zero_free_radius(self, x: np.ndarray, abs_value: np.ndarray, parts=None, floor=None, ball=None) -> np.ndarray:
         """Radius of a ball around each point certified to hold no zero of F.
 
         With ``a = max(nearest-centre distance - sigma, 0)`` (support-free,
@@ -367,6 +374,11 @@ class SdfModel:
         floor : (m,) float, optional
           The radius below which a ball is of no use to the caller (a sweep's
           sphere radius), 0 by default: the value bound's balls lie above it.
+        ball : (m,) float, optional
+          A cap on the ball the slopes are bounded on (at most ``|F|`` and
+          the support's reach anyway), for a caller that knows about how far
+          the proof will reach: a smaller ball reaches fewer centres, so its
+          bound is tighter (the raycast passes a few times its last radius).
 
         Returns
         -------
@@ -382,6 +394,8 @@ class SdfModel:
         if near.any():
             value = radius[near]
             rho = np.minimum(value, free_lower[near] + BOUND_REACH_SIGMAS * self.detail.finest_sigma)
+            if ball is not None:
+                rho = np.minimum(rho, ball[near])
             _, support_free, terms = self.detail.step_terms(x[near], rho)
             # inf: the ball B(x, rho) misses the support
             free = np.where(np.isfinite(support_free), support_free, rho)
@@ -775,6 +789,7 @@ class SdfModel:
                   state, network=lambda x: self._network(x, False), lookups=self._lookups(),
                   lipschitz_bound=self.lipschitz_bound, reach=BOUND_REACH_SIGMAS * self.detail.finest_sigma,
                   tol=tol, max_steps=MAX_RAY_STEPS, relax_max=RAY_OVERRELAXATION, relax_margin=RAY_RELAX_MARGIN,
+                  ball_growth=RAY_BALL_GROWTH,
                   ordered_rows=MIN_ORDERED_ROWS, bisect=self._bisect_crossing)
             with np.errstate(invalid="ignore"):
                 return hit, t, o + t[:, None] * u
@@ -797,7 +812,13 @@ class SdfModel:
                 order = morton_order(x)
                 idx, length, candidate, x = idx[order], length[order], candidate[order], x[order]
             new_value = self.field(x)
-            new_radius = self.zero_free_radius(x, np.abs(new_value))
+            ball = RAY_BALL_GROWTH * radius[idx]
+            new_radius = self.zero_free_radius(x, np.abs(new_value), ball=ball)
+            # where the small ball capped the proof, the ball of |F| may prove more
+            capped = (new_radius >= ball) & (ball < np.abs(new_value))
+            if capped.any():
+                new_radius[capped] = np.maximum(new_radius[capped],
+                                                self.zero_free_radius(x[capped], np.abs(new_value[capped])))
             same = np.sign(new_value) == start_sign[idx]
             certified = (length <= radius[idx]) | (radius[idx] + new_radius >= length)
             accept = certified & same

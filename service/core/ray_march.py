@@ -83,12 +83,12 @@ def _candidates(active, t, t_exit, radius, relax, o, u):
 
 
 @numba.njit(cache=True, nogil=True, **NUMPY_FLOATS)
-def _near_rows(network, detail_values, nearest_lower, sigmas, reach):
+def _near_rows(network, detail_values, nearest_lower, sigmas, reach, rows, radius, ball_growth):
     """F at the candidates and the rows whose zero-free radius needs the step terms.
 
     ``nearest_lower`` (lookups, m): each lookup's lower bound on the nearest centre; a row needs the
-    terms where ``|F|`` exceeds the support's lower bound (``SdfModel.zero_free_radius``). Returns
-    (F, free_lower, near rows, their ball radii).
+    terms where ``|F|`` exceeds the support's lower bound (``SdfModel.zero_free_radius``), on a ball of at
+    most ``ball_growth`` x the ray's last radius. Returns (F, free_lower, near rows, their ball radii).
     """
     m = network.shape[0]
     value = np.empty(m)
@@ -111,7 +111,7 @@ def _near_rows(network, detail_values, nearest_lower, sigmas, reach):
     for q in range(m):
         if abs(value[q]) > free_lower[q]:
             near[k] = q
-            rho[k] = _nan_min(abs(value[q]), free_lower[q] + reach)
+            rho[k] = _nan_min(_nan_min(abs(value[q]), free_lower[q] + reach), ball_growth * radius[rows[q]])
             k += 1
     return value, free_lower, near, rho
 
@@ -135,20 +135,13 @@ def _taylor_radius(free, excess, gradient_norm, hessian):
 
 
 @numba.njit(cache=True, nogil=True, **NUMPY_FLOATS)
-def _accept(rows, length, candidate, value_new, near, rho, nearest, terms, sigmas, lipschitz_bound, tol,
-            relax_max, relax_margin, t, value, radius, relax, start_sign, hit, active):
-    """Zero-free radii at the candidates, then each step kept, refused or bracketed; state updated in place.
+def _radii(abs_value, rho, nearest, terms, sigmas, lipschitz_bound):
+    """``SdfModel.zero_free_radius`` of the near rows from their step terms on the balls ``B(x, rho)``.
 
-    ``nearest`` (lookups, k) and ``terms`` (lookups, k, 3) are the near rows' step terms per lookup.
-    Returns (rays, far ends) of the steps whose certified stretch rounding carried across a sign change,
-    for bisection.
+    ``nearest`` (lookups, k) and ``terms`` (lookups, k, 3) are the rows' step terms per lookup.
     """
-    m = rows.shape[0]
-    new_radius = np.empty(m)
-    for q in range(m):
-        new_radius[q] = abs(value_new[q])
-    for k in range(near.shape[0]):
-        q = near[k]
+    radius = np.empty(abs_value.shape[0])
+    for k in range(abs_value.shape[0]):
         support_free = np.inf
         slope = 0.0
         gradient_norm = 0.0
@@ -159,11 +152,45 @@ def _accept(rows, length, candidate, value_new, near, rho, nearest, terms, sigma
             slope += terms[level, k, 0]
             gradient_norm += terms[level, k, 1]
             hessian += terms[level, k, 2]
-        abs_value = new_radius[q]
         free = support_free if np.isfinite(support_free) else rho[k]
-        excess = _nan_max(abs_value - free, 0.0)
+        excess = _nan_max(abs_value[k] - free, 0.0)
         by_slope = _nan_min(free + excess / _nan_min(1.0 + slope, lipschitz_bound), rho[k])
-        new_radius[q] = _nan_max(by_slope, _nan_min(_taylor_radius(free, excess, gradient_norm, hessian), rho[k]))
+        radius[k] = _nan_max(by_slope, _nan_min(_taylor_radius(free, excess, gradient_norm, hessian), rho[k]))
+    return radius
+
+
+@numba.njit(cache=True, nogil=True, **NUMPY_FLOATS)
+def _capped(near, new_radius, value_new, free_lower, reach, rows, radius, ball_growth):
+    """Near rows whose radius reached the cap of their ball (``ball_growth`` x the last radius, below |F|), and
+    the ball the reference bounds there instead: ``min(|F|, free_lower + reach)``."""
+    count = 0
+    for k in range(near.shape[0]):
+        q = near[k]
+        ball = ball_growth * radius[rows[q]]
+        if new_radius[q] >= ball and ball < abs(value_new[q]):
+            count += 1
+    capped = np.empty(count, dtype=np.int64)
+    rho = np.empty(count)
+    j = 0
+    for k in range(near.shape[0]):
+        q = near[k]
+        ball = ball_growth * radius[rows[q]]
+        if new_radius[q] >= ball and ball < abs(value_new[q]):
+            capped[j] = q
+            rho[j] = _nan_min(abs(value_new[q]), free_lower[q] + reach)
+            j += 1
+    return capped, rho
+
+
+@numba.njit(cache=True, nogil=True, **NUMPY_FLOATS)
+def _accept(rows, length, candidate, value_new, new_radius, tol, relax_max, relax_margin, t, value, radius, relax,
+            start_sign, hit, active):
+    """Each step kept, refused or bracketed, from the zero-free radii at the candidates; state updated in place.
+
+    Returns (rays, far ends) of the steps whose certified stretch rounding carried across a sign change,
+    for bisection.
+    """
+    m = rows.shape[0]
     crossed_count = 0
     crossed_rows = np.empty(m, dtype=np.int64)
     crossed_far = np.empty(m)
@@ -197,8 +224,8 @@ def _accept(rows, length, candidate, value_new, near, rho, nearest, terms, sigma
 
 def march(o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray, state: dict, *,
           network: Callable[[np.ndarray], np.ndarray], lookups: list[GridLookup], lipschitz_bound: float,
-          reach: float, tol: float, max_steps: int, relax_max: float, relax_margin: float, ordered_rows: int,
-          bisect: Callable) -> None:
+          reach: float, tol: float, max_steps: int, relax_max: float, relax_margin: float, ball_growth: float,
+          ordered_rows: int, bisect: Callable) -> None:
     """Run the march steps of :meth:`SdfModel._raycast_normalised` from its state, in place.
 
     Parameters
@@ -216,6 +243,8 @@ def march(o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray, state
       The detail field's lookups, in :class:`MultilevelDetail` order.
     lipschitz_bound, reach, tol : float
       K, the bound's reach beyond the support (BOUND_REACH_SIGMAS x the finest sigma), the hit tolerance.
+    ball_growth : float
+      A step's bound is taken on a ball of at most this times the ray's last radius (RAY_BALL_GROWTH).
     bisect : callable
       ``bisect(o, u, t_near, t_far, start_sign)`` -> near ends, for steps that rounding carried across.
     """
@@ -223,6 +252,14 @@ def march(o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray, state
     hit, active = state["hit"], state["active"]
     sigmas = np.array([lookup.sigma for lookup in lookups])
     levels = len(lookups)
+
+    def radii(points, abs_value, rho):
+        points = np.ascontiguousarray(points)
+        nearest = np.empty((levels, points.shape[0]))
+        terms = np.empty((levels, points.shape[0], 3))
+        for level, lookup in enumerate(lookups):
+            lookup.step_terms_into(points, rho, nearest[level], terms[level])
+        return _radii(abs_value, rho, nearest, terms, sigmas, lipschitz_bound)
     for _ in range(max_steps):
         rows, length, candidate, points = _candidates(active, t, t_exit, radius, relax, o, u)
         m = rows.shape[0]
@@ -237,15 +274,16 @@ def march(o: np.ndarray, u: np.ndarray, t: np.ndarray, t_exit: np.ndarray, state
         for level, lookup in enumerate(lookups):
             lookup.value_into(points, detail_values[level])
             lookup.nearest_lower_bound_into(points, nearest_lower[level])
-        value_new, _, near, rho = _near_rows(f, detail_values, nearest_lower, sigmas, reach)
-        near_points = np.ascontiguousarray(points[near])
-        nearest = np.empty((levels, near.shape[0]))
-        terms = np.empty((levels, near.shape[0], 3))
-        for level, lookup in enumerate(lookups):
-            lookup.step_terms_into(near_points, rho, nearest[level], terms[level])
-        crossed, far = _accept(rows, length, candidate, value_new, near, rho, nearest, terms, sigmas,
-                               lipschitz_bound, tol, relax_max, relax_margin, t, value, radius, relax, start_sign,
-                               hit, active)
+        value_new, free_lower, near, rho = _near_rows(f, detail_values, nearest_lower, sigmas, reach, rows, radius,
+                                             ball_growth)
+        new_radius = np.abs(value_new)
+        new_radius[near] = radii(points[near], new_radius[near], rho)
+        # where the small ball capped the proof, the reference's ball of |F| may prove more
+        capped, full_rho = _capped(near, new_radius, value_new, free_lower, reach, rows, radius, ball_growth)
+        if capped.size:
+            new_radius[capped] = np.maximum(new_radius[capped], radii(points[capped], np.abs(value_new[capped]), full_rho))
+        crossed, far = _accept(rows, length, candidate, value_new, new_radius, tol, relax_max, relax_margin, t,
+                               value, radius, relax, start_sign, hit, active)
         if crossed.size:
             t[crossed] = bisect(o[crossed], u[crossed], t[crossed], far, start_sign[crossed])
             hit[crossed] = True
