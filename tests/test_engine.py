@@ -440,45 +440,47 @@ def test_raycast_never_passes_the_first_crossing(bumpy):
     assert hit.sum() > n // 2
 
 
-def test_zero_free_radius_is_rigorous_and_beats_the_global_bound(bumpy):
-    """No sign change of F inside any certified ball; near the surface the local bounds beat |F| / K."""
-    model, oracle = bumpy
-    rng = np.random.default_rng(13)
+def bumpy_points(oracle, rng):
+    """600 normalised points around the bumpy sphere and F there (normalised units)."""
     x_world = random_points(rng, 600, spread=0.9)
-    x = (x_world - CENTER) / SCALE
-    value = oracle(x_world) / SCALE
-    radius = model.zero_free_radius(x, np.abs(value))
-    assert (radius >= np.abs(value) / model.lipschitz_bound - 1e-15).all() and (radius <= np.abs(value) + 1e-15).all()
+    return (x_world - CENTER) / SCALE, oracle(x_world) / SCALE
+
+
+def assert_no_sign_change_in_balls(oracle, x, value, radius, rng):
+    """Dense samples of every ball B(x, radius), its sphere and inside: F keeps the sign of F(x)."""
     directions = rng.normal(size=(800, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     shells = np.concatenate([np.ones(400), rng.uniform(0, 1, size=400) ** (1 / 3)])
     for point, v, r in zip(x, value, radius):
         samples = point + directions * (r * shells)[:, None]
         assert (np.sign(oracle(CENTER + SCALE * samples)) == np.sign(v)).all()
+
+
+def test_zero_free_radius_is_rigorous_and_beats_the_global_bound(bumpy):
+    """No sign change of F inside any certified ball; near the surface the local bounds beat |F| / K."""
+    model, oracle = bumpy
+    rng = np.random.default_rng(13)
+    x, value = bumpy_points(oracle, rng)
+    radius = model.zero_free_radius(x, np.abs(value))
+    assert (radius >= np.abs(value) / model.lipschitz_bound - 1e-15).all() and (radius <= np.abs(value) + 1e-15).all()
+    assert_no_sign_change_in_balls(oracle, x, value, radius, rng)
     in_support = model.detail.support_mask(x)
     assert in_support.sum() > 100
     assert np.median(radius[in_support] / np.abs(value[in_support])) > 2.0 / model.lipschitz_bound
 
 
 def test_a_smaller_ball_for_the_slopes_stays_rigorous_and_within_the_cap(bumpy):
-    """``ball`` (what the raycast passes: a few times its last radius) caps the proof and keeps it sound."""
+    """``ball`` (what the raycast passes: a little over its last radius) caps the proof and keeps it sound."""
     model, oracle = bumpy
     rng = np.random.default_rng(17)
-    x_world = random_points(rng, 600, spread=0.9)
-    x = (x_world - CENTER) / SCALE
-    value = oracle(x_world) / SCALE
+    x, value = bumpy_points(oracle, rng)
     full = model.zero_free_radius(x, np.abs(value))
     ball = np.abs(value) * rng.uniform(0.05, 1.5, size=len(x))
     radius = model.zero_free_radius(x, np.abs(value), ball=ball)
     near = np.abs(value) > model.detail.support_distance_lower_bound(x)
     assert (radius[near] <= ball[near] + 1e-15).all() and (radius <= np.abs(value) + 1e-15).all()
-    directions = rng.normal(size=(800, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    shells = np.concatenate([np.ones(400), rng.uniform(0, 1, size=400) ** (1 / 3)])
-    for point, v, r in zip(x, value, radius):
-        samples = point + directions * (r * shells)[:, None]
-        assert (np.sign(oracle(CENTER + SCALE * samples)) == np.sign(v)).all()
-    # a ball well below |F| but above the radius it proves reaches fewer centres: the proof can only grow
+    assert_no_sign_change_in_balls(oracle, x, value, radius, rng)
+    # a ball below |F| but above the radius the ball of |F| proves reaches fewer centres: the proof only grows
     roomy = near & (ball >= full) & (ball < np.abs(value))
     assert roomy.sum() > 20 and (radius[roomy] >= full[roomy] - 1e-15).all()
 
