@@ -198,7 +198,11 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
                         zero_set_anchors=True, slope_anchors=0.7, coarse_levels=3, surface_weight=0.3,
-                        surface_phases=1, solver_regularisation=0.01)
+                        surface_phases=1, solver_regularisation=0.01, prune=1e-5)
+# Pruning (paper 3.4) at |w| < 1e-5 drops 1-6% of the centres (fandisk 6.2%, the others 0.8-1.8%) with mean and
+# p99 |F|, the zero set, overestimation and K unchanged on every shared mesh, for up to 9 s more detail stage;
+# 3e-5 drops 2-17% but costs fandisk 5.6% of its mean |F|, 1e-4 drops 8-39% and doubles it (2.2 -> 4.6e-5)
+# (bench/results/fit.md, session 16).
 # Local supports on the finest level (fine_neighbours, e.g. 52) are not in the presets: they cut the bunny's
 # neighbours near the surface 78 -> 57 and K 101 -> 82 at unchanged accuracy, but a query still visits the
 # centres of cells sized for the largest radius: with the classes in one lookup the bunny's queries ran
@@ -211,7 +215,7 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
 # overestimation 0% -> 0.15% and K higher where anchors land (bench/results/fit.md, session 11). 10 x 64 without
 # the zero-set round left stray zero-set pieces on the thin meshes (suzanne 3.3e-2, the ogre 4.6e-2).
 FAST = DEFAULT.replace(samples=100_000, epochs=12, centers=30_000, quality_samples=20_000, refine_target=0.0,
-                       width=64, layers=10, network_fallback=(), slope_anchors=0.0)
+                       width=64, layers=10, network_fallback=(), slope_anchors=0.0, prune=0.0)
 
 PRESETS: dict[str, FitConfig] = {
     # The paper's settings (section 4.1): 500k samples, 10 x 128, 300 epochs, batch 1000, Muon lr 1e-4,
