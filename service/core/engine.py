@@ -65,8 +65,8 @@ RAY_RELAX_MARGIN = 0.9
 # A step's slopes are bounded on a ball of at most this many times the ray's last certified radius (and |F|),
 # and on the ball of |F| only where that cap binds: where the slopes bind (|F| about a support's size), the
 # ball of |F| reaches centres a step never gets near, and its bound is looser. Network evaluations a ray on
-# the default bundles: 5-27% fewer (ogre 26.7 -> 19.5, suzanne 23.0 -> 17.4, spot 14.0 -> 13.1), bound
-# passes 2-24% fewer, second passes included (bench/results/query.md, session 16; 1.5 and 2 did a little
+# the default bundles: 6-27% fewer (ogre 26.7 -> 19.5, suzanne 23.0 -> 17.4, spot 14.0 -> 13.1), bound
+# passes 2-20% fewer, second passes included (bench/results/query.md, session 16; 1.5 and 2 did a little
 # less, 0.75 more passes).
 RAY_BALL_GROWTH = 1.25
 # Hits are searched in the model's domain: the box around the mesh bounds
