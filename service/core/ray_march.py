@@ -4,8 +4,9 @@
 marching: about 150 calls whatever their number, so a request of a few rays paid for the calls, not the
 arithmetic (100 rays: 116 steps; bench/results/load.md, session 15), and held the interpreter lock while
 doing so. Here a step is one compiled pass that picks the candidates, one network evaluation, the detail
-field's compiled loops per lookup (value, nearest-centre lower bound, the step's bound terms) and one
-compiled pass that turns them into zero-free radii and accepts or rejects each candidate. The arithmetic
+field's compiled loops per lookup (value, nearest-centre lower bound, the step's bound terms) and compiled
+passes that turn them into zero-free radii (bound again on the ball of |F| where the step's smaller ball,
+``RAY_BALL_GROWTH`` x the last radius, capped the proof) and accept or reject each candidate. The arithmetic
 is the reference's, operation for operation (NaN and division by zero as numpy has them), so the hits are
 the reference's bit for bit (tests/test_ray_march.py); only grid-indexed fields have the loops, others
 take the reference.
