@@ -470,7 +470,7 @@ def test_zero_free_radius_is_rigorous_and_beats_the_global_bound(bumpy):
 
 
 def test_a_smaller_ball_for_the_slopes_stays_rigorous_and_within_the_cap(bumpy):
-    """``ball`` (what the raycast passes: a little over its last radius) caps the proof and keeps it sound."""
+    """``ball`` (what the raycast passes: 1.25x its last radius) caps the proof and keeps it sound."""
     model, oracle = bumpy
     rng = np.random.default_rng(17)
     x, value = bumpy_points(oracle, rng)

@@ -378,7 +378,7 @@ class SdfModel:
           A cap on the ball the slopes are bounded on (at most ``|F|`` and
           the support's reach anyway), for a caller that knows about how far
           the proof will reach: a smaller ball reaches fewer centres, so its
-          bound is tighter (the raycast passes a few times its last radius).
+          bound is tighter (the raycast passes RAY_BALL_GROWTH x its last radius).
 
         Returns
         -------
