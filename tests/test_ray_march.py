@@ -110,11 +110,10 @@ def test_a_kdtree_field_marches_the_reference_way(tmp_path, executor):
     assert np.abs(oracle(points[hit])).max() <= 1.5e-7
 
 
-def test_leaf_skipping_stays_in_free_leaves_and_stops_at_crossed_ones(pair):
-    compiled, _, oracle = pair
+@pytest.mark.parametrize("kind", BUMPY_KINDS)
+def test_leaf_skipping_stays_in_free_leaves_and_stops_at_crossed_ones(kind, tmp_path, executor):
+    compiled, oracle = bumpy_model(kind, tmp_path, executor, CENTER, SCALE)
     cover = compiled.zero_set_cover()
-    if cover is None:
-        pytest.skip("this model runs without the cover")
     rng = np.random.default_rng(4)
     n = 500
     o = rng.normal(size=(n, 3)) * 1.5
