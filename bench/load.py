@@ -13,10 +13,11 @@ and httpx from this process. Four phases per server configuration:
 4. mix: 32 clients for ``--seconds``: small value / gradient / clearance requests, JSON and binary, a 250k-point
    binary request now and then, raycasts and model listings.
 
-The server runs twice, one after the other, with ``chunks_per_request`` 4 (the default: a query keeps at most
-four chunks queued on the shared pool) and unbounded (every chunk of a request queued at once, the behaviour
-before), so the two are compared on one machine in one run. Reports p50 / p95 / p99 latency per kind, counts
-by status and the server's peak RSS.
+Each ``--config NAME:key=value[,key=value]`` is a server configuration (extra ``LIPSDF_*`` settings); they run
+one after the other, ``--rounds`` times in turn, so they are compared on one machine in one run (this machine's
+speed drifts between runs: compare within a run only). The default compares the query pool's two orders,
+``query_scheduling`` small_first (the default) and fifo. Reports p50 / p95 / p99 latency per kind, counts by
+status and the server's peak RSS.
 """
 
 from __future__ import annotations
@@ -141,10 +142,10 @@ async def mix_phase(url, world, scale, rng, seconds: float) -> Recorder:
     return recorder
 
 
-def run_configuration(store: Path, label: str, chunks: int, args, world, scale) -> list[str]:
+def run_configuration(store: Path, label: str, settings: dict, args, world, scale) -> list[str]:
     rng = np.random.default_rng(0)
     lines = []
-    with serve(store, query_threads=args.threads, settings={"chunks_per_request": chunks}) as (url, server):
+    with serve(store, query_threads=args.threads, settings=settings) as (url, server):
         # loads the model and builds its certificates before timing
         httpx.post(f"{url}/v1/models/m/warm", params={"wait_s": 120}, timeout=130)
         recorders = [asyncio.run(idle_phase(url, world, rng)),
@@ -177,6 +178,11 @@ def run_configuration(store: Path, label: str, chunks: int, args, world, scale) 
     return lines
 
 
+def parse_configuration(text: str) -> tuple[str, dict]:
+    name, _, pairs = text.partition(":")
+    return name, dict(pair.split("=", 1) for pair in pairs.split(",") if pair)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("bundle", type=Path)
@@ -184,8 +190,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output", type=Path)
+    parser.add_argument("--config", action="append", default=[],
+                        help="NAME:key=value[,key=value]: a server configuration (LIPSDF_* settings)")
+    parser.add_argument("--rounds", type=int, default=1)
     args = parser.parse_args(argv)
     bundle = read_bundle(args.bundle)
+    configurations = [parse_configuration(text) for text in args.config] or [
+        ("query_scheduling = small_first (default)", {"query_scheduling": "small_first"}),
+        ("query_scheduling = fifo (before)", {"query_scheduling": "fifo"})]
 
     def world(x):
         return bundle.center + bundle.scale * np.asarray(x)
@@ -196,8 +208,10 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as temporary:
         store = Path(temporary) / "store"
         shutil.copytree(args.bundle, store / "m")
-        lines += run_configuration(store, "chunks_per_request = 4 (default)", 4, args, world, bundle.scale)
-        lines += run_configuration(store, "chunks_per_request unbounded (before)", 10**9, args, world, bundle.scale)
+        for round_index in range(args.rounds):
+            for name, settings in configurations:
+                label = f"{name}, round {round_index + 1}" if args.rounds > 1 else name
+                lines += run_configuration(store, label, settings, args, world, bundle.scale)
     text = "\n".join(lines) + "\n"
     print(text)
     if args.output:

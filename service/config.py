@@ -62,6 +62,14 @@ class Settings(BaseSettings):
                                           "per thread; small chunks keep the network in cache).")
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
                                     description="Rays or points per chunk of raycast and closest-point queries.")
+    query_scheduling: Literal["small_first", "fifo"] = Field(
+        "small_first", description="Order of the chunks waiting on the thread pool: by each request's due time "
+                                   "(arrival + points / scheduling_points_per_s: small requests overtake large "
+                                   "ones, neither starves), or first in, first out.")
+    scheduling_points_per_s: float = Field(100_000.0, gt=0,
+                                           description="Rate a request's size is charged at in `small_first` "
+                                                       "scheduling: a request of n points yields to newer small "
+                                                       "ones for at most n / rate seconds.")
     chunks_per_request: int = Field(4, ge=1, description="Chunks of one query waiting on the thread pool at once "
                                                          "(small requests' chunks interleave with a large one's).")
     detail_index: Literal["grid", "kdtree"] = Field("grid", description="Spatial index of the detail field.")

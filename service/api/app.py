@@ -10,6 +10,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
 from lipsdf.service.core.load_limits import Admission
+from lipsdf.service.core.query_scheduling import SmallFirstExecutor
 
 from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig
@@ -40,12 +41,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app serving the store named in ``settings``.
 
     One thread pool of ``settings.query_threads`` workers runs the chunks of
-    every query; it is shut down with the app. ``settings.workers`` embedded
+    every query, small requests' first (``settings.query_scheduling``); it is
+    shut down with the app. ``settings.workers`` embedded
     ``lipsdf worker`` processes run the fit jobs, started and stopped with
     the app (never inside this process: the service does not import torch).
     """
     settings = settings or Settings()
-    executor = ThreadPoolExecutor(settings.query_threads, thread_name_prefix="lipsdf-query")
+    if settings.query_scheduling == "small_first":
+        executor = SmallFirstExecutor(settings.query_threads, points_per_s=settings.scheduling_points_per_s)
+    else:
+        executor = ThreadPoolExecutor(settings.query_threads, thread_name_prefix="lipsdf-query")
     store = ModelStore(
         settings.store,
         executor,
@@ -77,6 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.jobs = jobs
     app.state.workers = supervisor
     app.state.admission = Admission(settings.max_inflight_points)
+    app.state.executor = executor
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(scenes_router)

@@ -15,6 +15,7 @@ from starlette.concurrency import run_in_threadpool
 
 from lipsdf.service.core.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
 from lipsdf.service.core.load_limits import deadline
+from lipsdf.service.core.query_scheduling import request_priority
 
 from .metrics import record_points
 from .queries import QUERIES, QuerySpec
@@ -117,9 +118,11 @@ async def read_query(request: Request, spec: QuerySpec) -> tuple[dict, dict]:
 
 
 async def run_query(request: Request, points: int, function, *args):
-    """``function(*args)`` in the thread pool, admitted against the server's load bound and under its deadline."""
+    """``function(*args)`` in the thread pool, admitted against the server's load bound, under its deadline, and
+    scheduled by its size (:mod:`lipsdf.service.core.query_scheduling`)."""
     settings = request.app.state.settings
-    with request.app.state.admission.admit(points), deadline(settings.request_deadline_s):
+    with (request.app.state.admission.admit(points), deadline(settings.request_deadline_s),
+          request_priority(points)):
         return await run_in_threadpool(function, *args)
 
 
