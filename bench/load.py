@@ -50,6 +50,13 @@ def npy(array: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
+def loopback_client(url: str, timeout: float) -> httpx.AsyncClient:
+    """A client for plain HTTP on loopback, without a TLS context: building one loads the CA bundle, about 25 ms
+    of this process's one thread per client, which stalled every request in flight for 0.8 s as the mix's 32
+    clients started (their first requests were most of its p99 before session 17)."""
+    return httpx.AsyncClient(base_url=url, timeout=timeout, verify=False)
+
+
 class Recorder:
     def __init__(self):
         self.latency: dict[str, list[float]] = {}
@@ -73,7 +80,7 @@ def small_points(rng, world):
 
 async def idle_phase(url, world, rng) -> Recorder:
     recorder = Recorder()
-    async with httpx.AsyncClient(base_url=url, timeout=120) as client:
+    async with loopback_client(url, 120) as client:
         for _ in range(200):
             await recorder.send(client, "small value (idle)", "POST", "/v1/models/m/value",
                                 json={"points": small_points(rng, world).tolist()})
@@ -89,14 +96,14 @@ async def flood_phase(url, world, rng, flood_points: int, seconds: float, floodi
     kind = "small value (beside the flood)" if flooding else "small value (8 clients, no flood)"
 
     async def flood():
-        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+        async with loopback_client(url, 600) as client:
             while time.monotonic() < stop:
                 await recorder.send(client, f"flood value ({flood_points:,} points, binary)", "POST",
                                     "/v1/models/m/value", content=big, headers=NPY)
 
     async def small(seed):
         local = random.Random(seed)
-        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+        async with loopback_client(url, 600) as client:
             await asyncio.sleep(0.5)  # let the flood start
             while time.monotonic() < stop:
                 points = small_points(np.random.default_rng(local.randrange(1 << 30)), world)
@@ -113,7 +120,7 @@ async def mix_phase(url, world, scale, rng, seconds: float) -> Recorder:
 
     async def client_loop(seed):
         local = np.random.default_rng(seed)
-        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+        async with loopback_client(url, 600) as client:
             while time.monotonic() < stop:
                 choice = local.random()
                 points = small_points(local, world)

@@ -63,13 +63,15 @@ class Settings(BaseSettings):
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
                                     description="Rays or points per chunk of raycast and closest-point queries.")
     query_scheduling: Literal["small_first", "fifo"] = Field(
-        "small_first", description="Order of the chunks waiting on the thread pool: by each request's due time "
-                                   "(arrival + points / scheduling_points_per_s: small requests overtake large "
-                                   "ones, neither starves), or first in, first out.")
-    scheduling_points_per_s: float = Field(100_000.0, gt=0,
-                                           description="Rate a request's size is charged at in `small_first` "
-                                                       "scheduling: a request of n points yields to newer small "
-                                                       "ones for at most n / rate seconds.")
+        "small_first", description="Order of the chunks waiting on the thread pool: small requests' first, "
+                                   "sharing the threads with large ones (small_request_points, "
+                                   "small_request_share), or first in, first out.")
+    small_request_points: int = Field(16_384, ge=1, description="Requests of at most this many rows (points, "
+                                                                "rays, spheres) are small in small_first scheduling.")
+    small_request_share: float = Field(0.75, gt=0, lt=1,
+                                       description="Share of the query threads' time small requests get while "
+                                                   "large ones also wait (small_first scheduling); large "
+                                                   "requests keep the rest, so neither starves.")
     chunks_per_request: int = Field(4, ge=1, description="Chunks of one query waiting on the thread pool at once "
                                                          "(small requests' chunks interleave with a large one's).")
     detail_index: Literal["grid", "kdtree"] = Field("grid", description="Spatial index of the detail field.")

@@ -16,9 +16,9 @@ from lipsdf.service.core.query_scheduling import SmallFirstExecutor, request_pri
 from tests.service_fixtures import make_sphere_bundle
 
 
-def blocked_pool(points_per_s: float = 1e5):
+def blocked_pool(**options):
     """A one-thread pool whose thread waits on the returned event, so that the queue fills before anything runs."""
-    pool = SmallFirstExecutor(1, points_per_s=points_per_s)
+    pool = SmallFirstExecutor(1, **options)
     started, gate = threading.Event(), threading.Event()
     pool.submit(lambda: (started.set(), gate.wait()))
     assert started.wait(5)
@@ -26,7 +26,7 @@ def blocked_pool(points_per_s: float = 1e5):
 
 
 def test_a_small_request_overtakes_a_large_one_queued_before_it():
-    pool, gate = blocked_pool()
+    pool, gate = blocked_pool(small_points=1000)
     ran = []
     with request_priority(250_000):
         large = [pool.submit(ran.append, ("large", index)) for index in range(3)]
@@ -39,29 +39,58 @@ def test_a_small_request_overtakes_a_large_one_queued_before_it():
     pool.shutdown()
 
 
-def test_a_large_request_runs_first_once_it_has_waited_its_size():
-    """Due times, not sizes: a request of n points yields to newer ones only for n / points_per_s seconds."""
-    pool, gate = blocked_pool(points_per_s=1e6)
+def test_large_requests_keep_their_share_of_the_threads_under_a_stream_of_small_ones():
+    """Both classes backlogged with chunks of equal cost: small ones get ``small_share`` of the runs, not all."""
+    pool, gate = blocked_pool(small_points=1000, small_share=0.75)
     ran = []
-    with request_priority(10_000):  # due 10 ms after it arrives
-        large = pool.submit(ran.append, "large")
-    time.sleep(0.05)
-    with request_priority(10):  # arrives 50 ms later: due after the large request
-        small = pool.submit(ran.append, "small")
+
+    def chunk(kind):
+        time.sleep(0.002)
+        ran.append(kind)
+
+    with request_priority(10**6):
+        large = [pool.submit(chunk, "large") for _ in range(40)]
+    with request_priority(10):
+        small = [pool.submit(chunk, "small") for _ in range(40)]
     gate.set()
-    large.result(timeout=5), small.result(timeout=5)
-    assert ran == ["large", "small"]
+    for future in large + small:
+        future.result(timeout=10)
+    window = ran[10:50]  # past the first few, which the blocking chunk's time (charged to large) gives to small
+    assert 6 <= window.count("large") <= 14  # a quarter of 40, with the sleep's jitter
     pool.shutdown()
 
 
-def test_untagged_work_and_equal_due_times_run_first_in_first_out():
+def test_a_class_that_was_idle_banks_no_credit():
+    """Small requests arriving after a long run of large chunks do not then hold the threads alone."""
+    pool = SmallFirstExecutor(1, small_points=1000, small_share=0.5)
+    with request_priority(10**6):
+        for future in [pool.submit(time.sleep, 0.002) for _ in range(20)]:
+            future.result(timeout=5)
+    started, gate = threading.Event(), threading.Event()
+    with request_priority(10**6):
+        pool.submit(lambda: (started.set(), gate.wait()))
+        assert started.wait(5)
+        ran = []
+        large = [pool.submit(lambda: (time.sleep(0.002), ran.append("large"))) for _ in range(10)]
+    with request_priority(10):
+        small = [pool.submit(lambda: (time.sleep(0.002), ran.append("small"))) for _ in range(10)]
+    gate.set()
+    for future in large + small:
+        future.result(timeout=10)
+    assert "large" in ran[:6]  # level with the large class, not 40 ms of credit ahead of it
+    pool.shutdown()
+
+
+def test_untagged_work_and_one_class_run_first_in_first_out():
     pool, gate = blocked_pool()
     ran = []
     futures = [pool.submit(ran.append, index) for index in range(5)]
+    with request_priority(10):
+        futures += [pool.submit(ran.append, index) for index in range(5, 8)]
     gate.set()
     for future in futures:
         future.result(timeout=5)
-    assert ran == list(range(5))
+    assert ran[:3] == [5, 6, 7] and ran[3:] == list(range(5))  # untagged work is large
     pool.shutdown()
 
 
@@ -89,6 +118,8 @@ def test_results_exceptions_cancellation_and_shutdown():
         pool.submit(time.sleep, 0)
     with pytest.raises(ValueError):
         SmallFirstExecutor(0)
+    with pytest.raises(ValueError):
+        SmallFirstExecutor(1, small_share=1.0)
 
 
 def test_the_engine_answers_the_same_on_the_small_first_pool(tmp_path):

@@ -48,7 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """
     settings = settings or Settings()
     if settings.query_scheduling == "small_first":
-        executor = SmallFirstExecutor(settings.query_threads, points_per_s=settings.scheduling_points_per_s)
+        executor = SmallFirstExecutor(settings.query_threads, small_points=settings.small_request_points,
+                                      small_share=settings.small_request_share)
     else:
         executor = ThreadPoolExecutor(settings.query_threads, thread_name_prefix="lipsdf-query")
     store = ModelStore(

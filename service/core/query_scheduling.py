@@ -2,76 +2,86 @@
 
 With a first-in-first-out pool, a request of 1,000 points that arrives while
 a dozen requests of 250k points are in flight waits behind every chunk they
-have queued (issue 17's mix: about 100 ms at the median, 0.4-0.7 s at p99, for
-a request that takes 5 ms alone). :class:`SmallFirstExecutor` orders its
-queue by a *due time* per request instead::
+have queued (issue 17's mix: 170 ms at the median, 0.5-0.9 s at p99, for a
+request that takes 5-10 ms alone). :class:`SmallFirstExecutor` keeps two
+queues, one for the chunks of *small* requests (at most ``small_points``
+rows) and one for the rest, each first in, first out, and shares the threads
+between them by stride scheduling on the time their chunks take: while both
+queues hold work, small requests get ``small_share`` of the threads' time and
+large ones the rest; either class takes all of it while the other has none.
+A small request then waits behind at most the chunks already running, and a
+large one keeps at least ``1 - small_share`` of the pool however many small
+requests arrive: nobody starves.
 
-    due = arrival + points / points_per_s
-
-so a request's chunks run ahead of those of any request that is due later.
-A small request is due almost at once and overtakes a large one that arrived
-up to ``(large points - small points) / points_per_s`` seconds before it;
-a large request waits for newer small ones at most that long, then runs
-first: nobody starves, and within one due time the order is first in, first
-out.
+Ordering by a due time per request (arrival + points / rate, earliest first)
+was tried first and is worse under overload: once large requests have waited
+past their due time they run ahead of every new small one, and the pool
+behaves as first in, first out for them (bench/results/load.md, session 17).
 
 The engine tags nothing: the caller (the HTTP route) wraps each request in
 :func:`request_priority`, a ``contextvars`` value that the request's thread
 carries into :meth:`SmallFirstExecutor.submit`. Work submitted without a tag
 (a model's zero-set cover built in the background, direct library use) is
-due when it is submitted.
+large: it never delays a small request by more than its share.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import contextvars
-import heapq
-import itertools
 import threading
 import time
 from concurrent.futures import Executor, Future
 
-# points a second a request is charged for its size: 250k points are due 2.5 s after they arrive, 1,000 after 10 ms
-DEFAULT_POINTS_PER_S = 100_000.0
+# a request of at most this many rows is small: the mix's 1-1000-point queries and 100-ray raycasts
+DEFAULT_SMALL_POINTS = 16_384
+# the threads' time small requests get while large ones also wait
+DEFAULT_SMALL_SHARE = 0.75
 
-_REQUEST: contextvars.ContextVar[tuple[float, int] | None] = contextvars.ContextVar("lipsdf_request_priority",
-                                                                                    default=None)
+_REQUEST_POINTS: contextvars.ContextVar[int | None] = contextvars.ContextVar("lipsdf_request_points", default=None)
+
+SMALL, LARGE = 0, 1
 
 
 @contextlib.contextmanager
 def request_priority(points: int):
-    """Within the block, chunks submitted to a :class:`SmallFirstExecutor` belong to a request of ``points`` rows
-    that arrived now."""
-    token = _REQUEST.set((time.monotonic(), max(int(points), 0)))
+    """Within the block, chunks submitted to a :class:`SmallFirstExecutor` belong to a request of ``points`` rows."""
+    token = _REQUEST_POINTS.set(max(int(points), 0))
     try:
         yield
     finally:
-        _REQUEST.reset(token)
+        _REQUEST_POINTS.reset(token)
 
 
 class SmallFirstExecutor(Executor):
-    """A fixed pool of threads whose queue runs the chunk of the earliest-due request first.
+    """A fixed pool of threads shared by stride scheduling between small requests' chunks and large ones'.
 
     Parameters
     ----------
     threads : int
       Worker threads (started at once, daemons).
-    points_per_s : float
-      The rate a request's size is charged at (see the module docstring): the
-      larger it is, the closer the order is to first in, first out.
+    small_points : int
+      Requests of at most this many rows are small.
+    small_share : float
+      In (0, 1): the share of the threads' time small requests get while
+      large ones also wait (see the module docstring).
     thread_name_prefix : str
     """
 
-    def __init__(self, threads: int, *, points_per_s: float = DEFAULT_POINTS_PER_S,
+    def __init__(self, threads: int, *, small_points: int = DEFAULT_SMALL_POINTS,
+                 small_share: float = DEFAULT_SMALL_SHARE,
                  thread_name_prefix: str = "lipsdf-query"):
         if int(threads) < 1:
             raise ValueError("threads must be >= 1")
-        if not points_per_s > 0:
-            raise ValueError("points_per_s must be > 0")
-        self.points_per_s = float(points_per_s)
-        self._queue: list[tuple[float, int, Future, object, tuple, dict]] = []
-        self._order = itertools.count()
+        if not 0.0 < small_share < 1.0:
+            raise ValueError("small_share must be in (0, 1)")
+        self.small_points = int(small_points)
+        self._weights = (float(small_share), 1.0 - float(small_share))
+        self._queues: tuple[collections.deque, collections.deque] = (collections.deque(), collections.deque())
+        # virtual time of each class: the time its chunks took, over its weight
+        self._passes = [0.0, 0.0]
+        self._running = [0, 0]
         self._ready = threading.Condition()
         self._closed = False
         self._threads = [threading.Thread(target=self._work, name=f"{thread_name_prefix}_{index}", daemon=True)
@@ -79,21 +89,22 @@ class SmallFirstExecutor(Executor):
         for thread in self._threads:
             thread.start()
 
-    def due(self) -> float:
-        """The due time (``time.monotonic()`` scale) of a chunk submitted now from the calling context."""
-        request = _REQUEST.get()
-        if request is None:
-            return time.monotonic()
-        arrival, points = request
-        return arrival + points / self.points_per_s
+    def request_class(self) -> int:
+        """``SMALL`` or ``LARGE``: the class of a chunk submitted now from the calling context."""
+        points = _REQUEST_POINTS.get()
+        return SMALL if points is not None and points <= self.small_points else LARGE
 
     def submit(self, fn, /, *args, **kwargs) -> Future:
         future: Future = Future()
-        due = self.due()
+        kind = self.request_class()
         with self._ready:
             if self._closed:
                 raise RuntimeError("cannot schedule new futures after shutdown")
-            heapq.heappush(self._queue, (due, next(self._order), future, fn, args, kwargs))
+            other = 1 - kind
+            if not self._queues[kind] and not self._running[kind] and (self._queues[other] or self._running[other]):
+                # a class that was idle starts level with the busy one: no credit banked while it had no work
+                self._passes[kind] = max(self._passes[kind], self._passes[other])
+            self._queues[kind].append((future, fn, args, kwargs))
             self._ready.notify()
         return future
 
@@ -101,33 +112,49 @@ class SmallFirstExecutor(Executor):
     def queued(self) -> int:
         """Chunks waiting for a thread."""
         with self._ready:
-            return len(self._queue)
+            return len(self._queues[SMALL]) + len(self._queues[LARGE])
+
+    def _next(self) -> tuple[int, tuple] | None:
+        """The class and chunk to run next, or None once closed and drained; called with the lock held."""
+        while not (self._queues[SMALL] or self._queues[LARGE]) and not self._closed:
+            self._ready.wait()
+        waiting = [kind for kind in (SMALL, LARGE) if self._queues[kind]]
+        if not waiting:
+            return None
+        kind = min(waiting, key=lambda k: self._passes[k])
+        self._running[kind] += 1
+        return kind, self._queues[kind].popleft()
 
     def _work(self) -> None:
         while True:
             with self._ready:
-                while not self._queue and not self._closed:
-                    self._ready.wait()
-                if not self._queue:
-                    return
-                _, _, future, fn, args, kwargs = heapq.heappop(self._queue)
-            if not future.set_running_or_notify_cancel():
-                continue
+                picked = self._next()
+            if picked is None:
+                return
+            kind, (future, fn, args, kwargs) = picked
+            started = time.perf_counter()
             try:
-                result = fn(*args, **kwargs)
-            except BaseException as exc:  # noqa: BLE001 - handed to the waiting caller, as ThreadPoolExecutor does
-                future.set_exception(exc)
-            else:
-                future.set_result(result)
-            del future, fn, args, kwargs
+                if future.set_running_or_notify_cancel():
+                    try:
+                        result = fn(*args, **kwargs)
+                    except BaseException as exc:  # noqa: BLE001 - handed to the waiting caller, as ThreadPoolExecutor does
+                        future.set_exception(exc)
+                    else:
+                        future.set_result(result)
+            finally:
+                with self._ready:
+                    self._running[kind] -= 1
+                    self._passes[kind] += (time.perf_counter() - started) / self._weights[kind]
+            del future, fn, args, kwargs, picked
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         with self._ready:
             self._closed = True
             if cancel_futures:
-                for _, _, future, *_ in self._queue:
-                    future.cancel()
-                self._queue.clear()
+                for queue in self._queues:
+                    for future, *_ in queue:
+                        future.cancel()
+                    queue.clear()
             self._ready.notify_all()
         if wait:
             for thread in self._threads:
