@@ -4,7 +4,7 @@
 
 For bodies of 1, 100 and 1000 points: parsing (``json.loads`` then ``np.asarray``, session 11's path, against
 ``orjson.loads``, today's) and answering a value and a gradient query (lists through starlette's
-``JSONResponse``, session 11's, against the array written by orjson, today's ``respond``), in one process,
+``JSONResponse``, session 11's, against the array written by orjson, today's ``render_response``), in one process,
 best of five, microseconds per request. Both answers are checked to decode to the same numbers.
 """
 
@@ -46,15 +46,15 @@ def main() -> int:
         value = {"distance": rng.normal(size=count)}
         gradient = {"distance": rng.normal(size=count), "gradient": rng.normal(size=(count, 3))}
         for outputs in (value, gradient):
-            assert json.loads(transport._render(outputs, False, None).body) == json.loads(_session11_render(outputs))
+            assert json.loads(transport.render_response(outputs, False, None).body) == json.loads(_session11_render(outputs))
         calls = max(20, 20_000 // count)
         row = [
             _best_us(lambda: np.asarray(json.loads(body)["points"], dtype=np.float64), calls),
             _best_us(lambda: np.asarray(orjson.loads(body)["points"], dtype=np.float64), calls),
             _best_us(lambda: _session11_render(value), calls),
-            _best_us(lambda: transport._render(value, False, None).body, calls),
+            _best_us(lambda: transport.render_response(value, False, None).body, calls),
             _best_us(lambda: _session11_render(gradient), calls),
-            _best_us(lambda: transport._render(gradient, False, None).body, calls),
+            _best_us(lambda: transport.render_response(gradient, False, None).body, calls),
         ]
         print(f"| {count} | " + " | ".join(f"{us:.0f}" for us in row) + " |")
     return 0

@@ -197,12 +197,11 @@ async def model_ready(model_id: str, request: Request) -> Response:
 @router.post("/models/{model_id}/infer", summary="Inference: distance and gradient of the field at points")
 async def model_infer(model_id: str, request: Request) -> Response:
     store, settings = request.app.state.store, request.app.state.settings
-    await run_in_threadpool(store.manifest, model_id)  # 404 before reading the body
+    model = await run_in_threadpool(store.get_model, model_id)  # loaded (or 404) before the body is read
     body = await read_body(request, settings.max_request_bytes)
     header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
     points = parse_points(header, binary, settings.max_points)
     wanted = requested_outputs(header)
-    model = await run_in_threadpool(store.get_model, model_id)
     outputs = await run_query(request, len(points), infer, model, points, wanted)
     record_points("v2-infer", len(points))
     return await run_in_threadpool(encode_response, model_id, header.get("id"), outputs, wanted)

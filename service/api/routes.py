@@ -19,7 +19,8 @@ from lipsdf.service.core.query_scheduling import request_priority
 
 from .metrics import record_points
 from .queries import QUERIES, QuerySpec
-from .transport import JSON_TYPE, NPY_TYPE, NPZ_TYPE, media_type, read_json, read_npy, read_upload, respond
+from .transport import (JSON_TYPE, NPY_TYPE, NPZ_TYPE, media_type, read_json, read_npy, read_upload,
+                        render_response, wants_npz)
 
 router = APIRouter()
 
@@ -126,17 +127,28 @@ async def run_query(request: Request, points: int, function, *args):
         return await run_in_threadpool(function, *args)
 
 
+async def answer_query(request: Request, spec: QuerySpec, target, arrays: dict, options: dict, label: str) -> Response:
+    """Run ``spec`` on ``target`` and encode its answer, in one trip to the thread pool (each trip waits for the
+    event loop twice: under load that is what a small request spends most of its time on)."""
+    first = next(iter(arrays.values()))
+    points = len(first) if isinstance(first, (list, np.ndarray)) else 0  # malformed input fails in the engine
+    as_npz = wants_npz(request)
+
+    def run():
+        outputs, present = spec.run(target, arrays, options)
+        return render_response(outputs, as_npz, present)
+
+    response = await run_query(request, points, run)
+    record_points(label, points)
+    return response
+
+
 def _query_route(spec: QuerySpec):
     async def query(model_id: str, request: Request) -> Response:
-        store = request.app.state.store
-        await run_in_threadpool(store.manifest, model_id)  # 404 before reading the body
+        # loaded (or found missing: 404) before the body is read
+        model = await run_in_threadpool(request.app.state.store.get_model, model_id)
         arrays, options = await read_query(request, spec)
-        model = await run_in_threadpool(store.get_model, model_id)
-        first = next(iter(arrays.values()))
-        points = len(first) if isinstance(first, (list, np.ndarray)) else 0  # malformed input fails in the engine
-        outputs, present = await run_query(request, points, spec.run, model, arrays, options)
-        record_points(spec.path, points)
-        return await respond(request, outputs, present)
+        return await answer_query(request, spec, model, arrays, options, spec.path)
 
     query.__name__ = spec.path.replace("-", "_")
     return query

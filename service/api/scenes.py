@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
@@ -11,10 +10,9 @@ from lipsdf.service.core.errors import ModelNotFound, SceneConflict
 from lipsdf.service.core.scene_field import SceneField
 from lipsdf.service.core.scenes import MAX_SCENE_OBJECTS
 
-from .metrics import record_points
 from .queries import SCENE_QUERIES, QuerySpec
-from .routes import add_query_routes, read_query, run_query
-from .transport import JSON_TYPE, read_json, respond
+from .routes import add_query_routes, answer_query, read_query
+from .transport import JSON_TYPE, read_json
 
 router = APIRouter()
 
@@ -104,14 +102,10 @@ def scene_field(request: Request, scene_id: str) -> SceneField:
 
 def _scene_query_route(spec: QuerySpec):
     async def query(scene_id: str, request: Request) -> Response:
-        await run_in_threadpool(request.app.state.scenes.get, scene_id)  # 404 before reading the body
-        arrays, options = await read_query(request, spec)
+        # the scene and its models loaded (or found missing: 404, 409) before the body is read
         field = await run_in_threadpool(scene_field, request, scene_id)
-        first = next(iter(arrays.values()))
-        points = len(first) if isinstance(first, (list, np.ndarray)) else 0
-        outputs, present = await run_query(request, points, spec.run, field, arrays, options)
-        record_points(f"scene-{spec.path}", points)
-        return await respond(request, outputs, present)
+        arrays, options = await read_query(request, spec)
+        return await answer_query(request, spec, field, arrays, options, f"scene-{spec.path}")
 
     query.__name__ = "scene_" + spec.path.replace("-", "_")
     return query

@@ -29,6 +29,9 @@ MULTIPART_TYPE = "multipart/form-data"
 
 NPY_MAGIC = b"\x93NUMPY"
 MAX_NPY_HEADER_BYTES = 64 * 1024
+# JSON bodies up to this size are parsed on the event loop: orjson takes about 0.2 ms for 1,000 points (64 KB),
+# a round trip through the thread pool 1 ms idle and 4 ms at the median under issue 17's mix (session 17)
+INLINE_JSON_BYTES = 128 * 1024
 
 
 def media_type(request: Request) -> str:
@@ -73,7 +76,7 @@ async def read_body(request: Request, limit: int) -> bytearray:
 
 
 async def read_json(request: Request, limit: int) -> dict:
-    """Parse a JSON object body of at most ``limit`` bytes (parsed off the event loop).
+    """Parse a JSON object body of at most ``limit`` bytes (off the event loop when over ``INLINE_JSON_BYTES``).
 
     orjson, not the standard library: it parses a 1000-point body about 3x
     faster (bench/results/load.md, session 12) and refuses what is not JSON
@@ -81,7 +84,8 @@ async def read_json(request: Request, limit: int) -> dict:
     """
     body = await read_body(request, limit)
     try:
-        payload = await run_in_threadpool(orjson.loads, body)
+        # a small body parses faster than a trip to the thread pool and back takes under load
+        payload = orjson.loads(body) if len(body) <= INLINE_JSON_BYTES else await run_in_threadpool(orjson.loads, body)
     except (ValueError, UnicodeDecodeError) as exc:
         raise InvalidInput(f"body is not valid JSON ({exc})") from None
     if not isinstance(payload, dict):
@@ -215,15 +219,8 @@ class _OrjsonResponse(Response):
         return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
-def _render(outputs: dict[str, np.ndarray], as_npz: bool, present: np.ndarray | None) -> Response:
+def render_response(outputs: dict[str, np.ndarray], as_npz: bool, present: np.ndarray | None = None) -> Response:
+    """Query outputs as a .npz or JSON response (rows where ``present`` is false as null); blocking."""
     if as_npz:
         return Response(encode_npz(outputs), media_type=NPZ_TYPE)
     return _OrjsonResponse({name: _json_ready(array, present) for name, array in outputs.items()})
-
-
-async def respond(request: Request, outputs: dict[str, np.ndarray], present: np.ndarray | None = None) -> Response:
-    """Encode query outputs as JSON (rows where ``present`` is false as null) or, if accepted, .npz.
-
-    Encoding runs off the event loop.
-    """
-    return await run_in_threadpool(_render, outputs, wants_npz(request), present)
