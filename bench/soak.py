@@ -36,7 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lipsdf.service.core.bundle import bundle_to_zip, read_bundle  # noqa: E402
-from serve_process import process_sample, serve  # noqa: E402 - bench/ is the script's directory
+from load import loopback_client  # noqa: E402 - bench/ is the script's directory
+from serve_process import process_sample, serve  # noqa: E402
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
 WARM_UP_S = 60.0
@@ -95,7 +96,7 @@ async def drive(url: str, bundle, mesh: Path, seconds: float, clients: int, samp
 
     async def client_loop(seed):
         rng = np.random.default_rng(seed)
-        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+        async with loopback_client(url, 600) as client:
             while time.monotonic() < stop:
                 choice = rng.random()
                 points = world(rng.uniform(-1.1, 1.1, size=(int(rng.integers(1, 1001)), 3)))
@@ -145,7 +146,7 @@ async def drive(url: str, bundle, mesh: Path, seconds: float, clients: int, samp
                     await recorder.send(client, "scene listing", "GET", "/v1/scenes")
 
     async def fits():
-        async with httpx.AsyncClient(base_url=url, timeout=600) as client:
+        async with loopback_client(url, 600) as client:
             for index in range(2):
                 response = await recorder.send(client, "fit job submission", "POST", "/v1/jobs",
                                                files={"mesh": (mesh.name, mesh.read_bytes(),
