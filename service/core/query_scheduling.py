@@ -2,16 +2,21 @@
 
 With a first-in-first-out pool, a request of 1,000 points that arrives while
 a dozen requests of 250k points are in flight waits behind every chunk they
-have queued (issue 17's mix: 170 ms at the median, 0.5-0.9 s at p99, for a
-request that takes 5-10 ms alone). :class:`SmallFirstExecutor` keeps two
+have queued (issue 17's mix: 160-170 ms at the median for a request that
+takes 2-5 ms alone). :class:`SmallFirstExecutor` keeps two
 queues, one for the chunks of *small* requests (at most ``small_points``
 rows) and one for the rest, each first in, first out, and shares the threads
 between them by stride scheduling on the time their chunks take: while both
 queues hold work, small requests get ``small_share`` of the threads' time and
 large ones the rest; either class takes all of it while the other has none.
-A small request then waits behind at most the chunks already running, and a
-large one keeps at least ``1 - small_share`` of the pool however many small
-requests arrive: nobody starves.
+A small request then waits behind the chunks already running and other small
+requests' chunks, not behind large ones', and a large one keeps at least
+``1 - small_share`` of the pool however many small requests arrive: nobody
+starves. Half each is the default: 0.75 answered the mix's small requests no
+faster (bench/results/load.md, session 17). In the soak, against first in,
+first out on the same machine, small requests' median fell 220 -> 23 ms and
+the 250k-point requests were answered at the same rate, each waiting 2.2x
+longer with about twice as many in flight (bench/results/soak.md).
 
 Ordering by a due time per request (arrival + points / rate, earliest first)
 was tried first and is worse under overload: once large requests have waited
@@ -36,8 +41,8 @@ from concurrent.futures import Executor, Future
 
 # a request of at most this many rows is small: the mix's 1-1000-point queries and 100-ray raycasts
 DEFAULT_SMALL_POINTS = 16_384
-# the threads' time small requests get while large ones also wait
-DEFAULT_SMALL_SHARE = 0.75
+# the threads' time small requests get while large ones also wait (module docstring: why half)
+DEFAULT_SMALL_SHARE = 0.5
 
 _REQUEST_POINTS: contextvars.ContextVar[int | None] = contextvars.ContextVar("lipsdf_request_points", default=None)
 
