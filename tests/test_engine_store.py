@@ -129,3 +129,42 @@ def test_opening_the_store_repairs_what_a_killed_write_left(tmp_path):
         assert sorted(p.name for p in root.iterdir()) == [".d.tmp-11111111", "a", "b"]
         assert store.check_ready() == (True, {})
         np.testing.assert_allclose(store.get_model("a").value([[0.0, 0.0, 0.0]]), [-0.5], atol=1e-6)
+
+
+def test_a_replaced_model_is_never_missing(store, tmp_path, monkeypatch):
+    """Every rename of a replacing install leaves the model's directory in place (the two directories are swapped)."""
+    from lipsdf.service.core import bundle as bundle_module
+
+    destination = tmp_path / "b"
+    real_rename = bundle_module.os.rename
+    seen = []
+
+    def watched_rename(source, target):
+        seen.append(destination.is_dir())
+        real_rename(source, target)
+        seen.append(destination.is_dir())
+
+    monkeypatch.setattr(bundle_module.os, "rename", watched_rename)
+    data = bundle_to_zip(tmp_path / "a")
+    _, created = store.install_zip(data, "b")
+    assert not created and seen and all(seen)
+    assert store.get_model("b").value([[0.0, 0.0, 0.0]])[0] == pytest.approx(-0.5, abs=1e-5)  # a's scale now
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]  # the old bundle removed
+
+
+def test_a_replacing_install_falls_back_to_two_renames_where_it_cannot_swap(store, tmp_path, monkeypatch):
+    from lipsdf.service.core import bundle as bundle_module
+    from lipsdf.service.core.atomic_swap import exchange
+
+    first, second = tmp_path / "x", tmp_path / "y"
+    first.mkdir(), second.mkdir()
+    (first / "name").write_text("x")
+    assert exchange(first, second) and (second / "name").read_text() == "x"
+    with pytest.raises(OSError):
+        exchange(first, tmp_path / "missing")
+    shutil.rmtree(first), shutil.rmtree(second)
+
+    monkeypatch.setattr(bundle_module, "exchange", lambda *paths: False)
+    _, created = store.install_zip(bundle_to_zip(tmp_path / "a"), "b")
+    assert not created and store.get_model("b").value([[0.0, 0.0, 0.0]])[0] == pytest.approx(-0.5, abs=1e-5)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]

@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from .atomic_swap import exchange
 from .errors import storage_guard
 from .kernels import KERNELS
 
@@ -468,12 +469,18 @@ def install_directory(staged: Path, destination: Path) -> None:
     """Move the fully written directory ``staged`` to ``destination`` atomically.
 
     An existing ``destination`` is replaced as a whole: readers see either the
-    old or the new directory, never a mix. ``staged`` must be on the same
-    filesystem (a sibling).
+    old or the new directory, never a mix, and, where the filesystem can swap
+    two directories (:mod:`.atomic_swap`: Linux), never neither. ``staged``
+    must be on the same filesystem (a sibling).
     """
     destination = Path(destination)
     if destination.exists():
         retired = destination.parent / f".{destination.name}.old-{uuid.uuid4().hex[:8]}"
+        if exchange(staged, destination):
+            # ``staged`` holds the old bundle now: named as a retired one, so a crash here leaves what recovery removes
+            os.rename(staged, retired)
+            shutil.rmtree(retired, ignore_errors=True)
+            return
         os.rename(destination, retired)
         try:
             os.rename(staged, destination)
