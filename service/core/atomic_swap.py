@@ -19,8 +19,8 @@ from pathlib import Path
 
 _AT_FDCWD = -100
 _RENAME_EXCHANGE = 2
-# what renameat2 answers where the kernel or the filesystem cannot exchange
-_UNSUPPORTED = {errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP}
+# what renameat2 answers where the kernel or the filesystem cannot exchange (overlayfs: EXDEV for a lower layer)
+_UNSUPPORTED = {errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EXDEV}
 
 
 def _renameat2():
