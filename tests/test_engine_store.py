@@ -131,9 +131,29 @@ def test_opening_the_store_repairs_what_a_killed_write_left(tmp_path):
         np.testing.assert_allclose(store.get_model("a").value([[0.0, 0.0, 0.0]]), [-0.5], atol=1e-6)
 
 
+def _filesystem_swaps(directory):
+    """Whether ``directory``'s filesystem can exchange two directories (checked on two scratch ones, then removed)."""
+    from lipsdf.service.core.atomic_swap import exchange
+
+    first, second = directory / ".swap-x", directory / ".swap-y"
+    first.mkdir(), second.mkdir()
+    (first / "name").write_text("x")
+    try:
+        swapped = exchange(first, second)
+        assert not swapped or (second / "name").read_text() == "x"
+        with pytest.raises(OSError):
+            exchange(first, directory / "missing")
+        return swapped
+    finally:
+        shutil.rmtree(first), shutil.rmtree(second)
+
+
 def test_a_replaced_model_is_never_missing(store, tmp_path, monkeypatch):
     """Every rename of a replacing install leaves the model's directory in place (the two directories are swapped)."""
     from lipsdf.service.core import bundle as bundle_module
+
+    if not _filesystem_swaps(tmp_path):
+        pytest.skip("this filesystem cannot exchange directories: installs use two renames (tested below)")
 
     destination = tmp_path / "b"
     real_rename = bundle_module.os.rename
@@ -154,15 +174,6 @@ def test_a_replaced_model_is_never_missing(store, tmp_path, monkeypatch):
 
 def test_a_replacing_install_falls_back_to_two_renames_where_it_cannot_swap(store, tmp_path, monkeypatch):
     from lipsdf.service.core import bundle as bundle_module
-    from lipsdf.service.core.atomic_swap import exchange
-
-    first, second = tmp_path / "x", tmp_path / "y"
-    first.mkdir(), second.mkdir()
-    (first / "name").write_text("x")
-    assert exchange(first, second) and (second / "name").read_text() == "x"
-    with pytest.raises(OSError):
-        exchange(first, tmp_path / "missing")
-    shutil.rmtree(first), shutil.rmtree(second)
 
     monkeypatch.setattr(bundle_module, "exchange", lambda *paths: False)
     _, created = store.install_zip(bundle_to_zip(tmp_path / "a"), "b")

@@ -42,7 +42,7 @@ def exchange(first: str | os.PathLike, second: str | os.PathLike) -> bool:
     Raises
     ------
     OSError
-      Any other failure (a path missing, another filesystem, permissions).
+      Any other failure (a path missing, permissions).
     """
     if _RENAMEAT2 is None:
         return False
