@@ -398,6 +398,33 @@ def test_detail_closest_points_lie_on_the_surface(bumpy):
     assert (travelled >= np.abs(distance) / model.lipschitz_bound - 1e-6).all()
 
 
+def test_newton_first_projection_skips_the_bound_near_the_surface(tmp_path, executor):
+    """Near the surface the Newton-first projection bounds the gradient on few points, and lands as the reference does."""
+    rng = np.random.default_rng(12)
+    directions = rng.normal(size=(400, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    # within the Newton zone (|F| below the finest sigma, 0.1 normalised here) and outside it
+    near = CENTER + SCALE * directions * (SPHERE_RADIUS + rng.uniform(-0.05, 0.05, size=(400, 1)))
+    far = CENTER + SCALE * directions[:100] * (SPHERE_RADIUS + 0.4)
+    points = np.concatenate([near, far])
+    answers, bounded = {}, {}
+    for newton_first in (False, True):
+        model, oracle = bumpy_model("wendland-c2", tmp_path / str(newton_first), executor, CENTER, SCALE,
+                                    newton_first=newton_first)
+        assert model.detail.finest_sigma > 0.05
+        counted = []
+        bound = model.zero_free_radius
+        model.zero_free_radius = lambda x, *args, **kwargs: counted.append(len(x)) or bound(x, *args, **kwargs)
+        closest, distance, converged = model.closest_point(points, tolerance=1e-6)
+        assert converged.all()
+        assert np.abs(oracle(closest)).max() <= 1.5e-6
+        np.testing.assert_allclose(distance, oracle(points), atol=2e-6)
+        answers[newton_first], bounded[newton_first] = closest, sum(counted)
+    # the far points need certified steps in both; the near ones only in the reference
+    assert bounded[True] >= 100 and bounded[True] < 0.5 * bounded[False]
+    assert np.linalg.norm(answers[True] - answers[False], axis=1).max() <= 0.02 * SCALE
+
+
 def test_certified_free_never_contains_the_model(bumpy):
     """Dense sampling of every certified sphere finds no point with F <= 0."""
     model, oracle = bumpy

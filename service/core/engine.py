@@ -219,6 +219,11 @@ class EngineConfig:
       Run the raycast's steps as compiled loops (:mod:`.ray_march`: the
       same arithmetic, a few calls a step) where every detail lookup is
       grid-indexed; off, as numpy calls (the reference).
+    newton_first : bool
+      Closest point: within the Newton zone try the Newton step first and
+      bound the gradient (the certified step) only where it fails or is not
+      allowed; off, every step bounds the gradient and takes the longer of
+      the two (the reference).
     """
 
     onnx_threads: int = 1
@@ -230,6 +235,7 @@ class EngineConfig:
     chunks_per_request: int = 4
     value_bound: bool = True
     compiled_march: bool = True
+    newton_first: bool = True
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -288,6 +294,7 @@ class SdfModel:
         self._cover_levels = max(1, int(config.cover_levels))
         self._chunks_per_request = max(1, int(config.chunks_per_request))
         self._value_bound = bool(config.value_bound)
+        self._newton_first = bool(config.newton_first)
         self._compiled_march = bool(config.compiled_march) and self.detail.count > 0 and all(
             field.index == "grid" and field.count for field in self.detail.fields)
         self._grid_lookups = None  # GridLookup per detail lookup, for the compiled march, built on first use
@@ -550,7 +557,9 @@ class SdfModel:
         :meth:`zero_free_radius` cannot jump over the surface; within
         ``NEWTON_ZONE_SIGMAS`` sigmas of it a Newton step (length
         ``|F| / |grad F|``, capped at ``NEWTON_MAX_STEP_FACTOR |F|``) is
-        tried instead and undone if it does not reduce ``|F|``.
+        tried first, without the gradient bound a safe step needs
+        (``EngineConfig.newton_first``), and undone if it does not reduce
+        ``|F|``; the next step from that point is then a safe one.
 
         Parameters
         ----------
@@ -601,10 +610,18 @@ class SdfModel:
                 keep = ~stuck
                 idx, xa, fa, ga, norm = idx[keep], xa[keep], fa[keep], ga[keep], norm[keep]
             abs_f = np.abs(fa)
-            safe = self.zero_free_radius(xa, abs_f)
             newton = np.minimum(abs_f / norm, NEWTON_MAX_STEP_FACTOR * abs_f)
-            use_newton = (newton_allowed[idx] & (abs_f <= NEWTON_ZONE_SIGMAS * self.detail.finest_sigma)
-                          & (newton > safe))
+            in_zone = newton_allowed[idx] & (abs_f <= NEWTON_ZONE_SIGMAS * self.detail.finest_sigma)
+            if self._newton_first:
+                # a Newton step that lowers |F| is kept whatever the certified radius, so near the surface the
+                # gradient bound (a pass as costly as the field) is needed only where Newton is not allowed
+                use_newton = in_zone
+                safe = np.zeros(len(idx))
+                if not in_zone.all():
+                    safe[~in_zone] = self.zero_free_radius(xa[~in_zone], abs_f[~in_zone])
+            else:
+                safe = self.zero_free_radius(xa, abs_f)
+                use_newton = in_zone & (newton > safe)
             step = np.where(use_newton, newton, safe)
             x_new = xa - (np.sign(fa) * step / norm)[:, None] * ga
             f_new, g_new = self.field(x_new, gradient=True)
