@@ -429,6 +429,44 @@ def test_refinement_target_adds_rounds_until_met_or_the_cap(torus_fit):
     np.testing.assert_allclose(met.weights, plain.weights, rtol=1e-3, atol=1e-4 * np.abs(plain.weights).max())
 
 
+def test_a_neighbour_budget_fits_the_finest_level_again_with_a_smaller_support(torus_fit):
+    from lipsdf.worker.fit import _onnx_field, fit_detail_field
+
+    mesh, bundle, _ = torus_fit
+    network = _onnx_field(onnx_session(bundle.network, threads=2))
+    surface = random_surface_points(mesh, 20000, seed=23)
+    # refinement to 1.5x the centres under a support sized for the uniform ones: more neighbours a centre
+    base = TINY.replace(refine_rounds=1, refine_fraction=0.25, refine_target=1e-12, refine_cap=1.5,
+                        kernel="wendland-c2", min_support_spacing=5.0)
+    plain = fit_detail_field(mesh, network, base, np.random.default_rng(0), Reporter())
+    budget = 0.7 * plain.mean_neighbours
+    budgeted = fit_detail_field(mesh, network, base.replace(neighbour_budget=budget), np.random.default_rng(0),
+                                Reporter())
+    assert plain.neighbour_budget is None
+    record = budgeted.neighbour_budget
+    assert record["kept"] == "second pass" and record["first_pass"]["mean_neighbours"] == plain.mean_neighbours
+    assert 3.5 <= record["min_support_spacing"] < 5.0
+    assert budgeted.sigma < 0.9 * plain.sigma
+    assert budgeted.mean_neighbours <= 1.2 * budget
+    assert budgeted.solve.relative_residual <= TINY.solver_tolerance
+
+    def F(fit, points):
+        values, gradients = network(points)
+        detail = DetailField(fit.centers, fit.weights, fit.sigma, "wendland-c2")
+        d_values, d_gradients = detail.evaluate(points, gradient=True)
+        return values + d_values, gradients + d_gradients
+
+    assert np.abs(F(budgeted, budgeted.centers)[0]).max() < 2e-5
+    assert np.abs(F(budgeted, surface)[0]).mean() <= 1.5 * np.abs(F(plain, surface)[0]).mean()
+    rng = np.random.default_rng(5)
+    near = surface + rng.normal(0, budgeted.sigma, size=surface.shape)
+    assert np.linalg.norm(F(budgeted, near)[1], axis=1).max() <= budgeted.lipschitz_bound
+    # within the budget already: the first pass is kept, and says so
+    kept = fit_detail_field(mesh, network, base.replace(neighbour_budget=2.0 * plain.mean_neighbours),
+                            np.random.default_rng(0), Reporter())
+    assert kept.neighbour_budget is None and kept.sigma == plain.sigma
+
+
 @pytest.mark.parametrize("changes", [{"refine_target": -1.0}, {"refine_target": float("nan")},
                                      {"refine_cap": 0.5}, {"refine_cap": True}])
 def test_refinement_target_options_are_validated(changes):

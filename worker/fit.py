@@ -14,6 +14,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -103,6 +104,11 @@ NETWORK_CHECK_SAMPLES = 20_000
 # Rows per onnxruntime call in the worker: the activations of 4096 rows stay
 # in cache (200k points with gradients: 1.18 s, against 1.90 s in 65536-row calls).
 FIELD_CHUNK_POINTS = 4096
+# Neighbour budget: a second pass only when the first exceeds the budget by more than this factor...
+BUDGET_SLACK = 1.05
+# ...and its spacing floor never below this many median spacings (Wendland C2 reproduces a constant to 0.8% at 5,
+# less well below; where the refinement rounds did not add centres the support then spans fewer of them).
+BUDGET_MIN_SPACINGS = 3.5
 # Relative residual of the solves between refinement rounds (the last one is
 # solved to solver_tolerance): they only rank candidates, and at 1e-4 the
 # weights' error moves |F| by ~1e-7, far below the ~1e-5 being ranked.
@@ -222,8 +228,12 @@ def _support_radius(spacing: float, distances: np.ndarray, config: FitConfig) ->
     from_distance = config.support_scale * float(distances.max())
     from_spacing = config.min_support_spacing * spacing
     if from_spacing > from_distance:
-        return from_spacing, f"{config.min_support_spacing} x median centre spacing"
+        return from_spacing, _spacing_rule(config.min_support_spacing)
     return from_distance, f"{config.support_scale} x max centre distance to f=0"
+
+
+def _spacing_rule(spacings: float) -> str:
+    return f"{spacings:.4g} x median centre spacing"
 
 
 def _choose_kernel(spacing: float, sigma: float, config: FitConfig) -> tuple[str, str]:
@@ -273,6 +283,7 @@ class DetailFit:
     # their counts split centers/weights/targets in order. One class of radius sigma without local supports.
     fine_classes: list = field(default_factory=list)
     local_supports: dict | None = None  # how the classes were chosen and solved, if they were tried
+    neighbour_budget: dict | None = None  # the first pass's neighbours and the pass kept, under a neighbour budget
 
     @property
     def lipschitz_bound_fine(self) -> float:
@@ -588,6 +599,14 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                      rng: np.random.Generator, reporter: Reporter) -> DetailFit:
     """Place centres, project them onto f's zero set, choose sigma, solve (and prune) the weights, bound K.
 
+    With ``config.neighbour_budget``, a finest level whose centres hold more
+    neighbours than that (the refinement rounds add centres under a support
+    sized for the uniform ones) is fitted again with the spacing floor scaled
+    by sqrt(budget / neighbours), down to ``BUDGET_MIN_SPACINGS``: a query
+    near the surface then sums about that many terms. The second pass keeps
+    every rule of the first (the distance rule, coarse levels for the centres
+    its smaller support cannot reach).
+
     Parameters
     ----------
     network_field : callable
@@ -600,6 +619,28 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     detail.SolverError
       Conjugate gradients did not converge.
     """
+    first = _fit_detail_pass(mesh, network_field, config, rng, reporter)
+    budget = config.neighbour_budget
+    if budget <= 0.0 or first.fine_classes or first.mean_neighbours <= budget * BUDGET_SLACK:
+        return first
+    spacings = max(BUDGET_MIN_SPACINGS, config.min_support_spacing * math.sqrt(budget / first.mean_neighbours))
+    record = {"budget": budget, "first_pass": {
+        "mean_neighbours": first.mean_neighbours, "sigma_normalised": first.sigma, "centres": int(len(first.weights)),
+        "coarse_levels": len(first.coarse_levels), "min_support_spacing": config.min_support_spacing}}
+    if spacings >= config.min_support_spacing or first.sigma_rule != _spacing_rule(config.min_support_spacing):
+        record["kept"] = "first pass: its sigma is not set by the spacing floor, or the floor is at its minimum"
+        return dataclasses.replace(first, neighbour_budget=record)
+    reporter.update("detail", 0.0, f"{first.mean_neighbours:.0f} neighbours a centre over the budget {budget:g}: "
+                                   f"fitting again at {spacings:.2f} spacings")
+    second = _fit_detail_pass(mesh, network_field, config.replace(min_support_spacing=spacings), rng, reporter)
+    record["kept"] = "second pass"
+    record["min_support_spacing"] = spacings
+    return dataclasses.replace(second, neighbour_budget=record)
+
+
+def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
+                     rng: np.random.Generator, reporter: Reporter) -> DetailFit:
+    """One pass of :func:`fit_detail_field` (same parameters and errors), under ``config`` as it is."""
     tm = mesh.trimesh
     region = None
     if config.region_box is not None:
@@ -1083,6 +1124,7 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             },
             "coarse_levels": [level.record for level in detail_result.coarse_levels],
             "local_supports": detail_result.local_supports,
+            "neighbour_budget": detail_result.neighbour_budget,
             "solver": {"method": "conjugate gradients", "iterations": solve.iterations,
                        "total_iterations": detail_result.total_iterations,
                        "relative_residual": solve.relative_residual, "tolerance": config.solver_tolerance,

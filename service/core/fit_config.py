@@ -49,6 +49,7 @@ class FitConfig:
     coarse_levels: int = 0  # up to this many coarser levels under the finest, only where centres are too far from f = 0 for it (0 = the paper's one sigma)
     coarse_level_ratio: float = 0.0  # each coarse level but the last corrects only the centres within this factor of the farthest one's distance, so a smaller sigma serves the rest (0 = every far centre in the first level)
     fine_neighbours: float = 0.0  # finest level: supports shrink, in classes, where a centre's support holds more than about this many centres (0 = one sigma)
+    neighbour_budget: float = 0.0  # finest level: fitted again with a smaller spacing floor (one sigma still) when its centres hold more than this many neighbours each (0 = off)
     prune: float = 0.0  # drop centres with |w| below this, then isolated ones, and re-solve (0 = off)
     region_box: tuple[float, float, float, float, float, float] | None = None  # partial field, world units
     solver_tolerance: float = 1e-6  # relative residual of conjugate gradients
@@ -122,6 +123,9 @@ class FitConfig:
         if not (isinstance(self.fine_neighbours, (int, float)) and not isinstance(self.fine_neighbours, bool)
                 and (self.fine_neighbours == 0.0 or 8.0 <= self.fine_neighbours <= 1000.0)):
             raise ValueError(f"fine_neighbours must be 0 or a number in [8, 1000], got {self.fine_neighbours!r}")
+        if not (isinstance(self.neighbour_budget, (int, float)) and not isinstance(self.neighbour_budget, bool)
+                and (self.neighbour_budget == 0.0 or 8.0 <= self.neighbour_budget <= 1000.0)):
+            raise ValueError(f"neighbour_budget must be 0 or a number in [8, 1000], got {self.neighbour_budget!r}")
         if not (isinstance(self.refine_fraction, (int, float)) and 0.0 <= self.refine_fraction < 1.0):
             raise ValueError("refine_fraction must be in [0, 1)")
         if not (isinstance(self.refine_target, (int, float)) and not isinstance(self.refine_target, bool)
@@ -239,7 +243,7 @@ USER_OPTIONS = {
     "network_fallback": list, "network_fallback_above": float,
     "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "surface_weight": float, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "neighbour_budget": float, "surface_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
