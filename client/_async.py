@@ -238,7 +238,7 @@ class AsyncClient(BaseClient):
         **options
           ``lipsdf fit`` options: preset, centers, epochs, kernel,
           support_scale, prune, refine_rounds, refine_target, refine_cap, zero_set_rounds, coarse_levels, coarse_level_ratio,
-          fine_neighbours, solver_regularisation,
+          fine_neighbours, neighbour_budget, solver_regularisation,
           detail_encoding,
           region_box, seed (validated by the server).
         """

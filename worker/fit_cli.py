@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fine-neighbours", type=float,
                         help="finest level: supports shrink, in classes, where a centre's support holds more than "
                              "about this many centres (e.g. 52; 0 = one sigma, the presets')")
+    parser.add_argument("--neighbour-budget", type=float,
+                        help="finest level: fitted again with a smaller support (one sigma still) when the "
+                             "refinement rounds leave its centres more than this many neighbours each (0 = off)")
     parser.add_argument("--surface-weight", type=float,
                         help="weight (x the hinge weight) of mean |f| on the mesh's separating surface in the "
                              "training loss: pulls f's zero set onto the mesh (0 = off, the presets' value)")
