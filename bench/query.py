@@ -227,6 +227,8 @@ def main(argv=None) -> int:
     without_cover = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, zero_set_cover=False))
     # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
     numpy_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, compiled_march=False))
+    # the closest point's reference steps (every step bounds the gradient), against the Newton-first steps of `model`
+    bounded_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, newton_first=False))
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     Tensor = o3d.core.Tensor
     o3d_threads = args.threads  # Open3D uses all cores it is given; the machine has args.threads
@@ -267,9 +269,13 @@ def main(argv=None) -> int:
     (closest, _, converged), t_cp = timed(model.closest_point, queries)
     o3d_closest, t_o3d_cp = timed(scene.compute_closest_points, Tensor(queries.astype(np.float32)))
     mesh_gap = np.abs(scene.compute_distance(Tensor(closest.astype(np.float32))).numpy()) / bundle.scale
+    bounded_steps.closest_point(near[:2000])
+    (closest_ref, _, converged_ref), t_cp_ref = timed(bounded_steps.closest_point, queries)
+    ref_gap = np.abs(scene.compute_distance(Tensor(closest_ref.astype(np.float32))).numpy()) / bundle.scale
     report["closest"] = dict(ours=rate(len(queries), t_cp), o3d=rate(len(queries), t_o3d_cp),
                              within=np.mean(mesh_gap <= 1e-3), converged=np.mean(converged),
-                             gap_p99=np.percentile(mesh_gap, 99))
+                             gap_p99=np.percentile(mesh_gap, 99), bounded_steps=rate(len(queries), t_cp_ref),
+                             bounded_within=np.mean(ref_gap <= 1e-3), bounded_converged=np.mean(converged_ref))
 
     # rays: from a sphere around the box towards uniform points inside it
     center, radius = (lo + hi) / 2, 0.75 * np.linalg.norm(hi - lo)
@@ -419,6 +425,8 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{http_cell('v2_gradient', n['gradient'])}, {ratio(http.get('v2_gradient', 0), http.get('gradient', 1))} of /v1 | - | - |",
         f"| closest point | near surface | {cp['ours']:.3f} | {http_cell('closest', cp['ours'])} | {cp['o3d']:.3f} | "
         f"{ratio(cp['ours'], cp['o3d'])} |",
+        f"| closest point, every step bounded (reference) | same points | {cp['bounded_steps']:.3f} | - | - | "
+        f"Newton first: {ratio(cp['ours'], cp['bounded_steps'])}; {cp['bounded_within']:.2%} within 1e-3 |",
         f"| raycast | from a sphere around the box | {ray['ours'] / 1e3:.1f} k/s | "
         + (f"{http['raycast'] / 1e3:.1f} k/s ({http['raycast'] / ray['ours']:.0%})" if "raycast" in http else "-")
         + f" | {ray['o3d'] / 1e3:.1f} k/s | {ratio(ray['ours'], ray['o3d'])} |",

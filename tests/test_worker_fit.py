@@ -445,7 +445,7 @@ def test_a_neighbour_budget_fits_the_finest_level_again_with_a_smaller_support(t
     assert plain.neighbour_budget is None
     record = budgeted.neighbour_budget
     assert record["kept"] == "second pass" and record["first_pass"]["mean_neighbours"] == plain.mean_neighbours
-    assert 3.5 <= record["min_support_spacing"] < 5.0
+    assert 4.0 <= record["min_support_spacing"] < 5.0
     assert budgeted.sigma < 0.9 * plain.sigma
     assert budgeted.mean_neighbours <= 1.2 * budget
     assert budgeted.solve.relative_residual <= TINY.solver_tolerance

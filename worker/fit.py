@@ -106,9 +106,11 @@ NETWORK_CHECK_SAMPLES = 20_000
 FIELD_CHUNK_POINTS = 4096
 # Neighbour budget: a second pass only when the first exceeds the budget by more than this factor...
 BUDGET_SLACK = 1.05
-# ...and its spacing floor never below this many median spacings (Wendland C2 reproduces a constant to 0.8% at 5,
-# less well below; where the refinement rounds did not add centres the support then spans fewer of them).
-BUDGET_MIN_SPACINGS = 3.5
+# ...and its spacing floor never below this many median spacings (where the refinement rounds added no centres
+# the support spans fewer of them, and the interpolant ripples more between them): on the ogre 4 spacings left
+# mean |F| as it was (3.0e-5) and cut K 771 -> 444, 3.5 gave no fewer neighbours (the coarse levels grew) and its
+# zero set's p99 where meaningful 0.63e-3 -> 1.3e-3 (bench/results/fit.md, session 18).
+BUDGET_MIN_SPACINGS = 4.0
 # Relative residual of the solves between refinement rounds (the last one is
 # solved to solver_tolerance): they only rank candidates, and at 1e-4 the
 # weights' error moves |F| by ~1e-7, far below the ~1e-5 being ranked.
