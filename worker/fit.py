@@ -286,6 +286,7 @@ class DetailFit:
     fine_classes: list = field(default_factory=list)
     local_supports: dict | None = None  # how the classes were chosen and solved, if they were tried
     neighbour_budget: dict | None = None  # the first pass's neighbours and the pass kept, under a neighbour budget
+    placed_centers: np.ndarray | None = None  # (M, 3) the uniform centres as placed, before thinning and refinement
 
     @property
     def lipschitz_bound_fine(self) -> float:
@@ -607,7 +608,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     by sqrt(budget / neighbours), down to ``BUDGET_MIN_SPACINGS``: a query
     near the surface then sums about that many terms. The second pass keeps
     every rule of the first (the distance rule, coarse levels for the centres
-    its smaller support cannot reach).
+    its smaller support cannot reach) and reuses its uniform centres and their
+    projection onto f's zero set.
 
     Parameters
     ----------
@@ -634,29 +636,40 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
         return dataclasses.replace(first, neighbour_budget=record)
     reporter.update("detail", 0.0, f"{first.mean_neighbours:.0f} neighbours a centre over the budget {budget:g}: "
                                    f"fitting again at {spacings:.2f} spacings")
-    second = _fit_detail_pass(mesh, network_field, config.replace(min_support_spacing=spacings), rng, reporter)
+    # the uniform centres and their projection onto f's zero set do not depend on the support: reused
+    second = _fit_detail_pass(mesh, network_field, config.replace(min_support_spacing=spacings), rng, reporter,
+                              placed=(first.placed_centers, first.projection))
     record["kept"] = "second pass"
     record["min_support_spacing"] = spacings
     return dataclasses.replace(second, neighbour_budget=record)
 
 
 def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFunction, config: FitConfig,
-                     rng: np.random.Generator, reporter: Reporter) -> DetailFit:
-    """One pass of :func:`fit_detail_field` (same parameters and errors), under ``config`` as it is."""
+                     rng: np.random.Generator, reporter: Reporter,
+                     placed: tuple[np.ndarray, detail_fit.Projection] | None = None) -> DetailFit:
+    """One pass of :func:`fit_detail_field` (same parameters and errors), under ``config`` as it is.
+
+    ``placed``: the uniform centres and their projection onto f's zero set from an earlier pass (they do not
+    depend on the support), reused instead of placed and projected again.
+    """
     tm = mesh.trimesh
     region = None
     if config.region_box is not None:
         box = np.asarray(config.region_box, dtype=np.float64)
         region = ((box[:3] - mesh.center) / mesh.scale, (box[3:] - mesh.center) / mesh.scale)
     refining = config.refine_rounds > 0 and config.refine_fraction > 0.0
-    uniform_count = int(round(config.centers * (1.0 - config.refine_fraction))) if refining else config.centers
-    reporter.update("detail", 0.0, f"placing {uniform_count} centres")
-    centers = blue_noise_centers(tm, uniform_count, rng, region=region, oversampling=4 if config.blue_noise else 1)
-    if len(centers) < 2:
-        raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
-    projection = detail_fit.project_to_zero_set(
-        network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
-        on_step=lambda fraction, message: reporter.update("detail", 0.2 * fraction, f"projection: {message}"))
+    if placed is None:
+        uniform_count = int(round(config.centers * (1.0 - config.refine_fraction))) if refining else config.centers
+        reporter.update("detail", 0.0, f"placing {uniform_count} centres")
+        centers = blue_noise_centers(tm, uniform_count, rng, region=region,
+                                     oversampling=4 if config.blue_noise else 1)
+        if len(centers) < 2:
+            raise FitError("the region box holds (almost) no surface: no detail centres could be placed")
+        projection = detail_fit.project_to_zero_set(
+            network_field, centers, tolerance=config.solver_tolerance, max_steps=config.projection_steps,
+            on_step=lambda fraction, message: reporter.update("detail", 0.2 * fraction, f"projection: {message}"))
+    else:
+        centers, projection = placed
     spacing = _median_spacing(centers)
     # centres too far from f's zero set for the finest support get coarse levels first; the finest
     # level is then fitted on the residual field they leave, f + d_coarse
@@ -889,7 +902,8 @@ def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                      pruning=pruning, thinned=thinned, refinement=refinement, zero_set_refinement=zero_set,
                      slope_anchors=slope,
                      total_iterations=total_iterations, coarse_levels=coarse.levels,
-                     fine_distances=distances, fine_classes=fine_classes, local_supports=supports_record)
+                     fine_distances=distances, fine_classes=fine_classes, local_supports=supports_record,
+                     placed_centers=placed_centers)
 
 
 def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np.ndarray | None,
