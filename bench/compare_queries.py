@@ -6,7 +6,8 @@ For a change to the fit (e.g. local supports) measured on its query cost: each b
 service's engine (all cores), warmed (numba, onnxruntime, its zero-set cover built before timing), then timed
 on near-surface value and gradient (surface samples + N(0, 0.01^2) normalised), raycasts (from a sphere
 around the box to uniform points in it) and clearance on the robotics mix (half uniform in the padded box,
-half surface samples + N(0, 0.02^2), radii uniform in [0.01, 0.05] normalised); best of two runs each.
+half surface samples + N(0, 0.02^2), radii uniform in [0.01, 0.05] normalised); the bundles interleaved,
+query by query, for `--rounds` rounds, and the best of them kept.
 Prints a markdown table with each bundle's rates and their ratio to the first bundle's, and what the
 certificates achieve: the share of the mix's spheres that clearance certifies free, and the cover's possibly
 crossed leaves (the band around the surface where raycasts march).
@@ -39,6 +40,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rays", type=int, default=50_000)
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the best of them is kept")
     args = parser.parse_args(argv)
 
     mesh = trimesh.load(args.mesh, force="mesh", process=False)
@@ -62,21 +64,32 @@ def main(argv=None) -> int:
     spheres = np.column_stack([mix, rng.uniform(0.01, 0.05, size=len(mix)) * scale])
 
     executor = ThreadPoolExecutor(args.threads)
-    rows = []
-    for path, bundle in zip(args.bundles, bundles):
+    models = []
+    for bundle in bundles:
         model = SdfModel(bundle, executor, EngineConfig())
         model.gradient(near[:20_000])
         model.raycast(origins[:200], units[:200])
+        models.append(model)
+    queries = {"value": (lambda m: m.value(near), len(near) / 1e6),
+               "gradient": (lambda m: m.gradient(near), len(near) / 1e6),
+               "raycast": (lambda m: m.raycast(origins, units), len(origins) / 1e3),
+               "clearance": (lambda m: m.clearance(spheres), len(spheres) / 1e6)}
+    # interleaved: each round times every query on every bundle in turn, so the machine's drift
+    # falls on all of them alike; the best of the rounds is kept
+    best = [{name: float("inf") for name in queries} for _ in models]
+    for _ in range(args.rounds):
+        for name, (query, _) in queries.items():
+            for number, model in enumerate(models):
+                _, seconds = timed(query, model)
+                best[number][name] = min(best[number][name], seconds)
+    rows = []
+    for path, bundle, model, times in zip(args.bundles, bundles, models, best):
         cover = model.zero_set_cover().describe()
-        _, t_value = timed(model.value, near, repeat=2)
-        _, t_gradient = timed(model.gradient, near, repeat=2)
-        _, t_ray = timed(model.raycast, origins, units, repeat=2)
-        (_, certified), t_clearance = timed(model.clearance, spheres, repeat=2)
+        _, certified = model.clearance(spheres)
         neighbours = float(model.detail.neighbour_count((near - bundle.center) / bundle.scale).mean())
         rows.append({"bundle": path.name if path.name != path.parent.name else str(path),
                      "path": str(path), "neighbours": neighbours, "K": bundle.lipschitz_bound,
-                     "value": len(near) / t_value / 1e6, "gradient": len(near) / t_gradient / 1e6,
-                     "raycast": len(origins) / t_ray / 1e3, "clearance": len(spheres) / t_clearance / 1e6,
+                     **{name: size / times[name] for name, (_, size) in queries.items()},
                      "certified": float(np.mean(certified)), "crossed_leaves": cover["crossed_leaves"]})
         print(rows[-1], flush=True)
     base = rows[0]
