@@ -214,8 +214,9 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
 # 12-76 s longer (bench/results/local-supports.md).
 # A neighbour budget (neighbour_budget 60: the finest level fitted again at up to 4 spacings when the refinement
 # rounds left more neighbours) cut beast's neighbours near the surface 90 -> 65 and the ogre's 143 -> 116 and K
-# by a third, at accuracy within a few percent, but its queries ran no faster (beast's clearance 0.75x, the
-# ogre's raycasts 0.90x) for a detail stage run twice (bench/results/fit.md, session 18): an option.
+# by a third, at accuracy within a few percent (the bunny 77 -> 58, its queries 1.03-1.16x), but where coarse
+# levels hold many of the neighbours the queries ran 0.8-1.3x by query and run, for a detail stage run twice
+# (bench/results/fit.md, session 18): an option.
 # Previews: a quarter of the training steps and a fixed 30k centres, no refinement target; a 10 x 64 network
 # and one zero-set round with anchors. Against session 10's fast (10 x 128, no zero-set round) on every shared
 # mesh, same run: 44-65 s instead of 73-88 s, bundles 0.43 MB instead of 0.91 MB, mean |F| within -10%..+20%,
