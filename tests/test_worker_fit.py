@@ -440,8 +440,11 @@ def test_a_neighbour_budget_fits_the_finest_level_again_with_a_smaller_support(t
                         kernel="wendland-c2", min_support_spacing=5.0)
     plain = fit_detail_field(mesh, network, base, np.random.default_rng(0), Reporter())
     budget = 0.7 * plain.mean_neighbours
+    fractions = []
     budgeted = fit_detail_field(mesh, network, base.replace(neighbour_budget=budget), np.random.default_rng(0),
-                                Reporter())
+                                Reporter(lambda stage, fraction, overall, message: fractions.append(fraction)))
+    # two passes, each half of the stage: the stage's fraction never goes back
+    assert fractions == sorted(fractions) and fractions[0] < 0.5 < fractions[-1] <= 1.0
     assert plain.neighbour_budget is None
     record = budgeted.neighbour_budget
     assert record["kept"] == "second pass" and record["first_pass"]["mean_neighbours"] == plain.mean_neighbours

@@ -8,13 +8,13 @@ the very end, so a failed or cancelled fit leaves nothing behind.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import math
 import os
 import time
 from collections.abc import Callable
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,6 +147,19 @@ class Reporter:
 
     def stopping(self) -> bool:
         return bool(self._should_stop and self._should_stop())
+
+
+class _PassReporter:
+    """One pass of a stage that may run twice: its fractions map into [start, start + share] of the stage."""
+
+    def __init__(self, inner: Reporter, start: float, share: float, label: str = "") -> None:
+        self._inner, self._start, self._share, self._label = inner, start, share, label
+
+    def update(self, stage: str, fraction: float, message: str = "") -> None:
+        self._inner.update(stage, self._start + self._share * min(max(fraction, 0.0), 1.0), self._label + message)
+
+    def stopping(self) -> bool:
+        return self._inner.stopping()
 
 
 @dataclass(frozen=True)
@@ -623,8 +636,10 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     detail.SolverError
       Conjugate gradients did not converge.
     """
-    first = _fit_detail_pass(mesh, network_field, config, rng, reporter)
     budget = config.neighbour_budget
+    # under a budget the stage may run twice: each pass reports half of it, so its fraction never goes back
+    first = _fit_detail_pass(mesh, network_field, config, rng,
+                             _PassReporter(reporter, 0.0, 0.5) if budget > 0.0 else reporter)
     if budget <= 0.0 or first.fine_classes or first.mean_neighbours <= budget * BUDGET_SLACK:
         return first
     spacings = max(BUDGET_MIN_SPACINGS, config.min_support_spacing * math.sqrt(budget / first.mean_neighbours))
@@ -634,10 +649,11 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     if spacings >= config.min_support_spacing or first.sigma_rule != _spacing_rule(config.min_support_spacing):
         record["kept"] = "first pass: its sigma is not set by the spacing floor, or the floor is at its minimum"
         return dataclasses.replace(first, neighbour_budget=record)
-    reporter.update("detail", 0.0, f"{first.mean_neighbours:.0f} neighbours a centre over the budget {budget:g}: "
+    reporter.update("detail", 0.5, f"{first.mean_neighbours:.0f} neighbours a centre over the budget {budget:g}: "
                                    f"fitting again at {spacings:.2f} spacings")
     # the uniform centres and their projection onto f's zero set do not depend on the support: reused
-    second = _fit_detail_pass(mesh, network_field, config.replace(min_support_spacing=spacings), rng, reporter,
+    second = _fit_detail_pass(mesh, network_field, config.replace(min_support_spacing=spacings), rng,
+                              _PassReporter(reporter, 0.5, 0.5, "second pass: "),
                               placed=(first.placed_centers, first.projection))
     record["kept"] = "second pass"
     record["min_support_spacing"] = spacings
