@@ -403,7 +403,7 @@ def test_newton_first_projection_skips_the_bound_near_the_surface(tmp_path, exec
     rng = np.random.default_rng(12)
     directions = rng.normal(size=(400, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    # within the Newton zone (|F| below the finest sigma, 0.1 normalised here) and outside it
+    # within the Newton zone (|F| below the finest sigma, 0.15 normalised here) and outside it
     near = CENTER + SCALE * directions * (SPHERE_RADIUS + rng.uniform(-0.05, 0.05, size=(400, 1)))
     far = CENTER + SCALE * directions[:100] * (SPHERE_RADIUS + 0.4)
     points = np.concatenate([near, far])
