@@ -243,19 +243,25 @@ def test_a_bundle_with_local_supports_answers_what_the_fit_computed(tmp_path, mo
         assert model.detail.finest_sigma == pytest.approx(min(level["sigma_normalised"] for level in fine))
 
 
+# the finest level's two neighbour options: local supports (classes) and the neighbour budget (a second pass)
+NEIGHBOUR_OPTIONS = ("fine_neighbours", "neighbour_budget")
+
+
+@pytest.mark.parametrize("option", NEIGHBOUR_OPTIONS)
 @pytest.mark.parametrize("value", [5.0, -1.0, True, "58", float("nan"), 2000.0])
-def test_fine_neighbours_is_validated(value):
+def test_neighbour_options_are_validated(option, value):
     from lipsdf.service.core.fit_config import config_from_options
 
-    with pytest.raises(ValueError, match="fine_neighbours"):
-        config_from_options({"fine_neighbours": value})
+    with pytest.raises(ValueError, match=option):
+        config_from_options({option: value})
 
 
-def test_fine_neighbours_is_an_option_of_the_cli_and_of_fit_jobs():
+@pytest.mark.parametrize("option", NEIGHBOUR_OPTIONS)
+def test_neighbour_options_are_options_of_the_cli_and_of_fit_jobs(option):
     from lipsdf.service.core.fit_config import config_from_options
     from lipsdf.worker.fit_cli import build_parser, config_from_args
 
-    assert config_from_options({"fine_neighbours": 40}).fine_neighbours == 40.0
-    assert config_from_options({"fine_neighbours": 0}).fine_neighbours == 0.0
-    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--fine-neighbours", "45"])
-    assert config_from_args(args).fine_neighbours == 45.0
+    assert getattr(config_from_options({option: 40}), option) == 40.0
+    assert getattr(config_from_options({option: 0}), option) == 0.0
+    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--" + option.replace("_", "-"), "45"])
+    assert getattr(config_from_args(args), option) == 45.0

@@ -470,24 +470,6 @@ def test_a_neighbour_budget_fits_the_finest_level_again_with_a_smaller_support(t
     assert kept.neighbour_budget is None and kept.sigma == plain.sigma
 
 
-@pytest.mark.parametrize("value", [5.0, -1.0, True, "60", float("nan"), 2000.0])
-def test_neighbour_budget_is_validated(value):
-    from lipsdf.service.core.fit_config import config_from_options
-
-    with pytest.raises(ValueError, match="neighbour_budget"):
-        config_from_options({"neighbour_budget": value})
-
-
-def test_neighbour_budget_is_an_option_of_the_cli_and_of_fit_jobs():
-    from lipsdf.service.core.fit_config import config_from_options
-    from lipsdf.worker.fit_cli import build_parser, config_from_args
-
-    assert config_from_options({"neighbour_budget": 60}).neighbour_budget == 60.0
-    assert config_from_options({"neighbour_budget": 0}).neighbour_budget == 0.0
-    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--neighbour-budget", "55"])
-    assert config_from_args(args).neighbour_budget == 55.0
-
-
 @pytest.mark.parametrize("changes", [{"refine_target": -1.0}, {"refine_target": float("nan")},
                                      {"refine_cap": 0.5}, {"refine_cap": True}])
 def test_refinement_target_options_are_validated(changes):

@@ -243,12 +243,8 @@ def _support_radius(spacing: float, distances: np.ndarray, config: FitConfig) ->
     from_distance = config.support_scale * float(distances.max())
     from_spacing = config.min_support_spacing * spacing
     if from_spacing > from_distance:
-        return from_spacing, _spacing_rule(config.min_support_spacing)
+        return from_spacing, f"{config.min_support_spacing:.4g} x median centre spacing"
     return from_distance, f"{config.support_scale} x max centre distance to f=0"
-
-
-def _spacing_rule(spacings: float) -> str:
-    return f"{spacings:.4g} x median centre spacing"
 
 
 def _choose_kernel(spacing: float, sigma: float, config: FitConfig) -> tuple[str, str]:
@@ -646,7 +642,8 @@ def fit_detail_field(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     record = {"budget": budget, "first_pass": {
         "mean_neighbours": first.mean_neighbours, "sigma_normalised": first.sigma, "centres": int(len(first.weights)),
         "coarse_levels": len(first.coarse_levels), "min_support_spacing": config.min_support_spacing}}
-    if spacings >= config.min_support_spacing or first.sigma_rule != _spacing_rule(config.min_support_spacing):
+    set_by_distance = first.sigma <= config.support_scale * float(first.fine_distances.max())
+    if spacings >= config.min_support_spacing or set_by_distance:
         record["kept"] = "first pass: its sigma is not set by the spacing floor, or the floor is at its minimum"
         return dataclasses.replace(first, neighbour_budget=record)
     reporter.update("detail", 0.5, f"{first.mean_neighbours:.0f} neighbours a centre over the budget {budget:g}: "
