@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import os
 import shutil
 import sys
@@ -49,6 +50,8 @@ from lipsdf.service.core.engine import EngineConfig, SdfModel, build_value_only_
 # Certified-free spheres checked against the model itself, and the points sampled in each (its centre first).
 CERTIFICATE_CHECKS = 20_000
 CERTIFICATE_SAMPLES = 32
+# The closest point's three kinds of steps are timed interleaved, this many rounds, best kept.
+CLOSEST_POINT_ROUNDS = 3
 
 
 def timed(function, *args, repeat: int = 1, **kwargs):
@@ -227,8 +230,10 @@ def main(argv=None) -> int:
     without_cover = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, zero_set_cover=False))
     # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
     numpy_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, compiled_march=False))
-    # the closest point's reference steps (every step bounds the gradient), against the Newton-first steps of `model`
-    bounded_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, newton_first=False))
+    # the closest point's other steps near the surface, against the secant steps of `model`: Newton steps that
+    # evaluate the gradient each time, and the reference where every step bounds the gradient
+    projections = {steps: SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, projection_steps=steps))
+                   for steps in ("newton", "bounded")}
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     Tensor = o3d.core.Tensor
     o3d_threads = args.threads  # Open3D uses all cores it is given; the machine has args.threads
@@ -266,16 +271,25 @@ def main(argv=None) -> int:
 
     # closest points
     queries = near[:args.closest_points]
-    (closest, _, converged), t_cp = timed(model.closest_point, queries)
     o3d_closest, t_o3d_cp = timed(scene.compute_closest_points, Tensor(queries.astype(np.float32)))
-    mesh_gap = np.abs(scene.compute_distance(Tensor(closest.astype(np.float32))).numpy()) / bundle.scale
-    bounded_steps.closest_point(near[:2000])
-    (closest_ref, _, converged_ref), t_cp_ref = timed(bounded_steps.closest_point, queries)
-    ref_gap = np.abs(scene.compute_distance(Tensor(closest_ref.astype(np.float32))).numpy()) / bundle.scale
-    report["closest"] = dict(ours=rate(len(queries), t_cp), o3d=rate(len(queries), t_o3d_cp),
+    # the three kinds of steps interleaved, best of CLOSEST_POINT_ROUNDS (this machine's rates drift between runs)
+    steps_models = {"secant": model, **projections}
+    for each in projections.values():
+        each.closest_point(near[:2000])
+    answers, seconds = {}, {steps: math.inf for steps in steps_models}
+    for _ in range(CLOSEST_POINT_ROUNDS):
+        for steps, each in steps_models.items():
+            answers[steps], elapsed = timed(each.closest_point, queries)
+            seconds[steps] = min(seconds[steps], elapsed)
+    gaps = {steps: np.abs(scene.compute_distance(Tensor(answer[0].astype(np.float32))).numpy()) / bundle.scale
+            for steps, answer in answers.items()}
+    mesh_gap, converged = gaps["secant"], answers["secant"][2]
+    report["closest"] = dict(ours=rate(len(queries), seconds["secant"]), o3d=rate(len(queries), t_o3d_cp),
                              within=np.mean(mesh_gap <= 1e-3), converged=np.mean(converged),
-                             gap_p99=np.percentile(mesh_gap, 99), bounded_steps=rate(len(queries), t_cp_ref),
-                             bounded_within=np.mean(ref_gap <= 1e-3), bounded_converged=np.mean(converged_ref))
+                             gap_p99=np.percentile(mesh_gap, 99),
+                             steps={steps: dict(rate=rate(len(queries), seconds[steps]),
+                                                within=np.mean(gaps[steps] <= 1e-3),
+                                                converged=np.mean(answers[steps][2])) for steps in projections})
 
     # rays: from a sphere around the box towards uniform points inside it
     center, radius = (lo + hi) / 2, 0.75 * np.linalg.norm(hi - lo)
@@ -425,8 +439,10 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{http_cell('v2_gradient', n['gradient'])}, {ratio(http.get('v2_gradient', 0), http.get('gradient', 1))} of /v1 | - | - |",
         f"| closest point | near surface | {cp['ours']:.3f} | {http_cell('closest', cp['ours'])} | {cp['o3d']:.3f} | "
         f"{ratio(cp['ours'], cp['o3d'])} |",
-        f"| closest point, every step bounded (reference) | same points | {cp['bounded_steps']:.3f} | - | - | "
-        f"Newton first: {ratio(cp['ours'], cp['bounded_steps'])}; {cp['bounded_within']:.2%} within 1e-3 |",
+        f"| closest point, Newton steps with gradients | same points | {cp['steps']['newton']['rate']:.3f} | - | - | "
+        f"secant steps: {ratio(cp['ours'], cp['steps']['newton']['rate'])}; {cp['steps']['newton']['within']:.2%} within 1e-3 |",
+        f"| closest point, every step bounded (reference) | same points | {cp['steps']['bounded']['rate']:.3f} | - | - | "
+        f"secant steps: {ratio(cp['ours'], cp['steps']['bounded']['rate'])}; {cp['steps']['bounded']['within']:.2%} within 1e-3 |",
         f"| raycast | from a sphere around the box | {ray['ours'] / 1e3:.1f} k/s | "
         + (f"{http['raycast'] / 1e3:.1f} k/s ({http['raycast'] / ray['ours']:.0%})" if "raycast" in http else "-")
         + f" | {ray['o3d'] / 1e3:.1f} k/s | {ratio(ray['ours'], ray['o3d'])} |",

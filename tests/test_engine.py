@@ -398,8 +398,9 @@ def test_detail_closest_points_lie_on_the_surface(bumpy):
     assert (travelled >= np.abs(distance) / model.lipschitz_bound - 1e-6).all()
 
 
-def test_newton_first_projection_skips_the_bound_near_the_surface(tmp_path, executor):
-    """Near the surface the Newton-first projection bounds the gradient on few points, and lands as the reference does."""
+def test_projection_steps_land_on_the_zero_set_with_fewer_bounds_and_gradients(tmp_path, executor):
+    """Near the surface Newton-first steps bound the gradient on few points, secant steps also evaluate few gradients;
+    all three kinds of steps land on F = 0 as the reference does."""
     rng = np.random.default_rng(12)
     directions = rng.normal(size=(400, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
@@ -407,22 +408,36 @@ def test_newton_first_projection_skips_the_bound_near_the_surface(tmp_path, exec
     near = CENTER + SCALE * directions * (SPHERE_RADIUS + rng.uniform(-0.05, 0.05, size=(400, 1)))
     far = CENTER + SCALE * directions[:100] * (SPHERE_RADIUS + 0.4)
     points = np.concatenate([near, far])
-    answers, bounded = {}, {}
-    for newton_first in (False, True):
-        model, oracle = bumpy_model("wendland-c2", tmp_path / str(newton_first), executor, CENTER, SCALE,
-                                    newton_first=newton_first)
+    answers, bounded, gradients, values = {}, {}, {}, {}
+    for steps in ("bounded", "newton", "secant"):
+        model, oracle = bumpy_model("wendland-c2", tmp_path / steps, executor, CENTER, SCALE, projection_steps=steps)
         assert model.detail.finest_sigma > 0.05
-        counted = []
-        bound = model.zero_free_radius
+        counted, evaluated = [], {True: 0, False: 0}
+        bound, field = model.zero_free_radius, model.field
         model.zero_free_radius = lambda x, *args, **kwargs: counted.append(len(x)) or bound(x, *args, **kwargs)
+        model.field = lambda x, gradient=False: evaluated.__setitem__(gradient, evaluated[gradient] + len(x)) or \
+            field(x, gradient)
         closest, distance, converged = model.closest_point(points, tolerance=1e-6)
         assert converged.all()
         assert np.abs(oracle(closest)).max() <= 1.5e-6
         np.testing.assert_allclose(distance, oracle(points), atol=2e-6)
-        answers[newton_first], bounded[newton_first] = closest, sum(counted)
-    # the far points need certified steps in both; the near ones only in the reference
-    assert bounded[True] >= 100 and bounded[True] < 0.5 * bounded[False]
-    assert np.linalg.norm(answers[True] - answers[False], axis=1).max() <= 0.02 * SCALE
+        answers[steps], bounded[steps] = closest, sum(counted)
+        gradients[steps], values[steps] = evaluated[True], evaluated[False]
+    # the far points need certified steps in every mode; the near ones only in the reference
+    for steps in ("newton", "secant"):
+        assert bounded[steps] >= 100 and bounded[steps] < 0.5 * bounded["bounded"]
+        assert np.linalg.norm(answers[steps] - answers["bounded"], axis=1).max() <= 0.02 * SCALE
+    # the secant steps check their progress with values: under half the Newton steps' gradients, and less work
+    # counting a value as half a value and gradient (what the network's two graphs cost)
+    assert values["newton"] == values["bounded"] == 0
+    assert gradients["secant"] < 0.5 * gradients["newton"]
+    assert gradients["secant"] + 0.5 * values["secant"] < 0.8 * gradients["newton"]
+
+
+def test_projection_steps_are_checked(tmp_path, executor):
+    bundle = make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
+    with pytest.raises(ValueError, match="projection_steps"):
+        SdfModel(bundle, executor, EngineConfig(projection_steps="halley"))
 
 
 def test_certified_free_never_contains_the_model(bumpy):

@@ -34,6 +34,7 @@ from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import check_deadline, no_deadline
 from .detail import GridLookup
 from .multilevel import MultilevelDetail
+from .projection import NEWTON_MAX_STEP_FACTOR, NEWTON_ZONE_SIGMAS, PROJECTION_STEPS, project_to_zero_set
 from .ray_march import march
 from .spatial_order import morton_order
 from .sweeps import sweep_segments
@@ -47,11 +48,6 @@ from .zero_set_cover import ZeroSetCover, build_cover, skip_free_leaves
 DEFAULT_MAX_ITERATIONS = 64
 MAX_ITERATIONS_LIMIT = 10_000
 DEFAULT_TOLERANCE_NORMALISED = 1e-5
-# Newton steps are tried only this close to the surface (in multiples of
-# sigma) and never longer than this multiple of |F|; a Newton step that does
-# not reduce |F| is undone and replaced by a safe step.
-NEWTON_ZONE_SIGMAS = 1.0
-NEWTON_MAX_STEP_FACTOR = 2.0
 
 # Ray marching: steps per ray before giving up (reported as a miss).
 MAX_RAY_STEPS = 2000
@@ -219,11 +215,13 @@ class EngineConfig:
       Run the raycast's steps as compiled loops (:mod:`.ray_march`: the
       same arithmetic, a few calls a step) where every detail lookup is
       grid-indexed; off, as numpy calls (the reference).
-    newton_first : bool
-      Closest point: within the Newton zone try the Newton step first and
-      bound the gradient (the certified step) only where it fails or is not
-      allowed; off, every step bounds the gradient and takes the longer of
-      the two (the reference).
+    projection_steps : str
+      Closest point's steps near the surface (:mod:`.projection`):
+      ``"secant"`` searches the Newton step's line with values alone and
+      evaluates the gradient again only where the line stops lowering
+      ``|F|``; ``"newton"`` evaluates value and gradient after every Newton
+      step; ``"bounded"`` bounds the gradient at every step and takes the
+      longer of the certified and the Newton step (the reference).
     """
 
     onnx_threads: int = 1
@@ -235,7 +233,7 @@ class EngineConfig:
     chunks_per_request: int = 4
     value_bound: bool = True
     compiled_march: bool = True
-    newton_first: bool = True
+    projection_steps: str = "secant"
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -294,7 +292,9 @@ class SdfModel:
         self._cover_levels = max(1, int(config.cover_levels))
         self._chunks_per_request = max(1, int(config.chunks_per_request))
         self._value_bound = bool(config.value_bound)
-        self._newton_first = bool(config.newton_first)
+        if config.projection_steps not in PROJECTION_STEPS:
+            raise ValueError(f"projection_steps must be one of {PROJECTION_STEPS}, got {config.projection_steps!r}")
+        self._projection_steps = config.projection_steps
         self._compiled_march = bool(config.compiled_march) and self.detail.count > 0 and all(
             field.index == "grid" and field.count for field in self.detail.fields)
         self._grid_lookups = None  # GridLookup per detail lookup, for the compiled march, built on first use
@@ -557,16 +557,18 @@ class SdfModel:
         :meth:`zero_free_radius` cannot jump over the surface; within
         ``NEWTON_ZONE_SIGMAS`` sigmas of it a Newton step (length
         ``|F| / |grad F|``, capped at ``NEWTON_MAX_STEP_FACTOR |F|``) is
-        tried first, without the gradient bound a safe step needs
-        (``EngineConfig.newton_first``), and undone if it does not reduce
-        ``|F|``; the next step from that point is then a safe one.
+        tried first, without the gradient bound a safe step needs, and
+        continued along its line by secant steps checked with F's value
+        alone (``EngineConfig.projection_steps``, :mod:`.projection`); a
+        Newton step that does not reduce ``|F|`` is undone and the next
+        step from that point is a safe one.
 
         Parameters
         ----------
         points : (n, 3) float
           World coordinates.
         max_iterations : int, optional
-          Steps per point (default 64).
+          Evaluations of F per point after the first (default 64).
         tolerance : float, optional
           World units; a point has converged when ``|F| <= tolerance``
           (default ``1e-5 * scale``).
@@ -592,47 +594,8 @@ class SdfModel:
         return self._map_chunks(run, points, rows=self._march_chunk_points, locality=points)
 
     def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float):
-        x = x0.copy()
-        value, grad = self.field(x, gradient=True)
-        start_value = value.copy()
-        converged = np.abs(value) <= tol
-        active = ~converged
-        newton_allowed = np.ones(len(x), dtype=bool)
-        for _ in range(iterations):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            xa, fa, ga = x[idx], value[idx], grad[idx]
-            norm = np.linalg.norm(ga, axis=1)
-            stuck = norm == 0.0
-            active[idx[stuck]] = False
-            if stuck.any():
-                keep = ~stuck
-                idx, xa, fa, ga, norm = idx[keep], xa[keep], fa[keep], ga[keep], norm[keep]
-            abs_f = np.abs(fa)
-            newton = np.minimum(abs_f / norm, NEWTON_MAX_STEP_FACTOR * abs_f)
-            in_zone = newton_allowed[idx] & (abs_f <= NEWTON_ZONE_SIGMAS * self.detail.finest_sigma)
-            if self._newton_first:
-                # a Newton step that lowers |F| is kept whatever the certified radius, so near the surface the
-                # gradient bound (a pass as costly as the field) is needed only where Newton is not allowed
-                use_newton = in_zone
-                safe = np.zeros(len(idx))
-                if not in_zone.all():
-                    safe[~in_zone] = self.zero_free_radius(xa[~in_zone], abs_f[~in_zone])
-            else:
-                safe = self.zero_free_radius(xa, abs_f)
-                use_newton = in_zone & (newton > safe)
-            step = np.where(use_newton, newton, safe)
-            x_new = xa - (np.sign(fa) * step / norm)[:, None] * ga
-            f_new, g_new = self.field(x_new, gradient=True)
-            failed = use_newton & ~(np.abs(f_new) < abs_f)
-            ok = ~failed
-            x[idx[ok]], value[idx[ok]], grad[idx[ok]] = x_new[ok], f_new[ok], g_new[ok]
-            newton_allowed[idx] = ok
-            done = np.abs(value[idx]) <= tol
-            converged[idx[done]] = True
-            active[idx[done]] = False
-        return x, start_value, converged
+        return project_to_zero_set(self.field, self.zero_free_radius, NEWTON_ZONE_SIGMAS * self.detail.finest_sigma,
+                                   x0, iterations, tol, steps=self._projection_steps)
 
     def raycast(self, origins, directions, max_distance: float | None = None, tolerance: float | None = None):
         """First crossing of F's zero set along each ray.
