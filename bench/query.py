@@ -65,16 +65,22 @@ def timed(function, *args, repeat: int = 1, **kwargs):
 
 
 def load_scene(mesh_path: Path):
-    import open3d as o3d
+    """(open3d, RaycastingScene, vertices, triangles) of the mesh as trimesh reads it (the fit's reader).
 
-    legacy = o3d.io.read_triangle_mesh(str(mesh_path))
-    if legacy.is_empty():
+    Open3D's own OBJ reader keeps only the triangles of a file that mixes them
+    with quads (124 of beast's 64,618 faces, 32 of suzanne's 968): every
+    exact-mesh figure would then be measured against a fragment.
+    """
+    import open3d as o3d
+    import trimesh
+
+    mesh = trimesh.load(str(mesh_path), force="mesh", process=False)
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise SystemExit(f"cannot read mesh {mesh_path}")
-    mesh = o3d.t.geometry.TriangleMesh.from_legacy(legacy)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    triangles = np.asarray(mesh.faces, dtype=np.int64)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(mesh)
-    vertices = np.asarray(legacy.vertices)
-    triangles = np.asarray(legacy.triangles)
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
     return o3d, scene, vertices, triangles
 
 

@@ -1,0 +1,95 @@
+"""The closest point's kinds of steps near the surface, on the same points of one bundle, in one process.
+
+    python bench/projection.py BUNDLE MESH [--points 20000] [--threads 1] [--rounds 3]
+
+Near-surface starts (surface samples + N(0, 0.01^2) normalised, as in bench/query.py), projected with each
+of `EngineConfig.projection_steps` ("secant", the default; "newton"; "bounded", the reference), interleaved
+for `--rounds` rounds, best kept. Reports the rate, the evaluations of F per point (value only, value and
+gradient) and of the certified radius, how many converged, how far the answers lie from the mesh (Open3D)
+and from the reference's, as a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from query import load_scene, surface_samples, timed  # noqa: E402
+
+from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.engine import EngineConfig, SdfModel  # noqa: E402
+from lipsdf.service.core.projection import PROJECTION_STEPS  # noqa: E402
+
+
+def counted_projection(model: SdfModel, points: np.ndarray):
+    """(closest, converged, evaluations per point: value, value and gradient, certified radius)."""
+    counts = {"value": 0, "gradient": 0, "radius": 0}
+    field, radius = model.field, model.zero_free_radius
+
+    def counting_field(x, gradient=False):
+        counts["gradient" if gradient else "value"] += len(x)
+        return field(x, gradient)
+
+    def counting_radius(x, *args, **kwargs):
+        counts["radius"] += len(x)
+        return radius(x, *args, **kwargs)
+
+    model.field, model.zero_free_radius = counting_field, counting_radius
+    try:
+        closest, _, converged = model.closest_point(points)
+    finally:
+        del model.field, model.zero_free_radius
+    return closest, converged, {key: count / len(points) for key, count in counts.items()}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("bundle", type=Path)
+    parser.add_argument("mesh", type=Path)
+    parser.add_argument("--points", type=int, default=20_000)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    rng = np.random.default_rng(args.seed)
+    bundle = read_bundle(args.bundle)
+    executor = ThreadPoolExecutor(args.threads)
+    models = {steps: SdfModel(bundle, executor, EngineConfig(projection_steps=steps)) for steps in PROJECTION_STEPS}
+    o3d, scene, vertices, triangles = load_scene(args.mesh)
+    near = surface_samples(vertices, triangles, args.points, rng) + rng.normal(scale=0.01 * bundle.scale,
+                                                                                size=(args.points, 3))
+    rows = {}
+    for steps, model in models.items():
+        closest, converged, evaluations = counted_projection(model, near)
+        gap = np.abs(scene.compute_distance(o3d.core.Tensor(closest.astype(np.float32))).numpy()) / bundle.scale
+        rows[steps] = dict(closest=closest, converged=converged.mean(), within=np.mean(gap <= 1e-3),
+                           gap_p99=np.percentile(gap, 99), seconds=math.inf, **evaluations)
+    for _ in range(args.rounds):
+        for steps, model in models.items():
+            _, seconds = timed(model.closest_point, near)
+            rows[steps]["seconds"] = min(rows[steps]["seconds"], seconds)
+
+    reference = rows["bounded"]
+    print(f"Bundle `{args.bundle}`, mesh `{args.mesh}`: {args.points:,} near-surface points, {args.threads} "
+          f"thread(s), best of {args.rounds} interleaved rounds.\n")
+    print("| steps | k points/s | x reference | value evals / pt | value + gradient evals / pt | radius evals / pt "
+          "| converged | within 1e-3 of the mesh | gap p99 | from the reference's answer, p99 / max |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for steps, row in rows.items():
+        apart = np.linalg.norm(row["closest"] - reference["closest"], axis=1) / bundle.scale
+        print(f"| {steps} | {args.points / row['seconds'] / 1e3:.1f} | {reference['seconds'] / row['seconds']:.2f} "
+              f"| {row['value']:.2f} | {row['gradient']:.2f} | {row['radius']:.2f} | {row['converged']:.4%} "
+              f"| {row['within']:.2%} | {row['gap_p99']:.2e} | {np.percentile(apart, 99):.1e} / {apart.max():.1e} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
