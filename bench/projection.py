@@ -5,8 +5,8 @@
 Near-surface starts (surface samples + N(0, 0.01^2) normalised, as in bench/query.py), projected with each
 of `EngineConfig.projection_steps` ("secant", the default; "newton"; "bounded", the reference), interleaved
 for `--rounds` rounds, best kept. Reports the rate, the evaluations of F per point (value only, value and
-gradient) and of the certified radius, how many converged, how far the answers lie from the mesh (Open3D)
-and from the reference's, as a markdown table.
+gradient) and of the certified radius, how many converged, how far the answers lie from the mesh, from
+the mesh's nearest point to the start (both Open3D) and from the reference's answers, as a markdown table.
 """
 
 from __future__ import annotations
@@ -66,12 +66,15 @@ def main(argv=None) -> int:
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     near = surface_samples(vertices, triangles, args.points, rng) + rng.normal(scale=0.01 * bundle.scale,
                                                                                 size=(args.points, 3))
+    nearest_on_mesh = scene.compute_closest_points(o3d.core.Tensor(near.astype(np.float32)))["points"].numpy()
     rows = {}
     for steps, model in models.items():
         closest, converged, evaluations = counted_projection(model, near)
         gap = np.abs(scene.compute_distance(o3d.core.Tensor(closest.astype(np.float32))).numpy()) / bundle.scale
+        from_nearest = np.linalg.norm(closest - nearest_on_mesh, axis=1) / bundle.scale
         rows[steps] = dict(closest=closest, converged=converged.mean(), within=np.mean(gap <= 1e-3),
-                           gap_p99=np.percentile(gap, 99), seconds=math.inf, **evaluations)
+                           gap_p99=np.percentile(gap, 99), nearest_p99=np.percentile(from_nearest, 99),
+                           nearest_far=np.mean(from_nearest > 0.01), seconds=math.inf, **evaluations)
     for _ in range(args.rounds):
         for steps, model in models.items():
             _, seconds = timed(model.closest_point, near)
@@ -81,13 +84,14 @@ def main(argv=None) -> int:
     print(f"Bundle `{args.bundle}`, mesh `{args.mesh}`: {args.points:,} near-surface points, {args.threads} "
           f"thread(s), best of {args.rounds} interleaved rounds.\n")
     print("| steps | k points/s | x reference | value evals / pt | value + gradient evals / pt | radius evals / pt "
-          "| converged | within 1e-3 of the mesh | gap p99 | from the reference's answer, p99 / max |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| converged | within 1e-3 of the mesh | gap p99 | from the mesh's nearest point: p99 / share > 0.01 "
+          "| from the reference's answer, p99 / max |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for steps, row in rows.items():
         apart = np.linalg.norm(row["closest"] - reference["closest"], axis=1) / bundle.scale
         print(f"| {steps} | {args.points / row['seconds'] / 1e3:.1f} | {reference['seconds'] / row['seconds']:.2f} "
               f"| {row['value']:.2f} | {row['gradient']:.2f} | {row['radius']:.2f} | {row['converged']:.4%} "
-              f"| {row['within']:.2%} | {row['gap_p99']:.2e} | {np.percentile(apart, 99):.1e} / {apart.max():.1e} |")
+              f"| {row['within']:.2%} | {row['gap_p99']:.2e} | {row['nearest_p99']:.1e} / {row['nearest_far']:.3%} | {np.percentile(apart, 99):.1e} / {apart.max():.1e} |")
     return 0
 
 

@@ -36,8 +36,11 @@ PROJECTION_STEPS = ("secant", "newton", "bounded")
 # finest sigma) and never longer than this multiple of |F|.
 NEWTON_ZONE_SIGMAS = 1.0
 NEWTON_MAX_STEP_FACTOR = 2.0
-# A secant update beyond this multiple of |F| at the line's start leaves the line
-# (F is near a distance there: the zero lies about |F| away).
+# A secant update beyond this multiple of |F| / min(|grad F|, 1) at the line's
+# start leaves the line. Where |grad F| is well below 1 (beast's and suzanne's
+# slow points: 0.13-0.35) the zero lies about |F| / |grad F| away, and a cap of
+# 4 |F| alone made those points crawl in capped steps, a gradient every other
+# evaluation (bench/results/query.md, session 19).
 LINE_MAX_LENGTH_FACTOR = 2.0 * NEWTON_MAX_STEP_FACTOR
 
 
@@ -72,7 +75,7 @@ class _Lines:
         self.t_best[idx] = 0.0
         self.abs_best[idx] = np.abs(value)
         self.t_next[idx] = newton
-        self.t_cap[idx] = LINE_MAX_LENGTH_FACTOR * np.abs(value)
+        self.t_cap[idx] = LINE_MAX_LENGTH_FACTOR * np.abs(value) / np.minimum(norm, 1.0)
         self.slope[idx] = norm
 
     def advance(self, idx, phi):
