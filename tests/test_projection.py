@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lipsdf.service.core.projection import PROJECTION_STEPS, project_to_zero_set
+from lipsdf.service.core.projection import PROJECTION_STEPS, STALL_WINDOW, project_to_zero_set
 
 RADIUS = 0.5
 
@@ -77,17 +77,28 @@ def test_outside_the_newton_zone_steps_are_certified_and_never_cross():
     assert sphere.radii >= len(x0)
 
 
-def test_a_field_without_a_zero_is_reported_unconverged():
-    """F = |x|^2 + 0.1 has no zero: every point stops unconverged, where |F| is no larger than at its start."""
+@pytest.mark.parametrize("steps", PROJECTION_STEPS)
+def test_a_field_without_a_zero_is_reported_unconverged(steps):
+    """F = |x|^2 + 0.1 has no zero: every point stops unconverged, where |F| is no larger than at its start;
+    with secant steps a point stops once |F| no longer halves, long before the cap."""
+    evaluations = []
+
     def field(x, gradient=False):
+        evaluations.append(len(x))
         value = np.sum(x * x, axis=1) + 0.1
         return (value, 2.0 * x) if gradient else value
 
     x0 = start_points(100)
-    closest, start_value, converged = project_to_zero_set(field, lambda x, v: v / 10.0, 1.0, x0, 32, 1e-6)
+    closest, start_value, converged = project_to_zero_set(field, lambda x, v: v / 10.0, 1.0, x0, 200, 1e-6,
+                                                          steps=steps)
     assert not converged.any()
     assert np.all(field(closest) <= start_value + 1e-12)
     assert np.all(np.isfinite(closest))
+    per_point = (sum(evaluations) - len(x0)) / len(x0)
+    if steps == "secant":
+        assert per_point <= 4 * STALL_WINDOW
+    else:
+        assert per_point >= 200
 
 
 def test_unknown_steps_are_refused():

@@ -561,14 +561,15 @@ class SdfModel:
         continued along its line by secant steps checked with F's value
         alone (``EngineConfig.projection_steps``, :mod:`.projection`); a
         Newton step that does not reduce ``|F|`` is undone and the next
-        step from that point is a safe one.
+        step from that point is a safe one; a point whose ``|F|`` no longer
+        halves in 16 evaluations stops, unconverged.
 
         Parameters
         ----------
         points : (n, 3) float
           World coordinates.
         max_iterations : int, optional
-          Evaluations of F per point after the first (default 64).
+          Evaluations of F per point after the first, at most (default 64).
         tolerance : float, optional
           World units; a point has converged when ``|F| <= tolerance``
           (default ``1e-5 * scale``).

@@ -21,8 +21,10 @@ tried. Three ways of taking them (``PROJECTION_STEPS``):
     the longer of the two steps: the reference.
 
 In every mode a step of the Newton kind that does not lower ``|F|`` is
-undone, and the next step from that point is a certified one. All
-coordinates are normalised; ``|F|`` and tolerances in normalised units.
+undone, and the next step from that point is a certified one. With secant
+steps a point also stops, unconverged, where ``|F|`` has not halved over
+its last ``STALL_WINDOW`` evaluations. All coordinates are normalised;
+``|F|`` and tolerances in normalised units.
 """
 
 from __future__ import annotations
@@ -42,6 +44,15 @@ NEWTON_MAX_STEP_FACTOR = 2.0
 # 4 |F| alone made those points crawl in capped steps, a gradient every other
 # evaluation (bench/results/query.md, session 19).
 LINE_MAX_LENGTH_FACTOR = 2.0 * NEWTON_MAX_STEP_FACTOR
+# With secant steps, a point whose |F| has not fallen below this share of its
+# value STALL_WINDOW evaluations earlier stops there, unconverged: at that pace
+# it needs over 100 evaluations to go from 1e-3 to 1e-5, past the default cap
+# of 64, and such points (a positive minimum of |F| with no zero in reach, a
+# crawl of certified steps) kept whole chunks iterating in tiny batches:
+# 4-24% of the projection's time on bunny, beast and suzanne, for 0.005-0.035%
+# of points that then converge (bench/results/query.md, session 19).
+STALL_WINDOW = 16
+STALL_FACTOR = 0.5
 
 
 class _Lines:
@@ -114,7 +125,8 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
     x0 : (n, 3) float
       Start points.
     iterations : int
-      Evaluations of F per point at most, after the one at ``x0``.
+      Evaluations of F per point at most, after the one at ``x0`` (fewer
+      where a point stalls, with secant steps).
     tol : float
       A point has converged when ``|F| <= tol``.
     steps : str
@@ -139,7 +151,8 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
     active = ~converged
     newton_allowed = np.ones(n, dtype=bool)
     lines = _Lines(n)
-    for _ in range(iterations):
+    checkpoint = np.abs(value)
+    for step_count in range(1, iterations + 1):
         # points at which F and grad F are known: a line to search, a Newton step or a certified one
         idx = np.flatnonzero(active & ~lines.on)
         norm = np.linalg.norm(grad[idx], axis=1)
@@ -210,6 +223,15 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
         done = touched[np.abs(value[touched]) <= tol]
         converged[done] = True
         active[done] = False
+        if steps == "secant" and step_count % STALL_WINDOW == 0:
+            reached = np.where(lines.on, lines.abs_best, np.abs(value))
+            stalled = active & (reached > STALL_FACTOR * checkpoint)
+            on_line = np.flatnonzero(stalled & lines.on)
+            x[on_line] += lines.t_best[on_line, None] * lines.direction[on_line]
+            value[on_line] = lines.sign[on_line] * lines.phi_last[on_line]
+            active[stalled] = False
+            lines.on[stalled] = False
+            checkpoint = reached
         if not active.any():
             break
     return x, start_value, converged
