@@ -263,6 +263,10 @@ def main(argv=None) -> int:
     # the first raycast, clearance or collision of a loaded model builds its zero-set cover: timed here
     cover, t_cover = timed(model.zero_set_cover)
     report["cover"] = dict(cover.describe(), wall=t_cover)
+    # every engine's certificates built before anything is timed: no background build shares the cores, and a
+    # query never runs on the paths used while one is missing (same answers, not bit for bit)
+    for engine in (model, without_cover, numpy_steps, *projections.values()):
+        engine.warm(timeout=None)
     for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
         ours, t_value = timed(model.value, points, repeat=2)
         theirs, t_o3d = timed(scene.compute_signed_distance, Tensor(points32), repeat=2)
@@ -305,7 +309,6 @@ def main(argv=None) -> int:
     units = (targets - origins) / np.linalg.norm(targets - origins, axis=1, keepdims=True)
     (hit, t, _, _), t_ray = timed(model.raycast, origins, units)
     (hit_ref, t_ref, _, _), t_ray_ref = timed(without_cover.raycast, origins, units)
-    numpy_steps.zero_set_cover()
     (hit_np, t_np, _, _), t_ray_np = timed(numpy_steps.raycast, origins, units)
     both_ref = hit & hit_ref
     answer, t_o3d_ray = timed(scene.cast_rays, Tensor(np.hstack([origins, units]).astype(np.float32)))
