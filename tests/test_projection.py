@@ -94,9 +94,11 @@ def test_a_field_without_a_zero_is_reported_unconverged(steps):
     assert not converged.any()
     assert np.all(field(closest) <= start_value + 1e-12)
     assert np.all(np.isfinite(closest))
-    per_point = (sum(evaluations) - len(x0)) / len(x0)
+    per_point = (sum(evaluations) - 2 * len(x0)) / len(x0)  # less the start and the check above
     if steps == "secant":
-        assert per_point <= 4 * STALL_WINDOW
+        # |F| falls to its floor of 0.1 within the first window (a quarter of the cap, 50) and stalls by the
+        # second: about an evaluation a point a round, for 100 rounds
+        assert per_point < 0.6 * 200
     else:
         assert per_point >= 200
 

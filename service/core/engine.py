@@ -562,7 +562,8 @@ class SdfModel:
         alone (``EngineConfig.projection_steps``, :mod:`.projection`); a
         Newton step that does not reduce ``|F|`` is undone and the next
         step from that point is a safe one; a point whose ``|F|`` no longer
-        halves in 16 evaluations stops, unconverged.
+        halves in 16 evaluations (a quarter of ``max_iterations`` where
+        that is more) stops, unconverged.
 
         Parameters
         ----------

@@ -23,7 +23,8 @@ tried. Three ways of taking them (``PROJECTION_STEPS``):
 In every mode a step of the Newton kind that does not lower ``|F|`` is
 undone, and the next step from that point is a certified one. With secant
 steps a point also stops, unconverged, where ``|F|`` has not halved over
-its last ``STALL_WINDOW`` evaluations. All coordinates are normalised;
+its last ``max(STALL_WINDOW, iterations / STALL_WINDOWS_PER_CAP)``
+evaluations. All coordinates are normalised;
 ``|F|`` and tolerances in normalised units.
 """
 
@@ -51,7 +52,10 @@ LINE_MAX_LENGTH_FACTOR = 2.0 * NEWTON_MAX_STEP_FACTOR
 # crawl of certified steps) kept whole chunks iterating in tiny batches:
 # 4-24% of the projection's time on bunny, beast and suzanne, for 0.005-0.035%
 # of points that then converge (bench/results/query.md, session 19).
+# A caller who allows more evaluations allows a slower pace: the window is at
+# least this share of the cap.
 STALL_WINDOW = 16
+STALL_WINDOWS_PER_CAP = 4
 STALL_FACTOR = 0.5
 
 
@@ -152,6 +156,7 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
     newton_allowed = np.ones(n, dtype=bool)
     lines = _Lines(n)
     checkpoint = np.abs(value)
+    stall_window = max(STALL_WINDOW, iterations // STALL_WINDOWS_PER_CAP)
     for step_count in range(1, iterations + 1):
         # points at which F and grad F are known: a line to search, a Newton step or a certified one
         idx = np.flatnonzero(active & ~lines.on)
@@ -223,7 +228,7 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
         done = touched[np.abs(value[touched]) <= tol]
         converged[done] = True
         active[done] = False
-        if steps == "secant" and step_count % STALL_WINDOW == 0:
+        if steps == "secant" and step_count % stall_window == 0:
             reached = np.where(lines.on, lines.abs_best, np.abs(value))
             stalled = active & (reached > STALL_FACTOR * checkpoint)
             on_line = np.flatnonzero(stalled & lines.on)
