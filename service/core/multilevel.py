@@ -130,7 +130,7 @@ class MultilevelDetail:
         if len(self.fields) == 1:
             return self.fields[0].evaluate(points, gradient=gradient)
         values = np.zeros(points.shape[0])
-        gradients = np.zeros((points.shape[0], 3))
+        gradients = np.zeros((points.shape[0], 3)) if gradient else None
         for field in self.fields:
             if gradient:
                 value, grad = field.evaluate(points, gradient=True)
