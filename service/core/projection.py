@@ -65,8 +65,9 @@ class _Lines:
     ``phi(t) = sign(F(start)) F(start + t direction)`` falls from ``|F(start)|``
     at ``t = 0``, with slope ``-|grad F(start)|``, towards the zero. The
     first update after the Newton step fits the parabola through phi(0),
-    phi'(0) and phi(t) (a tenth more points then reach the tolerance than
-    with a secant on the bunny); later ones are secant updates.
+    phi'(0) and phi(t) (on the bunny 66% of the points then reach the
+    tolerance at the second value, against 56% with a secant); later ones
+    are secant updates.
     """
 
     def __init__(self, n: int):
@@ -213,21 +214,18 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
 
         # F and grad F at the ends of gradient steps and where a line stopped short of the zero
         at = np.concatenate([x_step, x[left]])
-        if len(at) == 0:
-            if not active.any():
-                break
-            continue
-        f_new, g_new = field(at, gradient=True)
-        f_step, g_step = f_new[:len(idx)], g_new[:len(idx)]
-        ok = ~(use_newton & ~(np.abs(f_step) < abs_f))
-        x[idx[ok]], value[idx[ok]], grad[idx[ok]] = x_step[ok], f_step[ok], g_step[ok]
-        newton_allowed[idx] = ok
-        value[left], grad[left] = f_new[len(idx):], g_new[len(idx):]
-        newton_allowed[left] = True
-        touched = np.concatenate([idx, left])
-        done = touched[np.abs(value[touched]) <= tol]
-        converged[done] = True
-        active[done] = False
+        if len(at):
+            f_new, g_new = field(at, gradient=True)
+            f_step, g_step = f_new[:len(idx)], g_new[:len(idx)]
+            ok = ~(use_newton & ~(np.abs(f_step) < abs_f))
+            x[idx[ok]], value[idx[ok]], grad[idx[ok]] = x_step[ok], f_step[ok], g_step[ok]
+            newton_allowed[idx] = ok
+            value[left], grad[left] = f_new[len(idx):], g_new[len(idx):]
+            newton_allowed[left] = True
+            touched = np.concatenate([idx, left])
+            done = touched[np.abs(value[touched]) <= tol]
+            converged[done] = True
+            active[done] = False
         if steps == "secant" and step_count % stall_window == 0:
             reached = np.where(lines.on, lines.abs_best, np.abs(value))
             stalled = active & (reached > STALL_FACTOR * checkpoint)
