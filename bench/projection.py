@@ -1,10 +1,12 @@
-"""The closest point's kinds of steps near the surface, on the same points of one bundle, in one process.
+"""The closest point's kinds of steps and starts, on the same points of one bundle, in one process.
 
-    python bench/projection.py BUNDLE MESH [--points 20000] [--threads 1] [--rounds 3]
+    python bench/projection.py BUNDLE MESH [--starts near|uniform] [--points 20000] [--threads 1] [--rounds 3]
 
-Near-surface starts (surface samples + N(0, 0.01^2) normalised, as in bench/query.py), projected with each
-of `EngineConfig.projection_steps` ("secant", the default; "newton"; "bounded", the reference), interleaved
-for `--rounds` rounds, best kept. Reports the rate, the evaluations of F per point (value only, value and
+Near-surface starts (surface samples + N(0, 0.01^2) normalised, as in bench/query.py) or uniform ones in the
+mesh's box padded by 10%, projected by the default engine (secant steps, far queries started from the
+zero-set cover), by secant steps from every query, and by each other `EngineConfig.projection_steps`
+("newton"; "bounded", the reference) from every query, interleaved for `--rounds` rounds, best kept; every
+engine's certificates built first. Reports the rate, the evaluations of F per point (value only, value and
 gradient) and of the certified radius, how many converged, how far the answers lie from the mesh, from
 the mesh's nearest point to the start (both Open3D) and from the reference's answers, as a markdown table.
 """
@@ -25,7 +27,14 @@ from query import load_scene, surface_samples, timed  # noqa: E402
 
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
 from lipsdf.service.core.engine import EngineConfig, SdfModel  # noqa: E402
-from lipsdf.service.core.projection import PROJECTION_STEPS  # noqa: E402
+
+# name -> engine options; the last is the reference
+VARIANTS = {
+    "secant, cover start": {},
+    "secant": dict(cover_start=False),
+    "newton": dict(projection_steps="newton", cover_start=False),
+    "bounded": dict(projection_steps="bounded", cover_start=False),
+}
 
 
 def counted_projection(model: SdfModel, points: np.ndarray):
@@ -53,6 +62,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("bundle", type=Path)
     parser.add_argument("mesh", type=Path)
+    parser.add_argument("--starts", choices=("near", "uniform"), default="near")
     parser.add_argument("--points", type=int, default=20_000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=3)
@@ -62,36 +72,43 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     bundle = read_bundle(args.bundle)
     executor = ThreadPoolExecutor(args.threads)
-    models = {steps: SdfModel(bundle, executor, EngineConfig(projection_steps=steps)) for steps in PROJECTION_STEPS}
+    models = {name: SdfModel(bundle, executor, EngineConfig(**options)) for name, options in VARIANTS.items()}
+    for model in models.values():
+        model.warm(timeout=None)
     o3d, scene, vertices, triangles = load_scene(args.mesh)
-    near = surface_samples(vertices, triangles, args.points, rng) + rng.normal(scale=0.01 * bundle.scale,
-                                                                                size=(args.points, 3))
+    if args.starts == "near":
+        near = surface_samples(vertices, triangles, args.points, rng) + rng.normal(scale=0.01 * bundle.scale,
+                                                                                    size=(args.points, 3))
+    else:
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        near = rng.uniform(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), size=(args.points, 3))
     nearest_on_mesh = scene.compute_closest_points(o3d.core.Tensor(near.astype(np.float32)))["points"].numpy()
     rows = {}
-    for steps, model in models.items():
+    for name, model in models.items():
         closest, converged, evaluations = counted_projection(model, near)
         gap = np.abs(scene.compute_distance(o3d.core.Tensor(closest.astype(np.float32))).numpy()) / bundle.scale
         from_nearest = np.linalg.norm(closest - nearest_on_mesh, axis=1) / bundle.scale
-        rows[steps] = dict(closest=closest, converged=converged.mean(), within=np.mean(gap <= 1e-3),
-                           gap_p99=np.percentile(gap, 99), nearest_p99=np.percentile(from_nearest, 99),
-                           nearest_far=np.mean(from_nearest > 0.01), seconds=math.inf, **evaluations)
+        rows[name] = dict(closest=closest, converged=converged.mean(), within=np.mean(gap <= 1e-3),
+                          gap_p99=np.percentile(gap, 99), nearest_p50=np.median(from_nearest),
+                          nearest_p99=np.percentile(from_nearest, 99),
+                          nearest_far=np.mean(from_nearest > 0.01), seconds=math.inf, **evaluations)
     for _ in range(args.rounds):
-        for steps, model in models.items():
+        for name, model in models.items():
             _, seconds = timed(model.closest_point, near)
-            rows[steps]["seconds"] = min(rows[steps]["seconds"], seconds)
+            rows[name]["seconds"] = min(rows[name]["seconds"], seconds)
 
     reference = rows["bounded"]
-    print(f"Bundle `{args.bundle}`, mesh `{args.mesh}`: {args.points:,} near-surface points, {args.threads} "
+    print(f"Bundle `{args.bundle}`, mesh `{args.mesh}`: {args.points:,} {args.starts} starts, {args.threads} "
           f"thread(s), best of {args.rounds} interleaved rounds.\n")
-    print("| steps | k points/s | x reference | value evals / pt | value + gradient evals / pt | radius evals / pt "
-          "| converged | within 1e-3 of the mesh | gap p99 | from the mesh's nearest point: p99 / share > 0.01 "
+    print("| engine | k points/s | x reference | value evals / pt | value + gradient evals / pt | radius evals / pt "
+          "| converged | within 1e-3 of the mesh | gap p99 | from the mesh's nearest point: p50 / p99 / share > 0.01 "
           "| from the reference's answer, p99 / max |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for steps, row in rows.items():
+    for name, row in rows.items():
         apart = np.linalg.norm(row["closest"] - reference["closest"], axis=1) / bundle.scale
-        print(f"| {steps} | {args.points / row['seconds'] / 1e3:.1f} | {reference['seconds'] / row['seconds']:.2f} "
+        print(f"| {name} | {args.points / row['seconds'] / 1e3:.1f} | {reference['seconds'] / row['seconds']:.2f} "
               f"| {row['value']:.2f} | {row['gradient']:.2f} | {row['radius']:.2f} | {row['converged']:.4%} "
-              f"| {row['within']:.2%} | {row['gap_p99']:.2e} | {row['nearest_p99']:.1e} / {row['nearest_far']:.3%} | {np.percentile(apart, 99):.1e} / {apart.max():.1e} |")
+              f"| {row['within']:.2%} | {row['gap_p99']:.2e} | {row['nearest_p50']:.1e} / {row['nearest_p99']:.1e} / {row['nearest_far']:.3%} | {np.percentile(apart, 99):.1e} / {apart.max():.1e} |")
     return 0
 
 

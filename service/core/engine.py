@@ -32,6 +32,7 @@ import numpy as np
 from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import check_deadline, no_deadline
+from .cover_start import CrossedLeafIndex
 from .detail import GridLookup
 from .multilevel import MultilevelDetail
 from .projection import NEWTON_MAX_STEP_FACTOR, NEWTON_ZONE_SIGMAS, PROJECTION_STEPS, project_to_zero_set
@@ -222,6 +223,12 @@ class EngineConfig:
       ``|F|``; ``"newton"`` evaluates value and gradient after every Newton
       step; ``"bounded"`` bounds the gradient at every step and takes the
       longer of the certified and the Newton step (the reference).
+    cover_start : bool
+      Closest point: a query in a free leaf of the zero-set cover farther
+      from the zero set than the Newton zone starts from the nearest point of
+      the nearest possibly crossed leaf (:mod:`.cover_start`); off, every
+      projection starts at the query (the reference). Only once the cover
+      is built, and only with ``zero_set_cover``.
     """
 
     onnx_threads: int = 1
@@ -234,6 +241,7 @@ class EngineConfig:
     value_bound: bool = True
     compiled_march: bool = True
     projection_steps: str = "secant"
+    cover_start: bool = True
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -298,6 +306,8 @@ class SdfModel:
         self._compiled_march = bool(config.compiled_march) and self.detail.count > 0 and all(
             field.index == "grid" and field.count for field in self.detail.fields)
         self._grid_lookups = None  # GridLookup per detail lookup, for the compiled march, built on first use
+        self._cover_start = bool(config.cover_start)
+        self._crossed_leaves = None  # (cover, CrossedLeafIndex) of the cover it was built from, on first use
         # built off the request path, started by the first query that needs them (or a warm-up)
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
         self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
@@ -589,11 +599,37 @@ class SdfModel:
         tolerance = _positive_option(tolerance, "tolerance")
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
 
+        cover = self.zero_set_cover(wait=False) if self._use_cover and self._cover_start else None
+
         def run(chunk):
-            x, value, converged = self._closest_normalised(self._to_normalised(chunk), iterations, tol)
+            x0 = self._to_normalised(chunk)
+            far, starts = self._cover_starts(cover, x0)
+            x, value, converged = self._closest_normalised(starts, iterations, tol)
+            if far.any():
+                # a start in a crossed leaf the zero set does not reach: from the query instead
+                again = np.flatnonzero(far & ~converged)
+                if again.size:
+                    x[again], _, converged[again] = self._closest_normalised(x0[again], iterations, tol)
+                value[far] = self.field(x0[far])  # F at the query, not at its start
             return self._to_world(x), value * self.scale, converged
 
         return self._map_chunks(run, points, rows=self._march_chunk_points, locality=points)
+
+    def _cover_starts(self, cover: ZeroSetCover | None, x0: np.ndarray):
+        """(far, starts): which queries start from the cover, and every projection's start (normalised)."""
+        far = np.zeros(len(x0), dtype=bool)
+        if cover is None or len(x0) == 0:
+            return far, x0
+        leaves = cover.locate(x0)
+        far = leaves.free & (leaves.bound > NEWTON_ZONE_SIGMAS * self.detail.finest_sigma)
+        if not far.any():
+            return far, x0
+        built = self._crossed_leaves
+        if built is None or built[0] is not cover:
+            built = self._crossed_leaves = (cover, CrossedLeafIndex(cover))
+        starts = x0.copy()
+        starts[far] = built[1].nearest_points(x0[far])
+        return far, starts
 
     def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float):
         return project_to_zero_set(self.field, self.zero_free_radius, NEWTON_ZONE_SIGMAS * self.detail.finest_sigma,
