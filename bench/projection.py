@@ -3,8 +3,8 @@
     python bench/projection.py BUNDLE MESH [--starts near|uniform] [--points 20000] [--threads 1] [--rounds 3]
 
 Near-surface starts (surface samples + N(0, 0.01^2) normalised, as in bench/query.py) or uniform ones in the
-mesh's box padded by 10%, projected by the default engine (secant steps, far queries started from the
-zero-set cover), by secant steps from every query, and by each other `EngineConfig.projection_steps`
+mesh's box padded by 10%, projected by secant steps with far queries started from the zero-set cover
+(`cover_start`), by the default engine (secant steps from every query), and by each other `EngineConfig.projection_steps`
 ("newton"; "bounded", the reference) from every query, interleaved for `--rounds` rounds, best kept; every
 engine's certificates built first. Reports the rate, the evaluations of F per point (value only, value and
 gradient) and of the certified radius, how many converged, how far the answers lie from the mesh, from
@@ -30,8 +30,8 @@ from lipsdf.service.core.engine import EngineConfig, SdfModel  # noqa: E402
 
 # name -> engine options; the last is the reference
 VARIANTS = {
-    "secant, cover start": {},
-    "secant": dict(cover_start=False),
+    "secant, cover start": dict(cover_start=True),
+    "secant": {},
     "newton": dict(projection_steps="newton", cover_start=False),
     "bounded": dict(projection_steps="bounded", cover_start=False),
 }

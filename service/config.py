@@ -62,6 +62,10 @@ class Settings(BaseSettings):
                                           "per thread; small chunks keep the network in cache).")
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
                                     description="Rays or points per chunk of raycast and closest-point queries.")
+    closest_point_cover_start: bool = Field(
+        False, description="Closest point: start queries far from the surface from the nearest possibly crossed "
+                           "leaf of the model's zero-set cover (nearer answers on fitted fields; the first "
+                           "closest point of a loaded model waits for its cover).")
     query_scheduling: Literal["small_first", "fifo"] = Field(
         "small_first", description="Order of the chunks waiting on the thread pool: small requests' first, "
                                    "sharing the threads with large ones (small_request_points, "

@@ -25,9 +25,9 @@ def executor():
 def models(tmp_path_factory, executor):
     """(model starting far queries from the cover, the same bundle starting every query where it is, oracle)."""
     with_start, oracle = bumpy_model("wendland-c2", tmp_path_factory.mktemp("start"), executor, CENTER, SCALE,
-                                     cover_levels=4)
+                                     cover_levels=4, cover_start=True)
     without, _ = bumpy_model("wendland-c2", tmp_path_factory.mktemp("reference"), executor, CENTER, SCALE,
-                             cover_levels=4, cover_start=False)
+                             cover_levels=4)
     with_start.warm(timeout=None)
     without.warm(timeout=None)
     return with_start, without, oracle
@@ -100,3 +100,15 @@ def test_queries_near_the_surface_start_where_they_are(models):
     second = without.closest_point(near)
     for a, b in zip(first, second):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_service_setting_turns_the_start_on(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from lipsdf.service.api.app import create_app
+    from lipsdf.service.config import Settings
+
+    for setting in (False, True):
+        app = create_app(Settings(store=tmp_path / str(setting), query_threads=1, closest_point_cover_start=setting))
+        with TestClient(app):
+            assert app.state.store._engine_config.cover_start is setting

@@ -410,7 +410,9 @@ def test_projection_steps_land_on_the_zero_set_with_fewer_bounds_and_gradients(t
     points = np.concatenate([near, far])
     answers, bounded, gradients, values = {}, {}, {}, {}
     for steps in ("bounded", "newton", "secant"):
-        model, oracle = bumpy_model("wendland-c2", tmp_path / steps, executor, CENTER, SCALE, projection_steps=steps)
+        # without the cover: its build would count bounds, and its start would move the far points
+        model, oracle = bumpy_model("wendland-c2", tmp_path / steps, executor, CENTER, SCALE, projection_steps=steps,
+                                    zero_set_cover=False)
         assert model.detail.finest_sigma > 0.05
         counted, evaluated = [], {True: 0, False: 0}
         bound, field = model.zero_free_radius, model.field

@@ -226,9 +226,15 @@ class EngineConfig:
     cover_start : bool
       Closest point: a query in a free leaf of the zero-set cover farther
       from the zero set than the Newton zone starts from the nearest point of
-      the nearest possibly crossed leaf (:mod:`.cover_start`); off, every
-      projection starts at the query (the reference). Only once the cover
-      is built, and only with ``zero_set_cover``.
+      the nearest possibly crossed leaf (:mod:`.cover_start`); off (the
+      default), every projection starts at the query. On fitted fields the
+      start halves the median distance of far answers from the mesh's
+      nearest point, but where F is an exact distance it can land up to a
+      cover cell off the nearest point, which the query's own gradient flow
+      reaches exactly. Only with ``zero_set_cover``; the first closest point
+      of a loaded model then waits for its cover (1.6-5.7 s for the
+      session-19 bundles of beast and suzanne), so that no answer depends on
+      whether it was built.
     """
 
     onnx_threads: int = 1
@@ -241,7 +247,7 @@ class EngineConfig:
     value_bound: bool = True
     compiled_march: bool = True
     projection_steps: str = "secant"
-    cover_start: bool = True
+    cover_start: bool = False
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -599,7 +605,9 @@ class SdfModel:
         tolerance = _positive_option(tolerance, "tolerance")
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
 
-        cover = self.zero_set_cover(wait=False) if self._use_cover and self._cover_start else None
+        # waited for, unlike the raycast's and clearance's (which answer the same with or without it): the start
+        # decides which point of F = 0 a far query reaches, so every call answers as after the build
+        cover = self.zero_set_cover(wait=True) if self._use_cover and self._cover_start else None
 
         def run(chunk):
             x0 = self._to_normalised(chunk)
