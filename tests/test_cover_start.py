@@ -9,10 +9,7 @@ import pytest
 
 from lipsdf.service.core.cover_start import CrossedLeafIndex, crossed_leaves
 from tests.service_fixtures import SPHERE_RADIUS, bumpy_model
-from tests.test_zero_set_cover import leaf_boxes
-
-CENTER = np.array([0.5, 1.0, -1.5])
-SCALE = 1.5
+from tests.test_zero_set_cover import CENTER, SCALE, leaf_boxes
 
 
 @pytest.fixture(scope="module")
