@@ -410,9 +410,9 @@ def test_projection_steps_land_on_the_zero_set_with_fewer_bounds_and_gradients(t
     points = np.concatenate([near, far])
     answers, bounded, gradients, values = {}, {}, {}, {}
     for steps in ("bounded", "newton", "secant"):
-        # without the cover: its build would count bounds, and its start would move the far points
+        # without the cover (its build would count bounds) and from the query: the steps alone
         model, oracle = bumpy_model("wendland-c2", tmp_path / steps, executor, CENTER, SCALE, projection_steps=steps,
-                                    zero_set_cover=False)
+                                    zero_set_cover=False, closest_point_search="descent")
         assert model.detail.finest_sigma > 0.05
         counted, evaluated = [], {True: 0, False: 0}
         bound, field = model.zero_free_radius, model.field
@@ -440,6 +440,8 @@ def test_projection_steps_are_checked(tmp_path, executor):
     bundle = make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
     with pytest.raises(ValueError, match="projection_steps"):
         SdfModel(bundle, executor, EngineConfig(projection_steps="halley"))
+    with pytest.raises(ValueError, match="closest_point_search"):
+        SdfModel(bundle, executor, EngineConfig(closest_point_search="nearer"))
 
 
 def test_certified_free_never_contains_the_model(bumpy):

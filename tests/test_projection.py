@@ -43,12 +43,13 @@ def start_points(count: int, seed: int = 3) -> np.ndarray:
 def test_every_kind_of_step_lands_on_the_nearest_point_of_a_sphere(steps, slope):
     sphere = CountedSphere(slope)
     x0 = start_points(500)
-    closest, start_value, converged = project_to_zero_set(sphere.field, sphere.zero_free_radius, 1.0, x0, 64, 1e-9,
-                                                          steps=steps)
+    closest, start_value, converged, normal = project_to_zero_set(sphere.field, sphere.zero_free_radius, 1.0, x0, 64,
+                                                                  1e-9, steps=steps)
     assert converged.all()
     np.testing.assert_allclose(start_value, slope * (np.linalg.norm(x0, axis=1) - RADIUS), rtol=1e-12)
     nearest = RADIUS * x0 / np.linalg.norm(x0, axis=1, keepdims=True)
     np.testing.assert_allclose(closest, nearest, atol=1e-8 / slope)
+    np.testing.assert_allclose(normal, nearest / RADIUS, atol=1e-8)  # the outward unit normal there
 
 
 @pytest.mark.parametrize("slope", [1.0, 0.3])
@@ -70,8 +71,8 @@ def test_outside_the_newton_zone_steps_are_certified_and_never_cross():
     sphere = CountedSphere(1.0)
     x0 = start_points(200) * 3.0  # |F| 0.5-1.9, zone 0.05
     for steps in PROJECTION_STEPS:
-        closest, _, converged = project_to_zero_set(sphere.field, sphere.zero_free_radius, 0.05, x0, 64, 1e-9,
-                                                    steps=steps)
+        closest, _, converged, _ = project_to_zero_set(sphere.field, sphere.zero_free_radius, 0.05, x0, 64, 1e-9,
+                                                       steps=steps)
         assert converged.all()
         np.testing.assert_allclose(np.linalg.norm(closest, axis=1), RADIUS, atol=1e-8)
     assert sphere.radii >= len(x0)
@@ -89,8 +90,8 @@ def test_a_field_without_a_zero_is_reported_unconverged(steps):
         return (value, 2.0 * x) if gradient else value
 
     x0 = start_points(100)
-    closest, start_value, converged = project_to_zero_set(field, lambda x, v: v / 10.0, 1.0, x0, 200, 1e-6,
-                                                          steps=steps)
+    closest, start_value, converged, _ = project_to_zero_set(field, lambda x, v: v / 10.0, 1.0, x0, 200, 1e-6,
+                                                             steps=steps)
     assert not converged.any()
     assert np.all(field(closest) <= start_value + 1e-12)
     assert np.all(np.isfinite(closest))

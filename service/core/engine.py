@@ -32,7 +32,7 @@ import numpy as np
 from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import check_deadline, no_deadline
-from .cover_start import CrossedLeafIndex
+from .nearest_point_search import CLOSEST_POINT_SEARCHES, CrossedLeafIndex, project_from_cover
 from .detail import GridLookup
 from .multilevel import MultilevelDetail
 from .projection import NEWTON_MAX_STEP_FACTOR, NEWTON_ZONE_SIGMAS, PROJECTION_STEPS, project_to_zero_set
@@ -223,18 +223,19 @@ class EngineConfig:
       ``|F|``; ``"newton"`` evaluates value and gradient after every Newton
       step; ``"bounded"`` bounds the gradient at every step and takes the
       longer of the certified and the Newton step (the reference).
-    cover_start : bool
-      Closest point: a query in a free leaf of the zero-set cover farther
-      from the zero set than the Newton zone starts from the nearest point of
-      the nearest possibly crossed leaf (:mod:`.cover_start`); off (the
-      default), every projection starts at the query. On fitted fields the
-      start halves the median distance of far answers from the mesh's
-      nearest point, but where F is an exact distance it can land up to a
-      cover cell off the nearest point, which the query's own gradient flow
-      reaches exactly. Only with ``zero_set_cover``; the first closest point
-      of a loaded model then waits for its cover (1.6-5.7 s for the
-      session-19 bundles of beast and suzanne), so that no answer depends on
-      whether it was built.
+    closest_point_search : str
+      Which point of F = 0 the closest point looks for
+      (:mod:`.nearest_point_search`): ``"nearest"`` (the default) projects a
+      query that the zero-set cover proves farther from the zero set than
+      the Newton zone both from where it is and from the nearest point of
+      the cover's nearest possibly crossed leaf, keeps the landing nearer
+      the query, then moves every answer by tangent steps while they land
+      nearer; ``"descent"`` follows F's gradient from the query and stops
+      where it reaches F = 0 (the reference; far from the surface the
+      network's gradient does not point at the nearest part of it). With
+      the cover on, the first ``"nearest"`` closest point of a loaded model
+      waits for it (1.6-5.7 s for the session-19 bundles of beast and
+      suzanne), so that no answer depends on whether it was built.
     """
 
     onnx_threads: int = 1
@@ -247,7 +248,7 @@ class EngineConfig:
     value_bound: bool = True
     compiled_march: bool = True
     projection_steps: str = "secant"
-    cover_start: bool = False
+    closest_point_search: str = "nearest"
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -312,7 +313,10 @@ class SdfModel:
         self._compiled_march = bool(config.compiled_march) and self.detail.count > 0 and all(
             field.index == "grid" and field.count for field in self.detail.fields)
         self._grid_lookups = None  # GridLookup per detail lookup, for the compiled march, built on first use
-        self._cover_start = bool(config.cover_start)
+        if config.closest_point_search not in CLOSEST_POINT_SEARCHES:
+            raise ValueError(f"closest_point_search must be one of {CLOSEST_POINT_SEARCHES}, "
+                             f"got {config.closest_point_search!r}")
+        self._nearest_search = config.closest_point_search == "nearest"
         self._crossed_leaves = None  # (cover, CrossedLeafIndex) of the cover it was built from, on first use
         # built off the request path, started by the first query that needs them (or a warm-up)
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
@@ -607,18 +611,16 @@ class SdfModel:
 
         # waited for, unlike the raycast's and clearance's (which answer the same with or without it): the start
         # decides which point of F = 0 a far query reaches, so every call answers as after the build
-        cover = self.zero_set_cover(wait=True) if self._use_cover and self._cover_start else None
+        cover = self.zero_set_cover(wait=True) if self._use_cover and self._nearest_search else None
 
         def run(chunk):
             x0 = self._to_normalised(chunk)
-            far, starts = self._cover_starts(cover, x0)
-            x, value, converged = self._closest_normalised(starts, iterations, tol)
-            if far.any():
-                # a start in a crossed leaf the zero set does not reach: from the query instead
-                again = np.flatnonzero(far & ~converged)
-                if again.size:
-                    x[again], _, converged[again] = self._closest_normalised(x0[again], iterations, tol)
-                value[far] = self.field(x0[far])  # F at the query, not at its start
+            if self._nearest_search:
+                far, starts = self._cover_starts(cover, x0)
+                x, value, converged = project_from_cover(lambda at: self._closest_normalised(at, iterations, tol),
+                                                         x0, far, starts)
+            else:
+                x, value, converged, _ = self._closest_normalised(x0, iterations, tol)
             return self._to_world(x), value * self.scale, converged
 
         return self._map_chunks(run, points, rows=self._march_chunk_points, locality=points)

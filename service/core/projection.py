@@ -145,6 +145,10 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
       F at ``x0``.
     converged : (n,) bool
       ``|F(x)| <= tol``.
+    normal : (n, 3) float64
+      Unit grad F at ``x`` or, where ``x`` was reached along a line of
+      value-only steps, at that line's start (the line's direction, up to
+      sign); zero where grad F vanished.
     """
     if steps not in PROJECTION_STEPS:
         raise ValueError(f"steps must be one of {PROJECTION_STEPS}, got {steps!r}")
@@ -237,4 +241,7 @@ def project_to_zero_set(field: Callable, zero_free_radius: Callable, newton_zone
             checkpoint = reached
         if not active.any():
             break
-    return x, start_value, converged
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = np.where(norm > 0.0, grad / norm, 0.0)
+    return x, start_value, converged, normal

@@ -1,4 +1,4 @@
-"""Where a far closest-point query starts: the nearest possibly crossed leaf of the zero-set cover.
+"""The closest point's search for the nearest point of F = 0: starts from the zero-set cover, tangent steps.
 
 From a point far from the surface, the projection's certified steps follow
 -grad F, and far from the surface the 1-Lipschitz network's gradient does not
@@ -7,23 +7,49 @@ uniform points in the padded box lay a median 0.037 (p99 0.62) normalised from
 the mesh's nearest point, 80% of them beyond 0.01. F's zero set lies only in
 the cover's possibly crossed leaves, so the zero nearest to a query is in, or
 at the side of, a crossed leaf no farther than it; the projection starts from
-the nearest point of the nearest such leaf instead, and finishes as before
-(bench/results/query.md, session 19).
+the nearest point of the nearest such leaf, and the query is projected from
+where it is as well: the answer is whichever of the two lands nearer the
+query (:func:`project_from_cover`), so it is never farther than the query's
+own gradient flow reaches, which on an exact distance is the nearest point.
+Then each far answer takes up to ``TANGENT_ROUNDS`` tangent steps: half the
+query's offset within the tangent plane there, projected back onto the zero
+set, kept where it lands nearer the query (at the nearest point the offset
+is normal, so the step stays put). On the bunny's bundle, uniform queries'
+answers lay a median 5.8e-3 farther from the query than the mesh's distance
+from their own path, 1.7e-3 the nearer of two, 5.5e-4 after two tangent
+rounds (bench/results/query.md, session 20).
 
 Everything is in normalised coordinates.
 """
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .zero_set_cover import ZeroSetCover
 
+CLOSEST_POINT_SEARCHES = ("nearest", "descent")
 # Leaves whose centres are nearest to a query, among which the nearest box is
 # looked for first (crossed leaves differ in size where the cover stopped
 # splitting early; where these may miss it, every leaf close enough is checked).
 CANDIDATE_LEAVES = 8
+# Tangent steps per far answer, and the share of the tangent offset each takes:
+# a full step overshoots where the surface curves away from the query (on a
+# sphere it does whenever the query is farther than the radius from the
+# surface); on the bunny half steps took the answers beyond 0.01 of the optimum
+# from 11% to 5.1% in one round and 3.8% in two, full steps to 8.9% and 8.4%
+# (session 20). A step that does not land nearer ends the point's rounds.
+TANGENT_ROUNDS = 2
+TANGENT_STEP = 0.5
+# An answer is taken a tangent step further only where it lies farther from the
+# query than its tangent plane by more than this (normalised): where a
+# projection from near the surface already went along the normal, the step
+# would cost a projection and gain nothing (no gradient is spent on the
+# check: the projection reports the normal it last knew).
+TANGENT_EXCESS = 1e-4
 
 
 def crossed_leaves(cover: ZeroSetCover) -> tuple[np.ndarray, np.ndarray]:
@@ -99,3 +125,57 @@ class CrossedLeafIndex:
             candidates = np.clip(x[row], self.lower[nearby], self.upper[nearby])
             starts[row] = candidates[np.argmin(np.linalg.norm(candidates - x[row], axis=1))]
         return starts
+
+
+def project_from_cover(project: Callable, x0: np.ndarray, far: np.ndarray, starts: np.ndarray):
+    """Project from the cover's starts and, for far queries, from the queries too; then tangent steps.
+
+    Parameters
+    ----------
+    project : callable
+      ``project(x)`` -> ((m, 3) landing, (m,) F at x, (m,) bool converged,
+      (m, 3) unit normal at the landing), as
+      :func:`.projection.project_to_zero_set`.
+    x0 : (n, 3) float
+      The queries.
+    far : (n,) bool
+      Which queries start from the cover.
+    starts : (n, 3) float
+      Every projection's start: the cover's point where ``far``, the query elsewhere.
+
+    Returns
+    -------
+    x : (n, 3) float64
+      A far query's answer is the nearer (to the query) of its own
+      projection's landing and the cover start's, among those that
+      converged; every converged answer farther from the query than its
+      tangent plane by over ``TANGENT_EXCESS`` is then moved by tangent
+      steps while they land nearer.
+    value : (n,) float64
+      F at the query (the query's own projection evaluates it where ``far``).
+    converged : (n,) bool
+    """
+    x, value, converged, normal = project(starts)
+    rows = np.flatnonzero(far)
+    if rows.size:
+        direct, value[rows], direct_converged, direct_normal = project(x0[rows])
+        nearer = (np.linalg.norm(direct - x0[rows], axis=1) < np.linalg.norm(x[rows] - x0[rows], axis=1))
+        use_direct = ~converged[rows] | (direct_converged & nearer)
+        chosen = rows[use_direct]
+        x[chosen], converged[chosen], normal[chosen] = direct[use_direct], direct_converged[use_direct], \
+            direct_normal[use_direct]
+    rows = np.flatnonzero(converged & np.any(normal != 0.0, axis=1))
+    for _ in range(TANGENT_ROUNDS):
+        offset = x0[rows] - x[rows]
+        along = np.einsum("ij,ij->i", offset, normal[rows])
+        distance = np.linalg.norm(offset, axis=1)
+        off_plane = distance - np.abs(along) > TANGENT_EXCESS
+        rows, offset, along, distance = rows[off_plane], offset[off_plane], along[off_plane], distance[off_plane]
+        if not rows.size:
+            break
+        tangent = offset - along[:, None] * normal[rows]
+        moved, _, moved_converged, moved_normal = project(x[rows] + TANGENT_STEP * tangent)
+        better = moved_converged & (np.linalg.norm(moved - x0[rows], axis=1) < distance)
+        rows = rows[better]
+        x[rows], normal[rows] = moved[better], moved_normal[better]
+    return x, value, converged
