@@ -6,9 +6,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from lipsdf.service.core.nearest_point_search import TANGENT_ROUNDS, TANGENT_STEP, CrossedLeafIndex, crossed_leaves, project_from_cover
-from tests.service_fixtures import SPHERE_RADIUS, bumpy_model
+from lipsdf.service.core.engine import EngineConfig, SdfModel
+from tests.service_fixtures import SPHERE_RADIUS, bumpy_model, make_sphere_bundle
 from tests.test_zero_set_cover import CENTER, SCALE, leaf_boxes
 
 
@@ -75,63 +77,121 @@ def test_far_queries_start_from_the_cover_and_land_on_the_zero_set(models):
     assert converged.all()
     assert np.abs(oracle(closest)).max() <= 1.5e-6
     np.testing.assert_allclose(distance, oracle(queries), atol=2e-6)  # F at the query, not at its start
-    # the answer is the nearer of the cover start's landing and the reference's (the gradient flow from the
-    # query): never farther than the reference's, nearer for some queries
+    # against the nearest point of a dense sample of the zero set: nearer than the gradient flow from the query
     reference, reference_distance, reference_converged = without.closest_point(queries, tolerance=1e-6)
     assert reference_converged.all()
     np.testing.assert_array_equal(distance, reference_distance)
-    travel = np.linalg.norm(closest - queries, axis=1)
-    reference_travel = np.linalg.norm(reference - queries, axis=1)
-    assert np.all(travel <= reference_travel + 1e-12)
-    nearer = travel < reference_travel - 1e-6
-    assert nearer.sum() >= 5, nearer.sum()
-    kept = travel >= reference_travel - 1e-12
-    np.testing.assert_array_equal(closest[kept], reference[kept])
+    nearest = cKDTree(zero_set_sample(oracle, 30_000)).query(queries)[0]
+    excess = np.linalg.norm(closest - queries, axis=1) - nearest
+    reference_excess = np.linalg.norm(reference - queries, axis=1) - nearest
+    assert np.median(excess) <= 0.4 * np.median(reference_excess)
+    assert excess.mean() <= 0.8 * reference_excess.mean()
+
+
+def zero_set_sample(oracle, count: int, seed: int = 0) -> np.ndarray:
+    """Points of the bumpy sphere's F = 0 along random rays from its centre (bisection; the shape is star-shaped)."""
+    directions = np.random.default_rng(seed).normal(size=(count, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    inner, outer = np.full(count, 0.5 * SPHERE_RADIUS * SCALE), np.full(count, 1.5 * SPHERE_RADIUS * SCALE)
+    assert np.all(oracle(CENTER + directions * inner[:, None]) < 0) and np.all(oracle(CENTER + directions * outer[:, None]) > 0)
+    for _ in range(30):
+        middle = 0.5 * (inner + outer)
+        inside = oracle(CENTER + directions * middle[:, None]) < 0
+        inner, outer = np.where(inside, middle, inner), np.where(inside, outer, middle)
+    return CENTER + directions * (0.5 * (inner + outer))[:, None]
+
+
+def test_a_far_query_on_a_distance_keeps_its_newton_step(tmp_path, executor):
+    """Where F is a distance (an analytic sphere), far queries land on the nearest point after one step."""
+    bundle = make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
+    model = SdfModel(bundle, executor, EngineConfig(cover_levels=4))
+    model.warm(timeout=None)
+    queries = far_queries(100, seed=9)
+    far, _ = model._cover_starts(model.zero_set_cover(), model._to_normalised(queries))
+    assert far.sum() >= 25
+    projections = []
+    project = model._closest_normalised
+    model._closest_normalised = lambda x, *args: projections.append(len(x)) or project(x, *args)
+    closest, _, converged = model.closest_point(queries)
+    assert converged.all()
+    offsets = queries - CENTER
+    world_radius = SPHERE_RADIUS * SCALE
+    np.testing.assert_allclose(closest, CENTER + world_radius * offsets / np.linalg.norm(offsets, axis=1, keepdims=True),
+                               atol=1e-5)
+    assert sum(projections) == len(queries) - far.sum()  # the far ones were never projected
 
 
 SKEW = np.array([0.6, -0.3, 1.0])
 
 
-def skewed_plane_projection(x):
-    """Onto the plane z = 0 along SKEW, not along the normal: (landing, F = z at x, converged, normal)."""
-    x = np.asarray(x, dtype=np.float64)
-    return x - x[:, 2:3] * SKEW, x[:, 2].copy(), np.ones(len(x), dtype=bool), np.tile([0.0, 0.0, 1.0], (len(x), 1))
+class SkewedPlane:
+    """F = slope z; its projection lands on z = 0 along SKEW, not along the normal, and counts its points."""
+
+    def __init__(self, slope: float, fails_from=None):
+        self.slope, self.fails_from, self.projected = slope, fails_from, 0
+
+    def field(self, x, gradient=False):
+        value = self.slope * np.asarray(x, dtype=np.float64)[:, 2]
+        return (value, np.tile([0.0, 0.0, self.slope], (len(x), 1))) if gradient else value
+
+    def project(self, x):
+        x = np.asarray(x, dtype=np.float64)
+        self.projected += len(x)
+        converged = np.ones(len(x), dtype=bool)
+        if self.fails_from is not None:
+            converged[np.isclose(x[:, 2], self.fails_from)] = False
+        return x - x[:, 2:3] * SKEW, self.field(x), converged, np.tile([0.0, 0.0, 1.0], (len(x), 1))
 
 
-def test_the_nearer_landing_is_kept_then_tangent_steps_approach_the_nearest_point():
+def plane_queries(count: int = 50):
     rng = np.random.default_rng(3)
-    x0 = rng.uniform(-1, 1, size=(50, 3)) + [0, 0, 2]
-    far = np.arange(50) % 5 != 0
+    x0 = rng.uniform(-1, 1, size=(count, 3)) + [0, 0, 2]
+    far = np.arange(count) % 5 != 0
     starts = x0.copy()
     starts[far] = x0[far] * [1, 1, 0] + rng.normal(scale=0.3, size=(far.sum(), 3)) * [1, 1, 0] + [0, 0, 0.1]
-    x, value, converged = project_from_cover(skewed_plane_projection, x0, far, starts)
+    return x0, far, starts
+
+
+def test_far_queries_land_from_the_cover_then_tangent_steps_approach_the_nearest_point():
+    plane = SkewedPlane(0.5)  # not a distance: no Newton shortcut
+    x0, far, starts = plane_queries()
+    x, value, converged = project_from_cover(plane.project, plane.field, 1e-9, x0, far, starts)
     assert converged.all()
-    np.testing.assert_array_equal(value, x0[:, 2])  # F at the query, also where the start was the cover's
+    np.testing.assert_array_equal(value, 0.5 * x0[:, 2])  # F at the query, also where the start was the cover's
     nearest = x0 * [1, 1, 0]
-    chosen = skewed_plane_projection(x0)[0]  # near queries: their own projection
-    landings = np.stack([chosen[far], skewed_plane_projection(starts[far])[0]])
-    first = np.linalg.norm(landings - x0[far], axis=2).argmin(axis=0)
-    chosen[far] = landings[first, np.arange(far.sum())]  # far ones: the nearer of the two
+    landed = np.where(far[:, None], plane.project(starts)[0], plane.project(x0)[0])
     # on a plane every tangent step lands nearer, halving the offset from the nearest point each round
-    np.testing.assert_allclose(x - nearest, (1 - TANGENT_STEP) ** TANGENT_ROUNDS * (chosen - nearest), atol=1e-12)
-    error, chosen_error = (np.linalg.norm(a - nearest, axis=1) for a in (x, chosen))
-    assert np.all(error <= 0.5 * chosen_error + 1e-12) and chosen_error.min() > 0.01
+    np.testing.assert_allclose(x - nearest, (1 - TANGENT_STEP) ** TANGENT_ROUNDS * (landed - nearest), atol=1e-12)
+    error, landed_error = (np.linalg.norm(a - nearest, axis=1) for a in (x, landed))
+    assert np.all(error <= 0.5 * landed_error + 1e-12) and landed_error.min() > 0.01
 
 
-def test_a_landing_that_did_not_converge_is_not_kept():
-    x0 = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 2.0]])
-    starts = np.array([[0.1, 0.0, 0.1], [1.0, 0.0, 2.0]])
-    far = np.array([True, False])
+def test_a_cover_start_that_does_not_converge_is_projected_from_the_query():
+    plane = SkewedPlane(0.5, fails_from=0.1)  # from every cover start
+    x0, far, starts = plane_queries()
+    x, _, converged = project_from_cover(plane.project, plane.field, 1e-9, x0, far, starts)
+    assert converged.all()
+    nearest = x0 * [1, 1, 0]
+    landed = plane.project(x0)[0]
+    np.testing.assert_allclose(x - nearest, (1 - TANGENT_STEP) ** TANGENT_ROUNDS * (landed - nearest), atol=1e-12)
 
-    def project_not_from_the_query(x):
-        landing, value, converged, normal = skewed_plane_projection(x)
-        converged[np.isclose(x[:, 2], 2.0)] = False  # from any query
-        return landing, value, converged, normal
 
-    x, _, converged = project_from_cover(project_not_from_the_query, x0, far, starts)
-    np.testing.assert_array_equal(converged, [True, False])
-    assert x[0, 2] == 0.0 and np.linalg.norm(x[0] - x0[0]) < np.linalg.norm(starts[0] - SKEW * 0.1 - x0[0]) + 1e-12
-    np.testing.assert_array_equal(x[1], skewed_plane_projection(x0[1:])[0][0])  # not converged, not moved
+def test_an_unconverged_answer_takes_no_tangent_step():
+    plane = SkewedPlane(0.5, fails_from=2.0)
+    x0 = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 1.0]])
+    x, _, converged = project_from_cover(plane.project, plane.field, 1e-9, x0, np.zeros(2, dtype=bool), x0)
+    np.testing.assert_array_equal(converged, [False, True])
+    np.testing.assert_array_equal(x[0], x0[0] - 2.0 * SKEW)
+    assert np.linalg.norm(x[1] - [1.0, 0.0, 0.0]) < np.linalg.norm(SKEW[:2])
+
+
+def test_where_f_is_a_distance_a_far_query_keeps_its_newton_step():
+    plane = SkewedPlane(1.0)
+    x0, far, starts = plane_queries()
+    x, _, converged = project_from_cover(plane.project, plane.field, 1e-9, x0, far, starts)
+    assert converged.all()
+    np.testing.assert_array_equal(x[far], x0[far] * [1, 1, 0])  # the foot of the normal, at once
+    assert plane.projected == (1 + TANGENT_ROUNDS) * (~far).sum()  # the near ones: a landing, then tangent steps
 
 
 def test_queries_near_the_surface_start_where_they_are(models):

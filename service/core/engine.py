@@ -227,15 +227,16 @@ class EngineConfig:
       Which point of F = 0 the closest point looks for
       (:mod:`.nearest_point_search`): ``"nearest"`` (the default) projects a
       query that the zero-set cover proves farther from the zero set than
-      the Newton zone both from where it is and from the nearest point of
-      the cover's nearest possibly crossed leaf, keeps the landing nearer
-      the query, then moves every answer by tangent steps while they land
-      nearer; ``"descent"`` follows F's gradient from the query and stops
-      where it reaches F = 0 (the reference; far from the surface the
-      network's gradient does not point at the nearest part of it). With
-      the cover on, the first ``"nearest"`` closest point of a loaded model
-      waits for it (1.6-5.7 s for the session-19 bundles of beast and
-      suzanne), so that no answer depends on whether it was built.
+      the Newton zone from the nearest point of the cover's nearest possibly
+      crossed leaf (after one Newton step from the query, kept where F is a
+      distance there and it lands on F = 0), then moves every answer by
+      tangent steps while they land nearer; ``"descent"`` follows F's
+      gradient from the query and stops where it reaches F = 0 (the
+      reference; far from the surface the network's gradient does not
+      point at the nearest part of it). With the cover on, the first
+      ``"nearest"`` closest point of a loaded model waits for it (1.6-5.7 s
+      for the session-19 bundles of beast and suzanne), so that no answer
+      depends on whether it was built.
     """
 
     onnx_threads: int = 1
@@ -618,7 +619,7 @@ class SdfModel:
             if self._nearest_search:
                 far, starts = self._cover_starts(cover, x0)
                 x, value, converged = project_from_cover(lambda at: self._closest_normalised(at, iterations, tol),
-                                                         x0, far, starts)
+                                                         self.field, tol, x0, far, starts)
             else:
                 x, value, converged, _ = self._closest_normalised(x0, iterations, tol)
             return self._to_world(x), value * self.scale, converged

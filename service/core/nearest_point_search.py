@@ -2,22 +2,27 @@
 
 From a point far from the surface, the projection's certified steps follow
 -grad F, and far from the surface the 1-Lipschitz network's gradient does not
-point at the nearest part of the surface: on the bunny's bundle the answers of
-uniform points in the padded box lay a median 0.037 (p99 0.62) normalised from
-the mesh's nearest point, 80% of them beyond 0.01. F's zero set lies only in
-the cover's possibly crossed leaves, so the zero nearest to a query is in, or
-at the side of, a crossed leaf no farther than it; the projection starts from
-the nearest point of the nearest such leaf, and the query is projected from
-where it is as well: the answer is whichever of the two lands nearer the
-query (:func:`project_from_cover`), so it is never farther than the query's
-own gradient flow reaches, which on an exact distance is the nearest point.
-Then each far answer takes up to ``TANGENT_ROUNDS`` tangent steps: half the
-query's offset within the tangent plane there, projected back onto the zero
-set, kept where it lands nearer the query (at the nearest point the offset
-is normal, so the step stays put). On the bunny's bundle, uniform queries'
-answers lay a median 5.8e-3 farther from the query than the mesh's distance
-from their own path, 1.7e-3 the nearer of two, 5.5e-4 after two tangent
-rounds (bench/results/query.md, session 20).
+point at the nearest part of the surface: on the bunny's bundle uniform
+queries projected that way land a median 5.9e-3 normalised farther from the
+query than the mesh's distance (p99 0.17). F's zero set lies only in the
+cover's possibly crossed leaves, so the zero nearest to a query is in, or at
+the side of, a crossed leaf no farther than it. :func:`project_from_cover`:
+
+- a query the cover proves farther from the zero set than the Newton zone
+  takes one Newton step where ``|grad F|`` is 1 there, as a distance's is; if
+  that lands on the zero set it is the answer (on a distance, the nearest
+  point). Otherwise it is projected from the nearest point of the nearest
+  crossed leaf, and from the query where that does not converge;
+- every converged answer that lies farther from the query than its tangent
+  plane by over ``TANGENT_EXCESS`` then takes up to ``TANGENT_ROUNDS``
+  tangent steps: ``TANGENT_STEP`` of the query's offset within that plane,
+  projected back onto the zero set, kept where it lands nearer the query.
+
+Bunny, uniform queries in the padded box: a median 7.2e-4 farther than the
+mesh's distance, p99 0.033, 4.7% of answers beyond 0.01 (38% before); the
+nearer of the cover's and the query's own landing, tried as well, bought
+7.0e-4 / 0.031 / 4.3% for a fifth more time (bench/results/query.md,
+session 20).
 
 Everything is in normalised coordinates.
 """
@@ -50,6 +55,9 @@ TANGENT_STEP = 0.5
 # would cost a projection and gain nothing (no gradient is spent on the
 # check: the projection reports the normal it last knew).
 TANGENT_EXCESS = 1e-4
+# A far query's Newton step is checked for landing on the zero set only where
+# |grad F| is within this of 1, as a distance's is.
+EIKONAL_SLACK = 1e-3
 
 
 def crossed_leaves(cover: ZeroSetCover) -> tuple[np.ndarray, np.ndarray]:
@@ -127,8 +135,9 @@ class CrossedLeafIndex:
         return starts
 
 
-def project_from_cover(project: Callable, x0: np.ndarray, far: np.ndarray, starts: np.ndarray):
-    """Project from the cover's starts and, for far queries, from the queries too; then tangent steps.
+def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.ndarray, far: np.ndarray,
+                       starts: np.ndarray):
+    """Closest points: far queries from the cover's starts (after one Newton step from the query), then tangent steps.
 
     Parameters
     ----------
@@ -136,34 +145,56 @@ def project_from_cover(project: Callable, x0: np.ndarray, far: np.ndarray, start
       ``project(x)`` -> ((m, 3) landing, (m,) F at x, (m,) bool converged,
       (m, 3) unit normal at the landing), as
       :func:`.projection.project_to_zero_set`.
+    field : callable
+      ``field(x, gradient=True)`` -> ((m,) F, (m, 3) grad F).
+    tol : float
+      A point is on the zero set where ``|F| <= tol``.
     x0 : (n, 3) float
       The queries.
     far : (n,) bool
       Which queries start from the cover.
     starts : (n, 3) float
-      Every projection's start: the cover's point where ``far``, the query elsewhere.
+      The cover's start where ``far``, the query elsewhere.
 
     Returns
     -------
     x : (n, 3) float64
-      A far query's answer is the nearer (to the query) of its own
-      projection's landing and the cover start's, among those that
-      converged; every converged answer farther from the query than its
-      tangent plane by over ``TANGENT_EXCESS`` is then moved by tangent
-      steps while they land nearer.
+      A far query whose Newton step lands on the zero set (where F is a
+      distance it lands on the nearest point) keeps that landing; the other
+      far queries are projected from the cover's start, or from where they
+      are where that does not converge. Every converged answer farther from
+      the query than its tangent plane by over ``TANGENT_EXCESS`` then takes
+      tangent steps while they land nearer.
     value : (n,) float64
-      F at the query (the query's own projection evaluates it where ``far``).
+      F at the query.
     converged : (n,) bool
     """
-    x, value, converged, normal = project(starts)
+    near = np.flatnonzero(~far)
     rows = np.flatnonzero(far)
+    x = np.array(starts, dtype=np.float64)
+    value = np.zeros(len(x0))
+    converged = np.zeros(len(x0), dtype=bool)
+    normal = np.zeros((len(x0), 3))
+    if near.size:
+        x[near], value[near], converged[near], normal[near] = project(x0[near])
     if rows.size:
-        direct, value[rows], direct_converged, direct_normal = project(x0[rows])
-        nearer = (np.linalg.norm(direct - x0[rows], axis=1) < np.linalg.norm(x[rows] - x0[rows], axis=1))
-        use_direct = ~converged[rows] | (direct_converged & nearer)
-        chosen = rows[use_direct]
-        x[chosen], converged[chosen], normal[chosen] = direct[use_direct], direct_converged[use_direct], \
-            direct_normal[use_direct]
+        value[rows], grad = field(x0[rows], gradient=True)
+        norm_squared = np.einsum("ij,ij->i", grad, grad)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            newton = x0[rows] - (value[rows] / norm_squared)[:, None] * grad
+        # only where F may be a distance there: a fitted field's far gradient is shorter (a median 0.71 on the
+        # bunny's uniform queries) and its Newton step lands on the zero set for under 0.1% of them
+        landed = np.isfinite(newton).all(axis=1) & (np.abs(np.sqrt(norm_squared) - 1.0) <= EIKONAL_SLACK)
+        at_newton, f_newton, g_newton = rows[landed], *field(newton[landed], gradient=True)
+        on_zero = np.abs(f_newton) <= tol
+        done = at_newton[on_zero]
+        x[done], converged[done] = newton[landed][on_zero], True
+        normal[done] = g_newton[on_zero] / np.linalg.norm(g_newton[on_zero], axis=1, keepdims=True)
+        rest = np.setdiff1d(rows, done, assume_unique=True)
+        x[rest], _, converged[rest], normal[rest] = project(starts[rest])
+        again = rest[~converged[rest]]  # a crossed leaf the zero set does not reach
+        if again.size:
+            x[again], _, converged[again], normal[again] = project(x0[again])
     rows = np.flatnonzero(converged & np.any(normal != 0.0, axis=1))
     for _ in range(TANGENT_ROUNDS):
         offset = x0[rows] - x[rows]
