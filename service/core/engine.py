@@ -618,8 +618,10 @@ class SdfModel:
             x0 = self._to_normalised(chunk)
             if self._nearest_search:
                 far, starts = self._cover_starts(cover, x0)
-                x, value, converged = project_from_cover(lambda at: self._closest_normalised(at, iterations, tol),
-                                                         self.field, tol, x0, far, starts)
+                def project(at, cap=None):
+                    return self._closest_normalised(at, iterations if cap is None else min(cap, iterations), tol)
+
+                x, value, converged = project_from_cover(project, self.field, tol, x0, far, starts)
             else:
                 x, value, converged, _ = self._closest_normalised(x0, iterations, tol)
             return self._to_world(x), value * self.scale, converged

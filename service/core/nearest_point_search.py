@@ -55,6 +55,10 @@ TANGENT_STEP = 0.5
 # would cost a projection and gain nothing (no gradient is spent on the
 # check: the projection reports the normal it last knew).
 TANGENT_EXCESS = 1e-4
+# Evaluations of F a tangent step's projection may take (it starts near the
+# surface; one that needs more is not kept): the few points of a chunk that
+# take one otherwise kept it iterating in small, overhead-bound batches.
+TANGENT_ITERATIONS = 12
 # A far query's Newton step is checked for landing on the zero set only where
 # |grad F| is within this of 1, as a distance's is.
 EIKONAL_SLACK = 1e-3
@@ -142,9 +146,10 @@ def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.nd
     Parameters
     ----------
     project : callable
-      ``project(x)`` -> ((m, 3) landing, (m,) F at x, (m,) bool converged,
-      (m, 3) unit normal at the landing), as
-      :func:`.projection.project_to_zero_set`.
+      ``project(x, iterations=None)`` -> ((m, 3) landing, (m,) F at x, (m,)
+      bool converged, (m, 3) unit normal at the landing), as
+      :func:`.projection.project_to_zero_set`, with at most ``iterations``
+      evaluations a point where given.
     field : callable
       ``field(x, gradient=True)`` -> ((m,) F, (m, 3) grad F).
     tol : float
@@ -205,7 +210,7 @@ def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.nd
         if not rows.size:
             break
         tangent = offset - along[:, None] * normal[rows]
-        moved, _, moved_converged, moved_normal = project(x[rows] + TANGENT_STEP * tangent)
+        moved, _, moved_converged, moved_normal = project(x[rows] + TANGENT_STEP * tangent, TANGENT_ITERATIONS)
         better = moved_converged & (np.linalg.norm(moved - x0[rows], axis=1) < distance)
         rows = rows[better]
         x[rows], normal[rows] = moved[better], moved_normal[better]
