@@ -63,10 +63,10 @@ class Settings(BaseSettings):
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
                                     description="Rays or points per chunk of raycast and closest-point queries.")
     closest_point_search: Literal["nearest", "descent"] = Field(
-        "nearest", description="Closest point: 'nearest' also projects far queries from the model's zero-set "
-                               "cover, keeps the landing nearer the query and takes tangent steps while they "
-                               "land nearer (the first closest point of a loaded model waits for its cover); "
-                               "'descent' follows F's gradient from the query to F = 0.")
+        "nearest", description="Closest point: 'nearest' projects queries far from the surface from the model's "
+                               "zero-set cover's nearest possibly crossed leaf and moves answers by tangent "
+                               "steps while they land nearer (the first closest point of a loaded model waits "
+                               "for its cover); 'descent' follows F's gradient from the query to F = 0.")
     query_scheduling: Literal["small_first", "fifo"] = Field(
         "small_first", description="Order of the chunks waiting on the thread pool: small requests' first, "
                                    "sharing the threads with large ones (small_request_points, "

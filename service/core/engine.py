@@ -618,6 +618,7 @@ class SdfModel:
             x0 = self._to_normalised(chunk)
             if self._nearest_search:
                 far, starts = self._cover_starts(cover, x0)
+
                 def project(at, cap=None):
                     return self._closest_normalised(at, iterations if cap is None else min(cap, iterations), tol)
 

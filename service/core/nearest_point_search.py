@@ -41,7 +41,7 @@ CLOSEST_POINT_SEARCHES = ("nearest", "descent")
 # looked for first (crossed leaves differ in size where the cover stopped
 # splitting early; where these may miss it, every leaf close enough is checked).
 CANDIDATE_LEAVES = 8
-# Tangent steps per far answer, and the share of the tangent offset each takes:
+# Tangent steps per answer, and the share of the tangent offset each takes:
 # a full step overshoots where the surface curves away from the query (on a
 # sphere it does whenever the query is farther than the radius from the
 # surface); on the bunny half steps took the answers beyond 0.01 of the optimum
@@ -190,11 +190,13 @@ def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.nd
         # only where F may be a distance there: a fitted field's far gradient is shorter (a median 0.71 on the
         # bunny's uniform queries) and its Newton step lands on the zero set for under 0.1% of them
         landed = np.isfinite(newton).all(axis=1) & (np.abs(np.sqrt(norm_squared) - 1.0) <= EIKONAL_SLACK)
-        at_newton, f_newton, g_newton = rows[landed], *field(newton[landed], gradient=True)
-        on_zero = np.abs(f_newton) <= tol
-        done = at_newton[on_zero]
-        x[done], converged[done] = newton[landed][on_zero], True
-        normal[done] = g_newton[on_zero] / np.linalg.norm(g_newton[on_zero], axis=1, keepdims=True)
+        done = np.zeros(0, dtype=np.int64)
+        if landed.any():
+            f_newton, g_newton = field(newton[landed], gradient=True)
+            on_zero = np.abs(f_newton) <= tol
+            done = rows[landed][on_zero]
+            x[done], converged[done] = newton[landed][on_zero], True
+            normal[done] = g_newton[on_zero] / np.linalg.norm(g_newton[on_zero], axis=1, keepdims=True)
         rest = np.setdiff1d(rows, done, assume_unique=True)
         x[rest], _, converged[rest], normal[rest] = project(starts[rest])
         again = rest[~converged[rest]]  # a crossed leaf the zero set does not reach
