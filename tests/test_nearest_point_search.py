@@ -134,7 +134,7 @@ class SkewedPlane:
         value = self.slope * np.asarray(x, dtype=np.float64)[:, 2]
         return (value, np.tile([0.0, 0.0, self.slope], (len(x), 1))) if gradient else value
 
-    def project(self, x, iterations=None):
+    def project(self, x, iterations=None, newton_anywhere=False):
         x = np.asarray(x, dtype=np.float64)
         self.projected += len(x)
         converged = np.ones(len(x), dtype=bool)

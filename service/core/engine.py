@@ -619,8 +619,9 @@ class SdfModel:
             if self._nearest_search:
                 far, starts = self._cover_starts(cover, x0)
 
-                def project(at, cap=None):
-                    return self._closest_normalised(at, iterations if cap is None else min(cap, iterations), tol)
+                def project(at, cap=None, newton_anywhere=False):
+                    return self._closest_normalised(at, iterations if cap is None else min(cap, iterations), tol,
+                                                    newton_anywhere)
 
                 x, value, converged = project_from_cover(project, self.field, tol, x0, far, starts)
             else:
@@ -645,9 +646,10 @@ class SdfModel:
         starts[far] = built[1].nearest_points(x0[far])
         return far, starts
 
-    def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float):
-        return project_to_zero_set(self.field, self.zero_free_radius, NEWTON_ZONE_SIGMAS * self.detail.finest_sigma,
-                                   x0, iterations, tol, steps=self._projection_steps)
+    def _closest_normalised(self, x0: np.ndarray, iterations: int, tol: float, newton_anywhere: bool = False):
+        zone = np.inf if newton_anywhere else NEWTON_ZONE_SIGMAS * self.detail.finest_sigma
+        return project_to_zero_set(self.field, self.zero_free_radius, zone, x0, iterations, tol,
+                                   steps=self._projection_steps)
 
     def raycast(self, origins, directions, max_distance: float | None = None, tolerance: float | None = None):
         """First crossing of F's zero set along each ray.

@@ -57,7 +57,15 @@ TANGENT_STEP = 0.5
 TANGENT_EXCESS = 1e-4
 # Evaluations of F a tangent step's projection may take (it starts near the
 # surface; one that needs more is not kept): the few points of a chunk that
-# take one otherwise kept it iterating in small, overhead-bound batches.
+# take one otherwise kept it iterating in small, overhead-bound batches. Its
+# steps are Newton steps wherever it starts (a step that does not lower |F| is
+# still undone): the certified steps protect against crossing the surface,
+# and a tangent step's landing is kept only where it is nearer anyway. On
+# uniform queries that took beast from 0.66x to 0.76x of the descent's rate
+# with the same answers or nearer (bunny 0.58x -> 0.63x); Newton steps from
+# the cover's starts as well would reach 1.04x on beast but double its answers
+# beyond 0.01 of the optimum (7.4% -> 15.3%: a thin part's other sheet), so
+# those stay certified (session 20).
 TANGENT_ITERATIONS = 12
 # A far query's Newton step is checked for landing on the zero set only where
 # |grad F| is within this of 1, as a distance's is.
@@ -146,10 +154,11 @@ def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.nd
     Parameters
     ----------
     project : callable
-      ``project(x, iterations=None)`` -> ((m, 3) landing, (m,) F at x, (m,)
-      bool converged, (m, 3) unit normal at the landing), as
-      :func:`.projection.project_to_zero_set`, with at most ``iterations``
-      evaluations a point where given.
+      ``project(x, iterations=None, newton_anywhere=False)`` -> ((m, 3)
+      landing, (m,) F at x, (m,) bool converged, (m, 3) unit normal at the
+      landing), as :func:`.projection.project_to_zero_set`, with at most
+      ``iterations`` evaluations a point where given, and Newton steps tried
+      wherever ``|F|`` is (not only in the Newton zone) where asked.
     field : callable
       ``field(x, gradient=True)`` -> ((m,) F, (m, 3) grad F).
     tol : float
@@ -212,7 +221,7 @@ def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.nd
         if not rows.size:
             break
         tangent = offset - along[:, None] * normal[rows]
-        moved, _, moved_converged, moved_normal = project(x[rows] + TANGENT_STEP * tangent, TANGENT_ITERATIONS)
+        moved, _, moved_converged, moved_normal = project(x[rows] + TANGENT_STEP * tangent, TANGENT_ITERATIONS, True)
         better = moved_converged & (np.linalg.norm(moved - x0[rows], axis=1) < distance)
         rows = rows[better]
         x[rows], normal[rows] = moved[better], moved_normal[better]
