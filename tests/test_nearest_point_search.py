@@ -216,3 +216,40 @@ def test_the_service_setting_chooses_the_search(tmp_path):
         app = create_app(Settings(store=tmp_path / setting, query_threads=1, closest_point_search=setting))
         with TestClient(app):
             assert app.state.store._engine_config.closest_point_search == setting
+
+
+def test_a_failed_cover_build_leaves_the_closest_point_starting_at_the_queries(tmp_path, executor):
+    bundle = make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
+    model = SdfModel(bundle, executor, EngineConfig(cover_levels=4))
+    descent = SdfModel(bundle, executor, EngineConfig(cover_levels=4, closest_point_search="descent"))
+
+    def broken_build():
+        raise MemoryError("no room for the cover")
+
+    model._cover._build = broken_build
+    queries = far_queries(50, seed=4)
+    closest, distance, converged = model.closest_point(queries)
+    assert converged.all()
+    assert model.certificates()["zero_set_cover"]["state"] == "failed"
+    for a, b in zip((closest, distance, converged), descent.closest_point(queries)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_cover_still_building_at_the_deadline_answers_deadline_exceeded(tmp_path, executor):
+    import threading
+
+    from lipsdf.service.core.load_limits import DeadlineExceeded, deadline
+
+    bundle = make_sphere_bundle(tmp_path / "sphere", center=CENTER, scale=SCALE)
+    model = SdfModel(bundle, executor, EngineConfig(cover_levels=4))
+    release = threading.Event()
+    build = model._cover._build
+    model._cover._build = lambda: release.wait(30) and build()
+    try:
+        with deadline(0.3), pytest.raises(DeadlineExceeded, match="zero-set cover"):
+            model.closest_point(far_queries(10))
+    finally:
+        release.set()
+    assert model.zero_set_cover(wait=True) is not None
+    closest, _, converged = model.closest_point(far_queries(10))
+    assert converged.all()

@@ -31,7 +31,7 @@ import numpy as np
 
 from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
-from .load_limits import check_deadline, no_deadline
+from .load_limits import DeadlineExceeded, check_deadline, no_deadline, time_left
 from .nearest_point_search import CLOSEST_POINT_SEARCHES, CrossedLeafIndex, project_from_cover
 from .detail import GridLookup
 from .multilevel import MultilevelDetail
@@ -610,9 +610,7 @@ class SdfModel:
         tolerance = _positive_option(tolerance, "tolerance")
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
 
-        # waited for, unlike the raycast's and clearance's (which answer the same with or without it): the start
-        # decides which point of F = 0 a far query reaches, so every call answers as after the build
-        cover = self.zero_set_cover(wait=True) if self._use_cover and self._nearest_search else None
+        cover = self._cover_for_the_search() if self._use_cover and self._nearest_search else None
 
         def run(chunk):
             x0 = self._to_normalised(chunk)
@@ -629,6 +627,26 @@ class SdfModel:
             return self._to_world(x), value * self.scale, converged
 
         return self._map_chunks(run, points, rows=self._march_chunk_points, locality=points)
+
+    def _cover_for_the_search(self) -> ZeroSetCover | None:
+        """The cover, waited for up to the request's deadline; None where its build failed.
+
+        Waited for, unlike the raycast's and clearance's (which answer the
+        same with or without it): the start decides which point of F = 0 a
+        far query reaches, so every answer is the one after the build. Past
+        the deadline the request is answered 503 (``DeadlineExceeded``) like
+        any other; a build that failed (logged, not retried) leaves every
+        query starting where it is, as ``"descent"`` does.
+        """
+        try:
+            cover = self._cover.get(wait=True, timeout=time_left())
+        except Exception:  # noqa: BLE001 - logged by the build, reported by describe(); the reference path answers
+            return None
+        if cover is None:
+            raise DeadlineExceeded("the model's zero-set cover, which the closest point's nearest-point search "
+                                   "starts from, was still being built at the server's deadline "
+                                   "(LIPSDF_REQUEST_DEADLINE_S); retry later, or warm the model first")
+        return cover
 
     def _cover_starts(self, cover: ZeroSetCover | None, x0: np.ndarray):
         """(far, starts): which queries start from the cover, and every projection's start (normalised)."""

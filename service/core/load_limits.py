@@ -113,6 +113,12 @@ def no_deadline():
         _DEADLINE.reset(token)
 
 
+def time_left() -> float | None:
+    """Seconds left before the calling context's deadline (never below 0); None where there is none."""
+    limit = _DEADLINE.get()
+    return None if limit is None else max(0.0, limit - time.monotonic())
+
+
 def check_deadline() -> None:
     """Raise :class:`DeadlineExceeded` if the calling context's deadline has passed."""
     limit = _DEADLINE.get()
