@@ -236,10 +236,12 @@ def main(argv=None) -> int:
     without_cover = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, zero_set_cover=False))
     # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
     numpy_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, compiled_march=False))
-    # the closest point's other steps near the surface, against the secant steps of `model`: Newton steps that
-    # evaluate the gradient each time, and the reference where every step bounds the gradient
-    projections = {steps: SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, projection_steps=steps))
-                   for steps in ("newton", "bounded")}
+    # the closest point's other ways near the surface, against the nearest-point search with secant steps of
+    # `model`: secant steps from the query alone (the descent), Newton steps that evaluate the gradient each
+    # time, and the reference where every step bounds the gradient (both from the query)
+    projections = {steps: SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, projection_steps=steps,
+                                                                  closest_point_search="descent"))
+                   for steps in ("secant", "newton", "bounded")}
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     Tensor = o3d.core.Tensor
     o3d_threads = args.threads  # Open3D uses all cores it is given; the machine has args.threads
@@ -282,8 +284,8 @@ def main(argv=None) -> int:
     # closest points
     queries = near[:args.closest_points]
     o3d_closest, t_o3d_cp = timed(scene.compute_closest_points, Tensor(queries.astype(np.float32)))
-    # the three kinds of steps interleaved, best of CLOSEST_POINT_ROUNDS (this machine's rates drift between runs)
-    steps_models = {"secant": model, **projections}
+    # the four ways interleaved, best of CLOSEST_POINT_ROUNDS (this machine's rates drift between runs)
+    steps_models = {"nearest": model, **projections}
     for each in projections.values():
         each.closest_point(near[:2000])
     answers, seconds = {}, {steps: math.inf for steps in steps_models}
@@ -293,8 +295,8 @@ def main(argv=None) -> int:
             seconds[steps] = min(seconds[steps], elapsed)
     gaps = {steps: np.abs(scene.compute_distance(Tensor(answer[0].astype(np.float32))).numpy()) / bundle.scale
             for steps, answer in answers.items()}
-    mesh_gap, converged = gaps["secant"], answers["secant"][2]
-    report["closest"] = dict(ours=rate(len(queries), seconds["secant"]), o3d=rate(len(queries), t_o3d_cp),
+    mesh_gap, converged = gaps["nearest"], answers["nearest"][2]
+    report["closest"] = dict(ours=rate(len(queries), seconds["nearest"]), o3d=rate(len(queries), t_o3d_cp),
                              within=np.mean(mesh_gap <= 1e-3), converged=np.mean(converged),
                              gap_p99=np.percentile(mesh_gap, 99),
                              steps={steps: dict(rate=rate(len(queries), seconds[steps]),
@@ -448,10 +450,12 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{http_cell('v2_gradient', n['gradient'])}, {ratio(http.get('v2_gradient', 0), http.get('gradient', 1))} of /v1 | - | - |",
         f"| closest point | near surface | {cp['ours']:.3f} | {http_cell('closest', cp['ours'])} | {cp['o3d']:.3f} | "
         f"{ratio(cp['ours'], cp['o3d'])} |",
+        f"| closest point, secant steps from the query (descent) | same points | {cp['steps']['secant']['rate']:.3f} | - | - | "
+        f"nearest search: {ratio(cp['ours'], cp['steps']['secant']['rate'])}; {cp['steps']['secant']['within']:.2%} within 1e-3 |",
         f"| closest point, Newton steps with gradients | same points | {cp['steps']['newton']['rate']:.3f} | - | - | "
-        f"secant steps: {ratio(cp['ours'], cp['steps']['newton']['rate'])}; {cp['steps']['newton']['within']:.2%} within 1e-3 |",
+        f"nearest search: {ratio(cp['ours'], cp['steps']['newton']['rate'])}; {cp['steps']['newton']['within']:.2%} within 1e-3 |",
         f"| closest point, every step bounded (reference) | same points | {cp['steps']['bounded']['rate']:.3f} | - | - | "
-        f"secant steps: {ratio(cp['ours'], cp['steps']['bounded']['rate'])}; {cp['steps']['bounded']['within']:.2%} within 1e-3 |",
+        f"nearest search: {ratio(cp['ours'], cp['steps']['bounded']['rate'])}; {cp['steps']['bounded']['within']:.2%} within 1e-3 |",
         f"| raycast | from a sphere around the box | {ray['ours'] / 1e3:.1f} k/s | "
         + (f"{http['raycast'] / 1e3:.1f} k/s ({http['raycast'] / ray['ours']:.0%})" if "raycast" in http else "-")
         + f" | {ray['o3d'] / 1e3:.1f} k/s | {ratio(ray['ours'], ray['o3d'])} |",
