@@ -23,6 +23,7 @@ configured number of cores.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from concurrent.futures import Executor
 from dataclasses import dataclass
@@ -319,6 +320,7 @@ class SdfModel:
                              f"got {config.closest_point_search!r}")
         self._nearest_search = config.closest_point_search == "nearest"
         self._crossed_leaves = None  # (cover, CrossedLeafIndex) of the cover it was built from, on first use
+        self._crossed_leaves_lock = threading.Lock()
         # built off the request path, started by the first query that needs them (or a warm-up)
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
         self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
@@ -657,9 +659,10 @@ class SdfModel:
         far = leaves.free & (leaves.bound > NEWTON_ZONE_SIGMAS * self.detail.finest_sigma)
         if not far.any():
             return far, x0
-        built = self._crossed_leaves
-        if built is None or built[0] is not cover:
-            built = self._crossed_leaves = (cover, CrossedLeafIndex(cover))
+        with self._crossed_leaves_lock:  # the first request's chunks arrive together: build the index once
+            built = self._crossed_leaves
+            if built is None or built[0] is not cover:
+                built = self._crossed_leaves = (cover, CrossedLeafIndex(cover))
         starts = x0.copy()
         starts[far] = built[1].nearest_points(x0[far])
         return far, starts
