@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -77,6 +77,11 @@ class Settings(BaseSettings):
                                        description="Share of the query threads' time small requests get while "
                                                    "large ones also wait (small_first scheduling); large "
                                                    "requests keep the rest, so neither starves.")
+    large_requests_running: int | None = Field(2, ge=1,
+                                               description="Large requests (over small_request_points rows) "
+                                                           "run at once, first come first served; the others "
+                                                           "wait holding only their input, which bounds the "
+                                                           "server's memory (unset: all run together).")
     chunks_per_request: int = Field(4, ge=1, description="Chunks of one query waiting on the thread pool at once "
                                                          "(small requests' chunks interleave with a large one's).")
     detail_index: Literal["grid", "kdtree"] = Field("grid", description="Spatial index of the detail field.")
@@ -121,3 +126,12 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job whose worker keeps dying before it is failed.")
     job_lease_s: float = Field(30.0, gt=0, description="Seconds a worker's claim lasts without a heartbeat.")
     job_poll_s: float = Field(1.0, gt=0, description="Seconds an idle worker waits between looks at the queue.")
+
+    @field_validator("large_requests_running", "max_inflight_points", "request_deadline_s", "limit_concurrency",
+                     "queue_url", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value):
+        # the documented way to lift a bound from the environment: LIPSDF_MAX_INFLIGHT_POINTS= (or "none")
+        if isinstance(value, str) and value.strip().lower() in ("", "none"):
+            return None
+        return value

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -12,8 +14,10 @@ from fastapi.testclient import TestClient
 from lipsdf.service.api.app import create_app
 from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig, SdfModel
-from lipsdf.service.core.query_scheduling import SmallFirstExecutor, request_priority
-from tests.service_fixtures import make_sphere_bundle
+import lipsdf
+from lipsdf.service.core.load_limits import DeadlineExceeded, deadline
+from lipsdf.service.core.query_scheduling import LargeRequestGate, SmallFirstExecutor, request_priority
+from tests.service_fixtures import make_sphere_bundle, running_server
 
 
 def blocked_pool(**options):
@@ -144,3 +148,93 @@ def test_the_server_schedules_small_first_unless_configured_fifo(tmp_path):
             answer = api.post("/v1/models/sphere/value", json={"points": points})
             assert answer.status_code == 200
             np.testing.assert_allclose(answer.json()["distance"], np.linalg.norm(points, axis=1) - 0.5, atol=1e-5)
+
+
+async def test_large_requests_enter_a_few_at_a_time_first_come_first_served():
+    gate = LargeRequestGate(1, small_points=1000)
+    entered, leave = [], {name: asyncio.Event() for name in ("first", "second", "third")}
+
+    async def request(name, points):
+        async with gate.enter(points):
+            entered.append(name)
+            if name in leave:
+                await leave[name].wait()
+
+    first = asyncio.create_task(request("first", 5000))
+    await asyncio.sleep(0)
+    second = asyncio.create_task(request("second", 5000))
+    await asyncio.sleep(0)
+    third = asyncio.create_task(request("third", 5000))
+    await asyncio.sleep(0)
+    await request("small", 1000)  # never waits behind the large ones
+    assert entered == ["first", "small"] and gate.waiting == 2
+    leave["first"].set()
+    await first
+    await asyncio.sleep(0)
+    assert entered == ["first", "small", "second"] and gate.waiting == 1
+    leave["second"].set()
+    leave["third"].set()
+    await asyncio.gather(second, third)
+    assert entered == ["first", "small", "second", "third"] and gate.waiting == 0
+
+
+async def test_a_large_request_waiting_past_its_deadline_gives_up_its_place():
+    gate = LargeRequestGate(1, small_points=10)
+    holder_may_leave = asyncio.Event()
+
+    async def holder():
+        async with gate.enter(100):
+            await holder_may_leave.wait()
+
+    holding = asyncio.create_task(holder())
+    await asyncio.sleep(0)
+    with deadline(0.05):
+        with pytest.raises(DeadlineExceeded, match="waited past"):
+            async with gate.enter(100):
+                pass
+    assert gate.waiting == 0
+    holder_may_leave.set()
+    await holding
+    async with gate.enter(100):  # the slot came back; the timed-out wait took none
+        with pytest.raises(DeadlineExceeded):
+            with deadline(0.05):
+                async with gate.enter(100):
+                    pass
+    with pytest.raises(ValueError):
+        LargeRequestGate(0)
+
+
+def test_the_server_runs_large_requests_one_at_a_time_when_configured(tmp_path, monkeypatch):
+    """Six concurrent 20k-point requests with large_requests_running=1: never two in the engine, all answered."""
+    make_sphere_bundle(tmp_path / "store" / "sphere", name="sphere")
+    settings = Settings(store=tmp_path / "store", query_threads=2, small_request_points=1000,
+                        large_requests_running=1)
+    running, most = [0], [0]
+    lock = threading.Lock()
+    value = SdfModel.value
+
+    def counted_value(self, points):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        try:
+            time.sleep(0.05)  # long enough that ungated requests would overlap here
+            return value(self, points)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(SdfModel, "value", counted_value)
+    batches = [np.random.default_rng(index).normal(size=(20_000, 3)) for index in range(6)]
+    with running_server(create_app(settings)) as url:
+        def ask(batch):
+            with lipsdf.Client(url) as client:
+                return client.model("sphere").value(batch)
+
+        with ThreadPoolExecutor(6) as pool:
+            answers = list(pool.map(ask, batches))
+        with lipsdf.Client(url) as client:  # a small request is not gated
+            client.model("sphere").value(batches[0][:10])
+    assert most[0] == 1
+    for batch, answer in zip(batches, answers):
+        np.testing.assert_allclose(answer, np.linalg.norm(batch, axis=1) - 0.5, atol=1e-5)

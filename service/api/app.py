@@ -10,7 +10,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
 from lipsdf.service.core.load_limits import Admission
-from lipsdf.service.core.query_scheduling import SmallFirstExecutor
+from lipsdf.service.core.query_scheduling import LargeRequestGate, SmallFirstExecutor
 
 from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig
@@ -84,6 +84,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.jobs = jobs
     app.state.workers = supervisor
     app.state.admission = Admission(settings.max_inflight_points)
+    app.state.large_requests = LargeRequestGate(settings.large_requests_running,
+                                                small_points=settings.small_request_points)
     app.state.executor = executor
     install_error_handlers(app)
     app.include_router(router)

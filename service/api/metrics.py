@@ -99,6 +99,14 @@ class AppCollector:
         stored = GaugeMetricFamily("lipsdf_models_stored", "Model bundles in the store.")
         stored.add_metric([], len(state.store.model_ids()))
         yield stored
+        in_flight = GaugeMetricFamily("lipsdf_query_points_in_flight",
+                                      "Query points (rows) admitted and not yet answered.")
+        in_flight.add_metric([], state.admission.in_flight)
+        yield in_flight
+        waiting = GaugeMetricFamily("lipsdf_large_requests_waiting",
+                                    "Large query requests waiting for their turn to run.")
+        waiting.add_metric([], state.large_requests.waiting)
+        yield waiting
         queue = state.jobs.queue
         counts = queue.counts()
         jobs = GaugeMetricFamily("lipsdf_jobs", "Fit jobs by state.", labels=["state"])

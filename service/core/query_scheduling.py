@@ -23,6 +23,17 @@ was tried first and is worse under overload: once large requests have waited
 past their due time they run ahead of every new small one, and the pool
 behaves as first in, first out for them (bench/results/load.md, session 17).
 
+Within the large class, chunks alone would share the threads among every large
+request in flight (each keeps ``chunks_per_request`` chunks queued), so all of
+them advance together and each holds its whole working set in the engine
+(its input in float64, the Morton-ordered copy, its partial answers) for as
+long as the slowest. :class:`LargeRequestGate` lets a few large requests into
+the engine at a time, first come first served; the others wait on the event
+loop holding only their parsed input. The pool does the same work, so large
+requests are answered at the same rate, each sooner on average, and the
+server's memory follows the number of large requests running, not the number
+waiting (bench/results/soak.md, session 21).
+
 The engine tags nothing: the caller (the HTTP route) wraps each request in
 :func:`request_priority`, a ``contextvars`` value that the request's thread
 carries into :meth:`SmallFirstExecutor.submit`. Work submitted without a tag
@@ -32,12 +43,15 @@ large: it never delays a small request by more than its share.
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import contextlib
 import contextvars
 import threading
 import time
 from concurrent.futures import Executor, Future
+
+from .load_limits import DeadlineExceeded, time_left
 
 # a request of at most this many rows is small: the mix's 1-1000-point queries and 100-ray raycasts
 DEFAULT_SMALL_POINTS = 16_384
@@ -164,3 +178,54 @@ class SmallFirstExecutor(Executor):
         if wait:
             for thread in self._threads:
                 thread.join()
+
+
+class LargeRequestGate:
+    """At most ``active`` large requests (more than ``small_points`` rows) run at once, first come first served.
+
+    Parameters
+    ----------
+    active : int or None
+      Large requests allowed in the engine at once (>= 1); None: no gate.
+    small_points : int
+      Requests of at most this many rows pass without waiting.
+
+    Used from one event loop: :meth:`enter` waits there, so a waiting request
+    holds no thread. The wait counts against the calling context's deadline
+    (:func:`.load_limits.deadline`): a request still waiting when it passes
+    gets :class:`.load_limits.DeadlineExceeded`.
+    """
+
+    def __init__(self, active: int | None, *, small_points: int = DEFAULT_SMALL_POINTS):
+        if active is not None and int(active) < 1:
+            raise ValueError("active must be >= 1 or None")
+        self.active = None if active is None else int(active)
+        self.small_points = int(small_points)
+        self._slots = None if active is None else asyncio.Semaphore(int(active))
+        self._waiting = 0
+
+    @property
+    def waiting(self) -> int:
+        """Large requests waiting for a slot."""
+        return self._waiting
+
+    @contextlib.asynccontextmanager
+    async def enter(self, points: int):
+        """Within the block, a request of ``points`` rows holds a slot if it is large (waiting for one first)."""
+        if self._slots is None or points <= self.small_points:
+            yield
+            return
+        self._waiting += 1
+        try:
+            async with asyncio.timeout(time_left()):
+                await self._slots.acquire()
+        except TimeoutError:
+            raise DeadlineExceeded(
+                "the request waited past the server's deadline (LIPSDF_REQUEST_DEADLINE_S) behind other large "
+                "requests; send fewer points per request or retry later") from None
+        finally:
+            self._waiting -= 1
+        try:
+            yield
+        finally:
+            self._slots.release()
