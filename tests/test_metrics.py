@@ -84,6 +84,14 @@ def test_models_loaded_and_stored(client):
     assert sample(scrape(client), "lipsdf_models_loaded") == 1
 
 
+def test_points_in_flight_and_large_requests_waiting(client):
+    samples = scrape(client)
+    assert sample(samples, "lipsdf_query_points_in_flight") == 0
+    assert sample(samples, "lipsdf_large_requests_waiting") == 0
+    with client.app.state.admission.admit(1234):  # another request's work in flight
+        assert sample(scrape(client), "lipsdf_query_points_in_flight") == 1234
+
+
 def test_job_counts_and_fit_durations(client):
     queue = client.app.state.jobs.queue
     for index in range(3):
