@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import shutil
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -50,6 +52,21 @@ def test_lru_and_reload_after_replacement(store, tmp_path):
     make_sphere_bundle(tmp_path / "b", name="b", scale=4.0)
     np.testing.assert_allclose(before, [-1.0], atol=1e-6)
     np.testing.assert_allclose(store.get_model("b").value([[0.0, 0.0, 0.0]]), [-2.0], atol=1e-6)
+
+
+def test_an_evicted_model_is_freed_at_once_without_the_garbage_collector(store):
+    """No reference cycle keeps a model (and its arrays, sessions and certificates) alive after the store drops it."""
+    model = store.get_model("a")
+    model.warm(timeout=None)  # its cover and far-field bound built, as a queried model's are
+    model.clearance([[0.0, 0.0, 2.0, 0.1]])
+    freed = weakref.ref(model)
+    del model
+    gc.disable()
+    try:
+        store.get_model("b")  # evicts a (max_loaded=1)
+        assert freed() is None
+    finally:
+        gc.enable()
 
 
 def test_missing_and_corrupted_models(store, tmp_path):

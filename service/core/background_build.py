@@ -10,9 +10,11 @@ that need the value wait for it (:meth:`BackgroundBuild.get` with ``wait=True``;
 
 from __future__ import annotations
 
+import inspect
 import logging
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -44,7 +46,10 @@ class BackgroundBuild(Generic[T]):
 
     def __init__(self, name: str, build: Callable[[], T], describe_value: Callable[[T], dict] | None = None):
         self.name = name
-        self._build = build
+        # a method of the object that owns this build is held weakly: a strong reference would make a cycle
+        # (owner -> build -> method -> owner), and a replaced or evicted model would then stay in memory
+        # until the garbage collector's next full pass (the soak's RSS sawtooth, bench/results/soak.md)
+        self._build = weakref.WeakMethod(build) if inspect.ismethod(build) else (lambda: build)
         self._describe_value = describe_value
         self._value: T | None = None
         self._error: BaseException | None = None
@@ -111,7 +116,10 @@ class BackgroundBuild(Generic[T]):
     def _run(self) -> None:
         started = time.perf_counter()
         try:
-            self._value = self._build()
+            build = self._build()
+            if build is None:
+                raise RuntimeError(f"the {self.name}'s owner was freed before its build ran")
+            self._value = build()
         except BaseException as exc:  # noqa: BLE001 - recorded and reported; requests go on without it
             self._error = exc
             LOG.warning("building the %s failed; queries go on without it: %s", self.name, exc)
