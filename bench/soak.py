@@ -13,9 +13,10 @@ holding the bundle twice (models ``a`` and ``b``) and a scene of both, then runs
 
 Every 5 s it samples the server's RSS and open file descriptors (/proc/PID). At the end it checks the store for
 temporary files (staging directories, ``.tmp`` files, partial uploads). Reports latency per request kind,
-counts by status, RSS and descriptors over time (a table and ``soak.png``), and the goals of issue 17: no 5xx
-other than deliberate 503s, RSS growth <= 10% after the first minute, no descriptor growth, no temporary
-files left.
+counts by status, RSS and descriptors over time (a table, ``soak.png`` and the samples as ``soak.json``), and
+the goals of issue 17: no 5xx other than deliberate 503s, RSS growth <= 10% after the warm-up minute (the
+median of the minute after it against the median of the last minute; the peak is reported beside it), no
+descriptor growth, no temporary files left.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import json
 import shutil
 import sys
 import tempfile
@@ -229,9 +231,14 @@ def main(argv=None) -> int:
             final = process_sample(server.pid)
         left = leftovers(store)
     warm = [s for s in samples if s[0] >= WARM_UP_S] or samples
-    rss_after_warm_up, rss_end = warm[0][1], max(s[1] for s in warm)
+    # growth is judged level against level: the median RSS of the minute after the warm-up against that of
+    # the run's last minute, so that a transient (a bundle re-read, two large requests' working sets) is not
+    # read as growth; the peak over the first level is reported beside it
+    first_level = float(np.median([s[1] for s in warm if s[0] < WARM_UP_S + 60.0] or [warm[0][1]]))
+    last_level = float(np.median([s[1] for s in warm if s[0] >= warm[-1][0] - 60.0]))
+    rss_peak = max(s[1] for s in warm)
     fds_after_warm_up, fds_end = warm[0][2], warm[-1][2]
-    growth = rss_end / rss_after_warm_up - 1.0
+    growth = last_level / first_level - 1.0
     five_xx = sum(count for status, count in recorder.status.items() if status >= 500 and status != 503)
     lines = [
         "# Soak benchmark",
@@ -250,8 +257,10 @@ def main(argv=None) -> int:
         "| goal (issue 17) | measured | met |",
         "| --- | --- | --- |",
         f"| no 5xx other than deliberate 503s | {five_xx} | {'yes' if five_xx == 0 else 'no'} |",
-        f"| RSS growth after the first minute <= 10% | {rss_after_warm_up:.0f} -> peak {rss_end:.0f} MB "
-        f"({100 * growth:+.1f}%; {final[0]:.0f} MB at the end) | {'yes' if growth <= 0.10 else 'no'} |",
+        f"| RSS growth after the warm-up <= 10% (median of the minute after it -> of the last minute) | "
+        f"{first_level:.0f} -> {last_level:.0f} MB ({100 * growth:+.1f}%; peak {rss_peak:.0f} MB, "
+        f"{100 * (rss_peak / first_level - 1.0):+.1f}%; {final[0]:.0f} MB at the end) | "
+        f"{'yes' if growth <= 0.10 else 'no'} |",
         f"| no file descriptor growth | {fds_after_warm_up} -> {fds_end} (end {final[1]}) | "
         f"{'yes' if fds_end <= fds_after_warm_up else 'no'} |",
         f"| no temporary files left in the store | {len(left)}{': ' + ', '.join(left[:5]) if left else ''} | "
@@ -271,6 +280,7 @@ def main(argv=None) -> int:
     if args.output:
         args.output.write_text(text + "\n")
         plot(samples, args.output.with_suffix(".png"))
+        args.output.with_suffix(".json").write_text(json.dumps({"samples": samples}))
     return 0 if five_xx == 0 and growth <= 0.10 and not left else 1
 
 

@@ -67,6 +67,12 @@ class Settings(BaseSettings):
                                "zero-set cover's nearest possibly crossed leaf and moves answers by tangent "
                                "steps while they land nearer (the first closest point of a loaded model waits "
                                "for its cover); 'descent' follows F's gradient from the query to F = 0.")
+    far_field: Literal["cover", "network"] = Field(
+        "cover", description="Value, gradient, clearance, collision and closest point answer with F raised to "
+                             "the distance from the zero-set cover's possibly crossed leaves where that is "
+                             "larger ('cover': a much tighter lower bound on the distance far from the surface; "
+                             "the first such query of a loaded model waits for its certificates), or with F "
+                             "itself ('network').")
     query_scheduling: Literal["small_first", "fifo"] = Field(
         "small_first", description="Order of the chunks waiting on the thread pool: small requests' first, "
                                    "sharing the threads with large ones (small_request_points, "

@@ -42,20 +42,27 @@ def sdf_network(nodes, constants, name: str) -> bytes:
     return model.SerializeToString()
 
 
-def sphere_network(radius: float = SPHERE_RADIUS) -> bytes:
-    """ONNX graph: points (n, 3) -> value (n, 1) = |x| - radius, gradient (n, 3) = x / |x|."""
+def sphere_network(radius: float = SPHERE_RADIUS, slope: float = 1.0) -> bytes:
+    """ONNX graph: points (n, 3) -> value (n, 1) = slope (|x| - radius), gradient (n, 3) = slope x / |x|.
+
+    A slope below 1 is a 1-Lipschitz field with the sphere's zero set that underestimates the distance, as a
+    fitted network does far from the surface.
+    """
     constants = [
         numpy_helper.from_array(np.array([1], dtype=np.int64), "axis"),
         numpy_helper.from_array(np.array(radius, dtype=np.float32), "radius"),
         numpy_helper.from_array(np.array(1e-30, dtype=np.float32), "tiny"),
+        numpy_helper.from_array(np.array(slope, dtype=np.float32), "slope"),
     ]
     nodes = [
         helper.make_node("Mul", ["points", "points"], ["squares"]),
         helper.make_node("ReduceSum", ["squares", "axis"], ["squared_norm"], keepdims=1),
         helper.make_node("Sqrt", ["squared_norm"], ["norm"]),
-        helper.make_node("Sub", ["norm", "radius"], ["value"]),
+        helper.make_node("Sub", ["norm", "radius"], ["distance"]),
+        helper.make_node("Mul", ["distance", "slope"], ["value"]),
         helper.make_node("Max", ["norm", "tiny"], ["safe_norm"]),
-        helper.make_node("Div", ["points", "safe_norm"], ["gradient"]),
+        helper.make_node("Div", ["points", "safe_norm"], ["direction"]),
+        helper.make_node("Mul", ["direction", "slope"], ["gradient"]),
     ]
     return sdf_network(nodes, constants, "sphere_sdf")
 
@@ -94,11 +101,13 @@ def make_sphere_bundle(
     kernel: str = "quadratic",
     with_bounds: bool = True,
     levels=None,
+    network_slope: float = 1.0,
 ):
     """Write a sphere bundle (world = center + scale * x) and return it as read back.
 
     ``levels``: optional [(sigma, kernel, count), ...] of a detail field in levels (coarse first; the
-    counts split ``centers``); otherwise one level of ``sigma`` and ``kernel``.
+    counts split ``centers``); otherwise one level of ``sigma`` and ``kernel``. ``network_slope``: see
+    :func:`sphere_network`.
     """
     centers = np.zeros((0, 3), np.float32) if centers is None else np.asarray(centers, np.float32)
     weights = np.zeros(0, np.float32) if weights is None else np.asarray(weights, np.float32)
@@ -122,7 +131,7 @@ def make_sphere_bundle(
     if with_bounds:
         extent = SPHERE_RADIUS * scale
         manifest["bounds_world"] = {"min": [c - extent for c in center], "max": [c + extent for c in center]}
-    return write_bundle(destination, manifest, sphere_network(), centers, weights)
+    return write_bundle(destination, manifest, sphere_network(slope=network_slope), centers, weights)
 
 
 def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str = "quadratic", levels=None):

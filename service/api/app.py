@@ -58,6 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
                      march_chunk_points=settings.march_chunk_points,
                      closest_point_search=settings.closest_point_search,
+                     far_field=settings.far_field,
                      detail_index=settings.detail_index, chunks_per_request=settings.chunks_per_request),
         max_loaded=settings.max_loaded_models,
         max_bundle_bytes=settings.max_bundle_bytes,

@@ -33,6 +33,7 @@ import numpy as np
 from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import DeadlineExceeded, check_deadline, no_deadline, time_left
+from .far_field import FAR_FIELDS, FarField
 from .nearest_point_search import CLOSEST_POINT_SEARCHES, CrossedLeafIndex, project_from_cover
 from .detail import GridLookup
 from .multilevel import MultilevelDetail
@@ -238,6 +239,15 @@ class EngineConfig:
       ``"nearest"`` closest point of a loaded model waits for it (1.6-5.7 s
       for the session-19 bundles of beast and suzanne), so that no answer
       depends on whether it was built.
+    far_field : str
+      The field the value, gradient, clearance, collision and closest-point
+      queries answer with (:mod:`.far_field`): ``"cover"`` (the default,
+      with the cover on) raises F to the distance from the cover's possibly
+      crossed leaves where that is larger, ``sign(F) max(|F|, D)``, a lower
+      bound on the distance to F's zero set that is much tighter than the
+      network far from the surface; those queries then wait for the
+      model's certificates on their first call, as the closest point does.
+      ``"network"``: F itself (the reference).
     """
 
     onnx_threads: int = 1
@@ -251,6 +261,7 @@ class EngineConfig:
     compiled_march: bool = True
     projection_steps: str = "secant"
     closest_point_search: str = "nearest"
+    far_field: str = "cover"
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -321,9 +332,13 @@ class SdfModel:
         self._nearest_search = config.closest_point_search == "nearest"
         self._crossed_leaves = None  # (cover, CrossedLeafIndex) of the cover it was built from, on first use
         self._crossed_leaves_lock = threading.Lock()
+        if config.far_field not in FAR_FIELDS:
+            raise ValueError(f"far_field must be one of {FAR_FIELDS}, got {config.far_field!r}")
+        self._tight_far_field = config.far_field == "cover" and self._use_cover
         # built off the request path, started by the first query that needs them (or a warm-up)
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
         self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
+        self._far_field = BackgroundBuild("far_field", self._build_far_field, FarField.describe)
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -544,9 +559,12 @@ class SdfModel:
           ``scale * F``, world units, negative inside.
         """
         points = self.check_reach(check_array(points, 3, "points"), "points")
+        far_field = self._far_field_for_queries()
 
         def run(chunk):
-            return (self.field(self._to_normalised(chunk)) * self.scale,)
+            x = self._to_normalised(chunk)
+            value = self.field(x)
+            return ((value if far_field is None else far_field.tighten(x, value)) * self.scale,)
 
         return self._map_chunks(run, points, locality=points)[0]
 
@@ -566,9 +584,13 @@ class SdfModel:
           ``grad F`` (unit-free: the same in world and normalised units).
         """
         points = self.check_reach(check_array(points, 3, "points"), "points")
+        far_field = self._far_field_for_queries()
 
         def run(chunk):
-            value, grad = self.field(self._to_normalised(chunk), gradient=True)
+            x = self._to_normalised(chunk)
+            value, grad = self.field(x, gradient=True)
+            if far_field is not None:
+                value, grad = far_field.tighten(x, value, grad)
             return value * self.scale, grad
 
         return self._map_chunks(run, points, locality=points)
@@ -613,6 +635,7 @@ class SdfModel:
         tol = DEFAULT_TOLERANCE_NORMALISED if tolerance is None else tolerance / self.scale
 
         cover = self._cover_for_the_search() if self._use_cover and self._nearest_search else None
+        far_field = self._far_field_for_queries()
 
         def run(chunk):
             x0 = self._to_normalised(chunk)
@@ -626,6 +649,8 @@ class SdfModel:
                 x, value, converged = project_from_cover(project, self.field, tol, x0, far, starts)
             else:
                 x, value, converged, _ = self._closest_normalised(x0, iterations, tol)
+            if far_field is not None:
+                value = far_field.tighten(x0, value)
             return self._to_world(x), value * self.scale, converged
 
         return self._map_chunks(run, points, rows=self._march_chunk_points, locality=points)
@@ -772,6 +797,7 @@ class SdfModel:
           ``{"zero_set_cover": {...}, "far_field_bound": {...}}`` as :meth:`certificates`.
         """
         builds = ([self._cover] if self._use_cover else []) + [self._far_bound]
+        builds += [self._far_field] if self._tight_far_field else []
         for build in builds:
             build.start()
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -786,7 +812,8 @@ class SdfModel:
         ``"disabled"`` when the engine is configured without it.
         """
         cover = self._cover.describe() if self._use_cover else {"state": "disabled"}
-        return {"zero_set_cover": cover, "far_field_bound": self._far_bound.describe()}
+        far_field = self._far_field.describe() if self._tight_far_field else {"state": "disabled"}
+        return {"zero_set_cover": cover, "far_field_bound": self._far_bound.describe(), "far_field": far_field}
 
     @property
     def domain_box(self) -> tuple[np.ndarray, np.ndarray]:
@@ -796,6 +823,26 @@ class SdfModel:
     def far_field_bound(self, wait: bool = True) -> FarFieldBound | None:
         """The model's :class:`FarFieldBound`, built once per loaded model; ``wait`` as in :meth:`zero_set_cover`."""
         return self._far_bound.get(wait=wait)
+
+    def _build_far_field(self) -> FarField:
+        def network_value(x):
+            return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
+
+        with no_deadline():
+            return FarField(self._cover.get(wait=True), self._far_bound.get(wait=True), network_value)
+
+    def _far_field_for_queries(self) -> FarField | None:
+        """The tightened far field once built (its build started here if need be); None until then, or when off.
+
+        Not waited for: under load a model's certificates take seconds to
+        build, and a model replaced while clients query it would hold every
+        value query that long. Until it is ready the queries answer F, which
+        is as safe (a lower bound on the distance wherever G is) and looser
+        far from the surface; ``warm`` makes the answers final.
+        """
+        if not self._tight_far_field:
+            return None
+        return self._far_field.get(wait=False)
 
     def _build_far_field_bound(self) -> FarFieldBound:
         def network_value(x):
@@ -937,13 +984,20 @@ class SdfModel:
           a sphere free where ``F(c) <= r``: F underestimates the distance.
         """
         spheres = self._check_spheres(spheres)
+        far_field = self._far_field_for_queries()
         cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
             radius = chunk[:, 3] / self.scale
             value, network = self._field_parts(c)
-            return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, network, cover)
+            free = self._certify_free(c, radius, value, network, cover)
+            if far_field is not None:
+                found = far_field.distance(c)
+                # the closed ball misses every box that may hold a zero: F keeps the sign of its centre there
+                free |= (value > 0.0) & (found[0] > radius)
+                value = far_field.tighten(c, value, found=found)
+            return value * self.scale - chunk[:, 3], free
 
         return self._map_chunks(run, spheres, locality=spheres[:, :3])
 
@@ -970,6 +1024,7 @@ class SdfModel:
           there, when the proof leaves no room to spare), 0 elsewhere.
         """
         spheres = self._check_spheres(spheres)
+        far_field = self._far_field_for_queries()
         cover = self.zero_set_cover(wait=False) if self._use_cover else None
 
         def run(chunk):
@@ -978,6 +1033,7 @@ class SdfModel:
             free = np.zeros(len(c), dtype=bool)
             margin = np.zeros(len(c))
             undecided = np.ones(len(c), dtype=bool)
+            distance = None
             if cover is not None:
                 leaves = cover.locate(c)
                 settled = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius)
@@ -985,11 +1041,25 @@ class SdfModel:
                 margin[settled] = leaves.bound[settled] - radius[settled]
                 # a centre in a free leaf of negative sign is inside the model: no sphere there is free
                 undecided = ~settled & ~(leaves.free & (leaves.sign < 0.0))
+                if far_field is not None:
+                    # clearance's other proof: the ball misses every box that may hold a zero
+                    distance = np.zeros(len(c))
+                    distance[undecided] = far_field.distance(c[undecided])[0]
+                    by_distance = undecided & leaves.free & (distance > radius)
+                    free[by_distance] = True
+                    margin[by_distance] = distance[by_distance] - radius[by_distance]
+                    undecided &= ~by_distance
             rest = np.flatnonzero(undecided)
             if rest.size:
                 value, network = self._field_parts(c[rest])
                 free[rest], margin[rest] = self._certify_free(c[rest], radius[rest], value, network, None,
                                                               with_margin=True)
+                if far_field is not None:
+                    rest_distance = far_field.distance(c[rest])[0] if distance is None else distance[rest]
+                    by_distance = (value > 0.0) & (rest_distance > radius[rest])
+                    margin[rest[by_distance]] = np.maximum(margin[rest[by_distance]],
+                                                           rest_distance[by_distance] - radius[rest[by_distance]])
+                    free[rest[by_distance]] = True
             return free, margin * self.scale
 
         return self._map_chunks(run, spheres, locality=spheres[:, :3])

@@ -96,16 +96,20 @@ def crossed_leaves(cover: ZeroSetCover) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(found_lower), np.concatenate(found_size)
 
 
-class CrossedLeafIndex:
-    """Nearest possibly crossed leaf of a cover, per query point.
+class BoxIndex:
+    """Nearest of a set of axis-aligned cubes, per query point.
 
     Parameters
     ----------
-    cover : ZeroSetCover
+    lower : (m, 3) float
+      Lower corners.
+    size : (m,) float
+      Sides.
     """
 
-    def __init__(self, cover: ZeroSetCover):
-        self.lower, self.size = crossed_leaves(cover)
+    def __init__(self, lower: np.ndarray, size: np.ndarray):
+        self.lower = np.asarray(lower, dtype=np.float64).reshape(-1, 3)
+        self.size = np.asarray(size, dtype=np.float64).reshape(-1)
         self.upper = self.lower + self.size[:, None]
         self._tree = cKDTree(self.lower + 0.5 * self.size[:, None]) if len(self.size) else None
         self._largest_half_diagonal = 0.5 * np.sqrt(3.0) * float(self.size.max()) if len(self.size) else 0.0
@@ -115,7 +119,7 @@ class CrossedLeafIndex:
         return int(len(self.size))
 
     def nearest_points(self, points: np.ndarray) -> np.ndarray:
-        """The point of the nearest crossed leaf (as a box) nearest each query; the query itself where none exists.
+        """The point of the nearest cube nearest each query; the query itself where there is no cube.
 
         Parameters
         ----------
@@ -145,6 +149,18 @@ class CrossedLeafIndex:
             candidates = np.clip(x[row], self.lower[nearby], self.upper[nearby])
             starts[row] = candidates[np.argmin(np.linalg.norm(candidates - x[row], axis=1))]
         return starts
+
+
+class CrossedLeafIndex(BoxIndex):
+    """Nearest possibly crossed leaf of a cover, per query point.
+
+    Parameters
+    ----------
+    cover : ZeroSetCover
+    """
+
+    def __init__(self, cover: ZeroSetCover):
+        super().__init__(*crossed_leaves(cover))
 
 
 def project_from_cover(project: Callable, field: Callable, tol: float, x0: np.ndarray, far: np.ndarray,

@@ -119,7 +119,9 @@ class SceneField:
         Ties go to the lowest index.
         """
         n = len(world)
-        lower = (self._lower_bounds(world) if lower is None else lower) - np.reshape(offset, (-1, 1))
+        lower = self._lower_bounds(world) if lower is None else lower
+        # a bound on F is one on the far field sign(F) max(|F|, D) only where it proves F > 0 (below, G <= F)
+        lower = np.where(lower > 0.0, lower, -np.inf) - np.reshape(offset, (-1, 1))
         best = np.full(n, np.inf)
         winner = np.full(n, -1, dtype=np.int64)
         evaluated = np.zeros((n, self.count), dtype=bool)
