@@ -87,6 +87,8 @@ def test_a_large_query_keeps_only_a_few_chunks_queued_and_stops_at_its_deadline(
     executor = CountingExecutor()
     bundle = make_sphere_bundle(tmp_path / "sphere")
     model = SdfModel(bundle, executor, EngineConfig(chunk_points=16, chunks_per_request=3))
+    model.warm(timeout=None)  # the certificates' builds submit chunks of their own
+    executor.most = 0
     points = np.random.default_rng(0).normal(size=(1600, 3))
     values = model.value(points)
     np.testing.assert_allclose(values, np.linalg.norm(points, axis=1) - 0.5, atol=1e-5)

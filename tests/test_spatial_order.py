@@ -59,7 +59,8 @@ def test_ordered_rows_give_the_callers_answers_in_the_callers_order(tmp_path, ki
     segments = np.column_stack([points[:600], points[:600] + rng.normal(scale=0.2, size=(600, 3)),
                                 np.full(600, 0.05)])
     with ThreadPoolExecutor(2) as executor:
-        model, oracle = bumpy_model(kind, tmp_path, executor, CENTER, SCALE)
+        # F itself, to check the values against the oracle; the far field's own rows go through the same chunks
+        model, oracle = bumpy_model(kind, tmp_path, executor, CENTER, SCALE, far_field="network")
         model.warm(timeout=None)
         calls = {"value": lambda: model.value(points), "gradient": lambda: model.gradient(points),
                  "closest": lambda: model.closest_point(points[:800]), "clearance": lambda: model.clearance(spheres),
