@@ -993,7 +993,7 @@ class SdfModel:
             value, network = self._field_parts(c)
             free = self._certify_free(c, radius, value, network, cover)
             if far_field is not None:
-                found = far_field.distance(c)
+                found = far_field.distance(c, gradient=False)
                 # the closed ball misses every box that may hold a zero: F keeps the sign of its centre there
                 free |= (value > 0.0) & (found[0] > radius)
                 value = far_field.tighten(c, value, found=found)
@@ -1044,7 +1044,7 @@ class SdfModel:
                 if far_field is not None:
                     # clearance's other proof: the ball misses every box that may hold a zero
                     distance = np.zeros(len(c))
-                    distance[undecided] = far_field.distance(c[undecided])[0]
+                    distance[undecided] = far_field.distance(c[undecided], gradient=False)[0]
                     by_distance = undecided & leaves.free & (distance > radius)
                     free[by_distance] = True
                     margin[by_distance] = distance[by_distance] - radius[by_distance]
@@ -1055,7 +1055,7 @@ class SdfModel:
                 free[rest], margin[rest] = self._certify_free(c[rest], radius[rest], value, network, None,
                                                               with_margin=True)
                 if far_field is not None:
-                    rest_distance = far_field.distance(c[rest])[0] if distance is None else distance[rest]
+                    rest_distance = far_field.distance(c[rest], gradient=False)[0] if distance is None else distance[rest]
                     by_distance = (value > 0.0) & (rest_distance > radius[rest])
                     margin[rest[by_distance]] = np.maximum(margin[rest[by_distance]],
                                                            rest_distance[by_distance] - radius[rest[by_distance]])

@@ -143,76 +143,72 @@ def corner_distances(cover: ZeroSetCover) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_distance(x, lo, cell, table, out_distance, out_gradient):
-    """The lower bound on D of the module docstring, and its gradient, at each point."""
-    counts = (table.shape[0] - 1, table.shape[1] - 1, table.shape[2] - 1)
+def _grid_distance(x, lo, cell, table, with_gradient, out_distance, out_gradient):
+    """The lower bound on D of the module docstring (and its gradient, ``with_gradient``) at each point."""
+    nx, ny, nz = table.shape[0] - 1, table.shape[1] - 1, table.shape[2] - 1
     kappa = 1.5 * math.sqrt(3.0) * cell
-    p = np.empty(3)
-    t = np.empty(3)
-    base = np.empty(3, dtype=np.int64)
     for q in range(x.shape[0]):
-        outside2 = 0.0
-        for a in range(3):
-            hi = lo[a] + cell * counts[a]
-            p[a] = min(max(x[q, a], lo[a]), hi)
-            outside2 += (x[q, a] - p[a]) ** 2
-            u = (p[a] - lo[a]) / cell
-            i = min(max(int(math.floor(u)), 0), counts[a] - 1)
-            base[a] = i
-            t[a] = u - i
-        interpolated = 0.0
-        grad_i = np.zeros(3)
-        spread = 0.0  # sum_i w_i |x - n_i|
-        grad_spread = np.zeros(3)
+        px = min(max(x[q, 0], lo[0]), lo[0] + cell * nx)
+        py = min(max(x[q, 1], lo[1]), lo[1] + cell * ny)
+        pz = min(max(x[q, 2], lo[2]), lo[2] + cell * nz)
+        ox, oy, oz = x[q, 0] - px, x[q, 1] - py, x[q, 2] - pz
+        outside2 = ox * ox + oy * oy + oz * oz
+        ux, uy, uz = (px - lo[0]) / cell, (py - lo[1]) / cell, (pz - lo[2]) / cell
+        i = min(max(int(math.floor(ux)), 0), nx - 1)
+        j = min(max(int(math.floor(uy)), 0), ny - 1)
+        k = min(max(int(math.floor(uz)), 0), nz - 1)
+        tx, ty, tz = ux - i, uy - j, uz - k
+        interpolated = spread = 0.0
+        ix = iy = iz = sx = sy = sz = 0.0  # gradients of the interpolant and of the spread
         for corner in range(8):
-            bits = ((corner >> 0) & 1, (corner >> 1) & 1, (corner >> 2) & 1)
-            w = 1.0
-            offset2 = 0.0
-            for a in range(3):
-                w *= t[a] if bits[a] else 1.0 - t[a]
-                offset2 += ((t[a] - bits[a]) * cell) ** 2
-            value = float(table[base[0] + bits[0], base[1] + bits[1], base[2] + bits[2]])
-            r = math.sqrt(offset2)
+            bx, by, bz = corner & 1, (corner >> 1) & 1, (corner >> 2) & 1
+            wx = tx if bx else 1.0 - tx
+            wy = ty if by else 1.0 - ty
+            wz = tz if bz else 1.0 - tz
+            w = wx * wy * wz
+            value = float(table[i + bx, j + by, k + bz])
+            dx, dy, dz = (tx - bx) * cell, (ty - by) * cell, (tz - bz) * cell
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
             interpolated += w * value
             spread += w * r
-            for a in range(3):
-                dw = 1.0 / cell
-                for b in range(3):
-                    if b != a:
-                        dw *= t[b] if bits[b] else 1.0 - t[b]
-                if not bits[a]:
-                    dw = -dw
-                grad_i[a] += dw * value
-                grad_spread[a] += dw * r + (w * (t[a] - bits[a]) * cell / r if r > 0.0 else 0.0)
+            if with_gradient:
+                gx = (1.0 if bx else -1.0) * wy * wz / cell
+                gy = (1.0 if by else -1.0) * wx * wz / cell
+                gz = (1.0 if bz else -1.0) * wx * wy / cell
+                ix += gx * value
+                iy += gy * value
+                iz += gz * value
+                sx += gx * r + (w * dx / r if r > 0.0 else 0.0)
+                sy += gy * r + (w * dy / r if r > 0.0 else 0.0)
+                sz += gz * r + (w * dz / r if r > 0.0 else 0.0)
         best = 0.0
-        grad_best = np.zeros(3)
-        lipschitz = interpolated - spread
-        if lipschitz > best:
-            best = lipschitz
-            for a in range(3):
-                grad_best[a] = grad_i[a] - grad_spread[a]
+        bgx = bgy = bgz = 0.0
+        if interpolated - spread > best:
+            best = interpolated - spread
+            bgx, bgy, bgz = ix - sx, iy - sy, iz - sz
         rho = interpolated - kappa
         if rho > 0.0:
-            curvature = 0.0
-            for a in range(3):
-                curvature += t[a] * (1.0 - t[a])
-            curvature *= cell * cell
+            curvature = cell * cell * (tx * (1.0 - tx) + ty * (1.0 - ty) + tz * (1.0 - tz))
             concave = interpolated - curvature / (2.0 * rho)
             if concave > best:
                 best = concave
-                for a in range(3):
-                    grad_q = cell * (1.0 - 2.0 * t[a])
-                    grad_best[a] = grad_i[a] - grad_q / (2.0 * rho) + curvature * grad_i[a] / (2.0 * rho * rho)
+                if with_gradient:
+                    lift = 1.0 + curvature / (2.0 * rho * rho)
+                    bgx = ix * lift - cell * (1.0 - 2.0 * tx) / (2.0 * rho)
+                    bgy = iy * lift - cell * (1.0 - 2.0 * ty) / (2.0 * rho)
+                    bgz = iz * lift - cell * (1.0 - 2.0 * tz) / (2.0 * rho)
         if outside2 > 0.0:
             total = math.sqrt(outside2 + best * best)
             out_distance[q] = total
-            for a in range(3):
-                free_axis = p[a] == x[q, a]
-                out_gradient[q, a] = ((x[q, a] - p[a]) + (best * grad_best[a] if free_axis else 0.0)) / total
+            if with_gradient:
+                # along a clamped axis the box's nearest point does not move with x
+                out_gradient[q, 0] = (ox + (best * bgx if ox == 0.0 else 0.0)) / total
+                out_gradient[q, 1] = (oy + (best * bgy if oy == 0.0 else 0.0)) / total
+                out_gradient[q, 2] = (oz + (best * bgz if oz == 0.0 else 0.0)) / total
         else:
             out_distance[q] = best
-            for a in range(3):
-                out_gradient[q, a] = grad_best[a]
+            if with_gradient:
+                out_gradient[q, 0], out_gradient[q, 1], out_gradient[q, 2] = bgx, bgy, bgz
 
 
 class FarField:
@@ -248,31 +244,34 @@ class FarField:
                 "outer_cells": 0 if self._outer is None else self._outer.count, "bytes": self.nbytes,
                 "build_seconds": self.build_seconds}
 
-    def distance(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def distance(self, x: np.ndarray, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """A lower bound on the distance from normalised points to F's zero set (``D``), and its gradient.
 
         Parameters
         ----------
         x : (m, 3) float
+        gradient : bool
+          Also the gradient (None otherwise).
 
         Returns
         -------
         distance : (m,) float64
           Normalised units, >= 0 (0 inside a crossed leaf).
-        gradient : (m, 3) float64
+        gradient : (m, 3) float64 or None
         """
         x = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
         distance = np.empty(len(x))
-        gradient = np.empty((len(x), 3))
-        _grid_distance(x, self._lo, self._cell, self._corners, distance, gradient)
+        slope = np.empty((len(x) if gradient else 0, 3))
+        _grid_distance(x, self._lo, self._cell, self._corners, gradient, distance, slope)
         if self._outer is not None:
             nearest = self._outer.nearest_points(x)
             offset = x - nearest
             outer = np.linalg.norm(offset, axis=1)
             nearer = np.flatnonzero(outer < distance)
             distance[nearer] = outer[nearer]
-            gradient[nearer] = offset[nearer] / np.maximum(outer[nearer], 1e-300)[:, None]
-        return distance, gradient
+            if gradient:
+                slope[nearer] = offset[nearer] / np.maximum(outer[nearer], 1e-300)[:, None]
+        return distance, (slope if gradient else None)
 
     def tighten(self, x: np.ndarray, value: np.ndarray, gradient: np.ndarray | None = None, found=None):
         """G (and grad G) from F (and grad F) at normalised points.
@@ -294,7 +293,7 @@ class FarField:
         gradient : (m, 3) float64
           grad G, only when ``gradient`` is given.
         """
-        distance, distance_gradient = self.distance(x) if found is None else found
+        distance, distance_gradient = self.distance(x, gradient is not None) if found is None else found
         wins = (distance > np.abs(value)) & (value != 0.0)
         tightened = np.where(wins, np.copysign(distance, value), value)
         if gradient is None:
