@@ -245,9 +245,9 @@ class EngineConfig:
       with the cover on) raises F to the distance from the cover's possibly
       crossed leaves where that is larger, ``sign(F) max(|F|, D)``, a lower
       bound on the distance to F's zero set that is much tighter than the
-      network far from the surface; those queries then wait for the
-      model's certificates on their first call, as the closest point does.
-      ``"network"``: F itself (the reference).
+      network far from the surface, once the model's far field is built
+      (started by the first such query, or :meth:`warm`; not waited for:
+      F until then); ``"network"``: F itself (the reference).
     """
 
     onnx_threads: int = 1
@@ -794,7 +794,7 @@ class SdfModel:
         Returns
         -------
         states : dict
-          ``{"zero_set_cover": {...}, "far_field_bound": {...}}`` as :meth:`certificates`.
+          ``{"zero_set_cover": {...}, "far_field_bound": {...}, "far_field": {...}}`` as :meth:`certificates`.
         """
         builds = ([self._cover] if self._use_cover else []) + [self._far_bound]
         builds += [self._far_field] if self._tight_far_field else []
@@ -824,12 +824,13 @@ class SdfModel:
         """The model's :class:`FarFieldBound`, built once per loaded model; ``wait`` as in :meth:`zero_set_cover`."""
         return self._far_bound.get(wait=wait)
 
-    def _build_far_field(self) -> FarField:
-        def network_value(x):
-            return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
+    def _network_values(self, x: np.ndarray) -> np.ndarray:
+        """The network f alone at normalised points (m, 3), on the executor: what the far-field builds evaluate."""
+        return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
 
+    def _build_far_field(self) -> FarField:
         with no_deadline():
-            return FarField(self._cover.get(wait=True), self._far_bound.get(wait=True), network_value)
+            return FarField(self._cover.get(wait=True), self._far_bound.get(wait=True), self._network_values)
 
     def _far_field_for_queries(self) -> FarField | None:
         """The tightened far field once built (its build started here if need be); None until then, or when off.
@@ -845,11 +846,8 @@ class SdfModel:
         return self._far_field.get(wait=False)
 
     def _build_far_field_bound(self) -> FarFieldBound:
-        def network_value(x):
-            return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
-
         with no_deadline():
-            return build_far_field_bound(self._domain_lo, self._domain_hi, network_value, MAX_REACH_NORMALISED)
+            return build_far_field_bound(self._domain_lo, self._domain_hi, self._network_values, MAX_REACH_NORMALISED)
 
     def _raycast_normalised(self, o: np.ndarray, u: np.ndarray, t_max: float, tol: float,
                             cover: ZeroSetCover | None = None):
