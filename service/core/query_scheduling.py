@@ -201,7 +201,8 @@ class LargeRequestGate:
             raise ValueError("active must be >= 1 or None")
         self.active = None if active is None else int(active)
         self.small_points = int(small_points)
-        self._slots = None if active is None else asyncio.Semaphore(int(active))
+        self._slots: asyncio.Semaphore | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._waiting = 0
 
     @property
@@ -212,13 +213,17 @@ class LargeRequestGate:
     @contextlib.asynccontextmanager
     async def enter(self, points: int):
         """Within the block, a request of ``points`` rows holds a slot if it is large (waiting for one first)."""
-        if self._slots is None or points <= self.small_points:
+        if self.active is None or points <= self.small_points:
             yield
             return
+        loop = asyncio.get_running_loop()
+        if self._loop is not loop:  # an asyncio semaphore belongs to one loop (a test client may start several)
+            self._slots, self._loop = asyncio.Semaphore(self.active), loop
+        slots = self._slots
         self._waiting += 1
         try:
             async with asyncio.timeout(time_left()):
-                await self._slots.acquire()
+                await slots.acquire()
         except TimeoutError:
             raise DeadlineExceeded(
                 "the request waited past the server's deadline (LIPSDF_REQUEST_DEADLINE_S) behind other large "
@@ -228,4 +233,4 @@ class LargeRequestGate:
         try:
             yield
         finally:
-            self._slots.release()
+            slots.release()
