@@ -5,17 +5,18 @@ median quarter on the bunny where the mesh is more than 0.1 away): safe, but
 a planner then rejects free space. F's zero set lies only in the cover's
 possibly crossed leaves (inside the cover's box) and, outside the domain box,
 where F is the network alone, only in cells the far-field bound does not
-prove positive. The distance ``D(x)`` from x to the union of those boxes is
-therefore a lower bound on the distance from x to F's zero set, computed from
-the boxes' corners without rounding slack (float64 geometry), and
+prove positive. The distance from x to the union of those boxes is therefore
+a lower bound on the distance from x to F's zero set; with ``D(x)`` a lower
+bound on it (below),
 
     G(x) = sign(F(x)) max(|F(x)|, D(x))
 
 keeps F's zero set and sign, never exceeds the distance to that zero set
-where ``|F|`` does not, is 1-Lipschitz wherever F is (both terms are), and
-is continuous (``D = 0`` on the crossed leaves, which hold every zero). Its
-gradient is F's where ``|F| >= D`` and ``sign(F) (x - p) / |x - p|`` where D
-is larger, ``p`` the nearest point of the boxes.
+where ``|F|`` does not, and is continuous (``D = 0`` on the crossed leaves,
+which hold every zero). Where F is 1-Lipschitz so is G, up to D's
+interpolation (its slope at most 1.005 on a sphere: tests/test_far_field.py).
+Its gradient is F's where ``|F| >= D`` and ``sign(F) grad D`` where D is
+larger.
 
 D is looked up, not searched: the crossed leaves are cells of the cover's
 finest grid, and from a corner of that grid the nearest point of such a cell
