@@ -59,7 +59,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from .far_field_bound import LEVEL_CELLS, RELATIVE_ROUNDING, ROUNDING, FarFieldBound
+from .far_field_bound import LEVEL_CELLS, FarFieldBound, cell_lower_bound
 from .nearest_point_search import BoxIndex, crossed_leaves
 from .zero_set_cover import ZeroSetCover
 
@@ -108,9 +108,7 @@ def unproven_outer_cells(bound: FarFieldBound, network_value: Callable[[np.ndarr
             size *= 0.5
             cells = (cells[:, None, :] + size * _OCTANTS).reshape(-1, 3)
             cells = cells[~np.all((cells >= bound.box_lo) & (cells + size <= bound.box_hi), axis=1)]
-            values = network_value(cells + 0.5 * size)
-            half_diagonal = 0.5 * math.sqrt(3.0) * size
-            proven = values - half_diagonal - ROUNDING - RELATIVE_ROUNDING * (np.abs(values) + half_diagonal) > 0.0
+            proven = cell_lower_bound(network_value(cells + 0.5 * size), 0.5 * math.sqrt(3.0) * size) > 0.0
             cells = cells[~proven]
         found_lower.append(cells)
         found_size.append(np.full(len(cells), size))

@@ -167,6 +167,23 @@ def _bounds(x, box_lo, box_hi, center, base_half, table, lower_out, radius_out):
         radius_out[q] = max(min(lower, math.sqrt(gap2)), 0.0)
 
 
+def cell_lower_bound(values: np.ndarray, half_diagonal: float) -> np.ndarray:
+    """A lower bound on the network f over cells, from f at their centres (the float32 rounding allowed for).
+
+    Parameters
+    ----------
+    values : (m,) float
+      f at the cells' centres, normalised units.
+    half_diagonal : float
+      The cells' half-diagonal.
+
+    Returns
+    -------
+    lower : (m,) float64
+    """
+    return values - half_diagonal - ROUNDING - RELATIVE_ROUNDING * (np.abs(values) + half_diagonal)
+
+
 def build_far_field_bound(lo, hi, network_value: Callable[[np.ndarray], np.ndarray], reach: float) -> FarFieldBound:
     """Evaluate the network at every cell centre of the nested cubes around the domain box.
 
@@ -197,8 +214,7 @@ def build_far_field_bound(lo, hi, network_value: Callable[[np.ndarray], np.ndarr
         centers = center + half * grid
         values = np.concatenate([network_value(centers[start:start + BUILD_BATCH])
                                  for start in range(0, len(centers), BUILD_BATCH)])
-        half_diagonal = math.sqrt(3.0) * half / LEVEL_CELLS
-        bound = values - half_diagonal - ROUNDING - RELATIVE_ROUNDING * (np.abs(values) + half_diagonal)
+        bound = cell_lower_bound(values, math.sqrt(3.0) * half / LEVEL_CELLS)
         # rounded down to float32, so that the stored bound never exceeds the exact one
         stored = bound.astype(np.float32)
         stored = np.where(stored.astype(np.float64) > bound, np.nextafter(stored, np.float32(-np.inf)), stored)
