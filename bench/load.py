@@ -1,6 +1,6 @@
 """Latency under load: small requests on an idle server, beside a flood of large ones, and under a mixed load.
 
-    python bench/load.py BUNDLE_DIR [--flood-points 2000000] [--seconds 20] [--output bench/results/load.md]
+    python bench/load.py BUNDLE_DIR [--flood-points 2000000] [--seconds 20] [--fit-mesh MESH] [--output FILE]
 
 Serves a copy of the bundle with a real ``lipsdf serve`` (its own process, on loopback) and drives it with asyncio
 and httpx from this process. Four phases per server configuration:
@@ -10,8 +10,11 @@ and httpx from this process. Four phases per server configuration:
 3. flood: the same 8 clients while one more sends ``--flood-points`` binary value requests back to back; the p99
    of the small ones against phase 2's is the fair-sharing measure (issue 17: within 5x of the same requests
    on an otherwise idle server);
-4. mix: 32 clients for ``--seconds``: small value / gradient / clearance requests, JSON and binary, a 250k-point
-   binary request now and then, raycasts and model listings.
+4. mix: 32 clients for ``--seconds`` over two models (the bundle stored twice, ``m`` and ``m2``): small value /
+   gradient / clearance requests, JSON and binary, a 250k-point binary request now and then, raycasts and model
+   listings; with ``--fit-mesh``, a fit job of that mesh (``--fit-preset``, default ``fast``) is submitted as
+   the mix starts and runs beside it in the server's embedded worker (``LIPSDF_WORKER_NICE`` sets how much it
+   yields), and the report says which stage it reached.
 
 Each ``--config NAME:key=value[,key=value]`` is a server configuration (extra ``LIPSDF_*`` settings); they run
 one after the other, ``--rounds`` times in turn, so they are compared on one machine in one run (this machine's
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import json
 import random
 import shutil
 import sys
@@ -42,6 +46,7 @@ from lipsdf.service.core.bundle import read_bundle  # noqa: E402
 from serve_process import peak_rss_mb, serve  # noqa: E402 - bench/ is the script's directory
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
+MODELS = ("m", "m2")
 
 
 def npy(array: np.ndarray) -> bytes:
@@ -59,6 +64,7 @@ def loopback_client(url: str, timeout: float) -> httpx.AsyncClient:
 
 class Recorder:
     def __init__(self):
+        self.fit_stages: dict[str, int] = {}  # the fit job's stage -> times seen (twice a second)
         self.latency: dict[str, list[float]] = {}
         self.status: dict[int, int] = {}
 
@@ -113,7 +119,7 @@ async def flood_phase(url, world, rng, flood_points: int, seconds: float, floodi
     return recorder
 
 
-async def mix_phase(url, world, scale, rng, seconds: float) -> Recorder:
+async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str] | None = None) -> Recorder:
     recorder = Recorder()
     stop = time.monotonic() + seconds
     large = npy(world(rng.uniform(-1.0, 1.0, size=(250_000, 3))))
@@ -124,41 +130,65 @@ async def mix_phase(url, world, scale, rng, seconds: float) -> Recorder:
             while time.monotonic() < stop:
                 choice = local.random()
                 points = small_points(local, world)
+                model = MODELS[int(local.integers(len(MODELS)))]
                 if choice < 0.3:
-                    await recorder.send(client, "small value (JSON)", "POST", "/v1/models/m/value",
+                    await recorder.send(client, "small value (JSON)", "POST", f"/v1/models/{model}/value",
                                         json={"points": points.tolist()})
                 elif choice < 0.5:
-                    await recorder.send(client, "small gradient (binary)", "POST", "/v1/models/m/gradient",
+                    await recorder.send(client, "small gradient (binary)", "POST", f"/v1/models/{model}/gradient",
                                         content=npy(points), headers=NPY)
                 elif choice < 0.7:
                     spheres = np.column_stack([points, local.uniform(0.01, 0.05, len(points)) * scale])
-                    await recorder.send(client, "small clearance (binary)", "POST", "/v1/models/m/clearance",
+                    await recorder.send(client, "small clearance (binary)", "POST", f"/v1/models/{model}/clearance",
                                         content=npy(spheres), headers=NPY)
                 elif choice < 0.8:
                     origins = world(local.normal(size=(100, 3)) * 2.0)
                     rays = np.hstack([origins, world(np.zeros((100, 3))) - origins])
-                    await recorder.send(client, "raycast (100 rays, binary)", "POST", "/v1/models/m/raycast",
+                    await recorder.send(client, "raycast (100 rays, binary)", "POST", f"/v1/models/{model}/raycast",
                                         content=npy(rays), headers=NPY)
                 elif choice < 0.83:
-                    await recorder.send(client, "large value (250k, binary)", "POST", "/v1/models/m/value",
+                    await recorder.send(client, "large value (250k, binary)", "POST", f"/v1/models/{model}/value",
                                         content=large, headers=NPY)
                 else:
                     await recorder.send(client, "model listing", "GET", "/v1/models")
 
-    await asyncio.gather(*(client_loop(i) for i in range(32)))
+    async def fit_job():
+        mesh, preset = fit
+        async with loopback_client(url, 600) as client:
+            response = await client.post("/v1/jobs", files={"mesh": (mesh.name, mesh.read_bytes(), "application/octet-stream")},
+                                         data={"options": json.dumps({"preset": preset}), "model_id": "fitted"})
+            response.raise_for_status()
+            job = f"/v1/jobs/{response.json()['id']}"
+            while time.monotonic() < stop:
+                await asyncio.sleep(0.5)
+                state = (await client.get(job)).json()
+                recorder.fit_stages[state["stage"]] = recorder.fit_stages.get(state["stage"], 0) + 1
+
+    await asyncio.gather(*(client_loop(i) for i in range(32)), *([fit_job()] if fit else []))
     return recorder
 
 
-def run_configuration(store: Path, label: str, settings: dict, args, world, scale) -> list[str]:
+def run_configuration(label: str, settings: dict, args, world, scale) -> list[str]:
+    """One server configuration's four phases, on a store of its own (a fit job left queued stays there)."""
+    with tempfile.TemporaryDirectory() as temporary:
+        store = Path(temporary) / "store"
+        for model in MODELS:
+            shutil.copytree(args.bundle, store / model)
+        return _run_phases(store, label, settings, args, world, scale)
+
+
+def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> list[str]:
     rng = np.random.default_rng(0)
     lines = []
-    with serve(store, query_threads=args.threads, settings=settings) as (url, server):
-        # loads the model and builds its certificates before timing
-        httpx.post(f"{url}/v1/models/m/warm", params={"wait_s": 120}, timeout=130)
+    fit = (args.fit_mesh, args.fit_preset) if args.fit_mesh else None
+    with serve(store, query_threads=args.threads, workers=1 if fit else 0, settings=settings) as (url, server):
+        # loads the models and builds their certificates before timing
+        for model in MODELS:
+            httpx.post(f"{url}/v1/models/{model}/warm", params={"wait_s": 120}, timeout=130)
         recorders = [asyncio.run(idle_phase(url, world, rng)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds, flooding=False)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
-                     asyncio.run(mix_phase(url, world, scale, rng, args.seconds))]
+                     asyncio.run(mix_phase(url, world, scale, rng, args.seconds, fit))]
         rss = peak_rss_mb(server.pid)
     idle_p99 = np.percentile(recorders[0].latency["small value (idle)"], 99)
     alone_p99 = np.percentile(recorders[1].latency["small value (8 clients, no flood)"], 99)
@@ -181,6 +211,10 @@ def run_configuration(store: Path, label: str, settings: dict, args, world, scal
                  f"one request at a time). Statuses: "
                  f"{', '.join(f'{k}: {v}' for k, v in sorted(statuses.items()))}. Peak RSS of the server "
                  f"{rss:.0f} MB.")
+    if fit:
+        seen = recorders[3].fit_stages
+        lines.append(f"The fit job ({args.fit_mesh.name}, `{args.fit_preset}`) during the mix, its stage twice a "
+                     f"second: {', '.join(f'{stage} {count / 2:g} s' for stage, count in seen.items())}.")
     lines.append("")
     return lines
 
@@ -200,6 +234,8 @@ def main(argv=None) -> int:
     parser.add_argument("--config", action="append", default=[],
                         help="NAME:key=value[,key=value]: a server configuration (LIPSDF_* settings)")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--fit-mesh", type=Path, help="a mesh fitted by a job submitted as the mix starts")
+    parser.add_argument("--fit-preset", default="fast")
     args = parser.parse_args(argv)
     bundle = read_bundle(args.bundle)
     configurations = [parse_configuration(text) for text in args.config] or [
@@ -212,13 +248,10 @@ def main(argv=None) -> int:
     lines = ["# Load benchmark", "",
              f"`python bench/load.py {args.bundle} --flood-points {args.flood_points} --seconds {args.seconds:g}`, "
              f"`lipsdf serve` with {args.threads} query threads on loopback, clients in the bench's process.", ""]
-    with tempfile.TemporaryDirectory() as temporary:
-        store = Path(temporary) / "store"
-        shutil.copytree(args.bundle, store / "m")
-        for round_index in range(args.rounds):
-            for name, settings in configurations:
-                label = f"{name}, round {round_index + 1}" if args.rounds > 1 else name
-                lines += run_configuration(store, label, settings, args, world, bundle.scale)
+    for round_index in range(args.rounds):
+        for name, settings in configurations:
+            label = f"{name}, round {round_index + 1}" if args.rounds > 1 else name
+            lines += run_configuration(label, settings, args, world, bundle.scale)
     text = "\n".join(lines) + "\n"
     print(text)
     if args.output:

@@ -56,8 +56,12 @@ def serve_main(argv: list[str]) -> int:
     from lipsdf.service.api import create_app  # noqa: PLC0415
     from lipsdf.service.api.observability import logging_config  # noqa: PLC0415
 
+    from lipsdf.service.garbage_collection import freeze_startup_objects  # noqa: PLC0415
+
+    app = create_app(settings)
+    freeze_startup_objects()
     # The app logs one line per request itself (with its request id), so uvicorn's access log is off.
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                 log_config=logging_config(settings.log_format, settings.log_level), access_log=False,
                 timeout_keep_alive=settings.timeout_keep_alive_s,
                 timeout_graceful_shutdown=settings.graceful_shutdown_s,

@@ -127,6 +127,8 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=0, description="Embedded worker processes started with the service (0: none; "
                                               "run `lipsdf worker --store DIR` elsewhere).")
     worker_concurrency: int = Field(1, ge=1, description="Fits each worker process runs at once.")
+    worker_nice: int = Field(10, ge=0, le=19, description="Added to a worker process's CPU niceness at its start: "
+                                                         "fits take the cores queries leave idle (0: as the server).")
     job_max_upload_bytes: int = Field(256 * 1024 * 1024, ge=1024, description="Largest mesh upload (job submission body).")
     job_max_queued: int = Field(100, ge=1, description="Most jobs waiting in the queue; more are refused with 429.")
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job whose worker keeps dying before it is failed.")

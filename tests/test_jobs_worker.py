@@ -6,6 +6,7 @@ import os
 import re
 import signal
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -80,6 +81,31 @@ def test_a_job_follows_the_stages_to_a_queryable_model(embedded, mesh):
     assert distance[0] < 0 < distance[1] and abs(distance[2]) < 0.05
     assert not list((store / ".jobs" / "uploads").iterdir()), "a finished job's mesh is removed"
     assert not list((store / ".jobs" / "staging").iterdir())
+
+
+def _thread_niceness(pid: int) -> list[int]:
+    """The niceness of each thread of process ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
+    values = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except FileNotFoundError:  # the thread ended while listed
+            continue
+        values.append(int(fields[16]))
+    return values
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads thread niceness from Linux's /proc")
+def test_the_embedded_worker_and_its_fit_threads_run_at_lower_priority(embedded_app, mesh):
+    client, _, app = embedded_app
+    # after a fit, so the worker holds the threads torch started for it
+    state = _follow(client, submit(client, mesh, TINY_OPTIONS, model_id="niced").json()["id"], 240)[-1]["state"]
+    assert state == "succeeded"
+    [pid] = app.state.workers.pids()
+    expected = os.getpriority(os.PRIO_PROCESS, 0) + Settings().worker_nice
+    niceness = _thread_niceness(pid)
+    assert len(niceness) > 1
+    assert set(niceness) == {min(expected, 19)}
 
 
 def test_cancel_a_running_job_stops_it_and_writes_nothing(embedded, mesh):

@@ -256,6 +256,27 @@ def _default_worker_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
+def lower_priority(increment: int) -> None:
+    """Add ``increment`` to the niceness of every thread of this process.
+
+    Linux keeps a niceness per thread, and a thread takes its niceness from the one that starts it: the threads
+    that exist now (numpy's BLAS pool starts at import) are set one by one, and those started later (torch's)
+    follow the main thread.
+    """
+    if not increment:
+        return
+    tasks = Path("/proc/self/task")
+    if not tasks.is_dir():
+        os.nice(increment)
+        return
+    for task in tasks.iterdir():
+        thread = int(task.name)
+        try:
+            os.setpriority(os.PRIO_PROCESS, thread, min(os.getpriority(os.PRIO_PROCESS, thread) + increment, 19))
+        except ProcessLookupError:  # the thread ended while listed
+            continue
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lipsdf worker",
@@ -264,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "Defaults come from the LIPSDF_ environment like `lipsdf serve`.")
     parser.add_argument("--store", type=Path, metavar="DIR", help="store directory (default: ./store)")
     parser.add_argument("--concurrency", type=int, metavar="N", help="fits run at once (default: 1)")
+    parser.add_argument("--nice", type=int, metavar="N",
+                        help="add N (0-19) to this process's CPU niceness, so fits yield the cores to a service "
+                             "on the same machine (default: 10, LIPSDF_WORKER_NICE)")
     parser.add_argument("--lease-seconds", type=float, metavar="S",
                         help="a claim lapses after S seconds without a heartbeat (default: 30)")
     parser.add_argument("--poll-seconds", type=float, metavar="S", help="idle wait between looks at the queue (default: 1)")
@@ -281,13 +305,15 @@ def worker_main(argv: list[str]) -> int:
     from lipsdf.service.cli_support import unwritable_store  # noqa: PLC0415
     from lipsdf.service.config import Settings  # noqa: PLC0415
 
-    overrides = {"store": args.store, "worker_concurrency": args.concurrency, "job_lease_s": args.lease_seconds,
+    overrides = {"store": args.store, "worker_concurrency": args.concurrency,
+                 "worker_nice": args.nice, "job_lease_s": args.lease_seconds,
                  "job_poll_s": args.poll_seconds}
     try:
         settings = Settings(**{name: value for name, value in overrides.items() if value is not None})
     except ValidationError as exc:
         print(f"lipsdf worker: invalid configuration:\n{exc}", file=sys.stderr)
         return 2
+    lower_priority(settings.worker_nice)
     missing = [name for name in ("torch", "trimesh") if importlib.util.find_spec(name) is None]
     if missing:
         print(f"lipsdf worker: cannot fit here: {', '.join(missing)} not installed (install lipsdf[worker])",

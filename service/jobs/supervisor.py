@@ -40,6 +40,9 @@ class WorkerSupervisor:
       Worker processes.
     concurrency : int
       Fits each worker runs at once.
+    nice : int
+      Added to each worker's CPU niceness (``--nice``): on a machine shared
+      with the service, a fit then runs on the cores queries leave idle.
     lease_s, poll_s : float
       Passed to each worker (``--lease-seconds``, ``--poll-seconds``).
     queue_url : str, optional
@@ -47,11 +50,12 @@ class WorkerSupervisor:
       their environment, not their command line, as it may hold a password.
     """
 
-    def __init__(self, store, count: int, *, concurrency: int = 1, lease_s: float = 30.0, poll_s: float = 1.0,
-                 stop_grace_s: float = 15.0, queue_url: str | None = None):
+    def __init__(self, store, count: int, *, concurrency: int = 1, nice: int = 0, lease_s: float = 30.0,
+                 poll_s: float = 1.0, stop_grace_s: float = 15.0, queue_url: str | None = None):
         self.store = Path(store)
         self.count = int(count)
         self.concurrency = int(concurrency)
+        self.nice = int(nice)
         self.lease_s = float(lease_s)
         self.poll_s = float(poll_s)
         self.stop_grace_s = float(stop_grace_s)
@@ -66,7 +70,7 @@ class WorkerSupervisor:
 
     def command(self, index: int) -> list[str]:
         return [sys.executable, "-m", "lipsdf.worker.cli", "worker", "--store", str(self.store),
-                "--concurrency", str(self.concurrency), "--lease-seconds", str(self.lease_s),
+                "--concurrency", str(self.concurrency), "--nice", str(self.nice), "--lease-seconds", str(self.lease_s),
                 "--poll-seconds", str(self.poll_s), "--parent-pid", str(os.getpid()),
                 "--worker-id", f"{self._tag}-w{index}"]
 
