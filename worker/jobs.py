@@ -267,7 +267,8 @@ def lower_priority(increment: int) -> None:
         return
     tasks = Path("/proc/self/task")
     if not tasks.is_dir():
-        os.nice(increment)
+        if hasattr(os, "nice"):  # not on Windows
+            os.nice(increment)
         return
     for task in tasks.iterdir():
         thread = int(task.name)
