@@ -314,7 +314,6 @@ def worker_main(argv: list[str]) -> int:
     except ValidationError as exc:
         print(f"lipsdf worker: invalid configuration:\n{exc}", file=sys.stderr)
         return 2
-    lower_priority(settings.worker_nice)
     missing = [name for name in ("torch", "trimesh") if importlib.util.find_spec(name) is None]
     if missing:
         print(f"lipsdf worker: cannot fit here: {', '.join(missing)} not installed (install lipsdf[worker])",
@@ -324,6 +323,7 @@ def worker_main(argv: list[str]) -> int:
     if problem:
         print(f"lipsdf worker: error: {problem}", file=sys.stderr)
         return EXIT_CANNOT_RUN
+    lower_priority(settings.worker_nice)
     # the same lines as the server's (LIPSDF_LOG_FORMAT: json or text), so one output holds one format
     logging.config.dictConfig(logging_config(settings.log_format, settings.log_level))
     worker = JobWorker(settings.store, open_queue(settings.store, settings.queue_url), worker_id=args.worker_id or _default_worker_id(),

@@ -67,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     jobs = JobService(open_queue(settings.store, settings.queue_url), JobFiles(settings.store),
                       JobLimits(max_queued=settings.job_max_queued, max_attempts=settings.job_max_attempts))
     supervisor = WorkerSupervisor(settings.store, settings.workers, concurrency=settings.worker_concurrency,
+                                  nice=settings.worker_nice,
                                   lease_s=settings.job_lease_s, poll_s=settings.job_poll_s,
                                   queue_url=settings.queue_url)
 
