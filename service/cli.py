@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import logging.config
 import sys
 from pathlib import Path
 
 from pydantic import ValidationError
 
 from .cli_support import EXIT_FAILED, unwritable_store
+
+logger = logging.getLogger("lipsdf.service")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,10 +58,15 @@ def serve_main(argv: list[str]) -> int:
     import uvicorn  # noqa: PLC0415
 
     from lipsdf.service.api import create_app  # noqa: PLC0415
+    from lipsdf.service.api.app import engine_config  # noqa: PLC0415
     from lipsdf.service.api.observability import logging_config  # noqa: PLC0415
-
+    from lipsdf.service.core.kernel_warmup import compile_kernels  # noqa: PLC0415
     from lipsdf.service.garbage_collection import freeze_startup_objects  # noqa: PLC0415
 
+    logging.config.dictConfig(logging_config(settings.log_format, settings.log_level))
+    if settings.compile_kernels_at_start:
+        # before the socket opens: a first request must not wait seconds for the kernels (kernel_warmup)
+        logger.info("compiled the query kernels in %.1f s", compile_kernels(engine_config(settings)))
     app = create_app(settings)
     freeze_startup_objects()
     # The app logs one line per request itself (with its request id), so uvicorn's access log is off.

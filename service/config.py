@@ -119,6 +119,10 @@ class Settings(BaseSettings):
     metrics_public: bool = Field(False, description="Serve /metrics without an API key.")
     timeout_keep_alive_s: float = Field(5.0, gt=0, description="Idle keep-alive connections are closed after this.")
     graceful_shutdown_s: float = Field(30.0, gt=0, description="On SIGTERM, in-flight requests get this long to finish.")
+    compile_kernels_at_start: bool = Field(True, description="`lipsdf serve` compiles the engine's numba kernels on "
+                                                            "a small analytic model before it listens (a few "
+                                                            "seconds with an empty NUMBA_CACHE_DIR, about 2 with "
+                                                            "a warm one), so no request waits for them.")
     limit_concurrency: int | None = Field(None, ge=1, description="Connections or tasks at once; more get 503 "
                                                                   "(default: unlimited).")
     # --- fit jobs (docs/jobs.md) ---

@@ -14,57 +14,19 @@ import time
 from pathlib import Path
 
 import numpy as np
-import onnx
-from onnx import TensorProto, helper, numpy_helper
 from scipy.spatial.distance import cdist
 
+from lipsdf.service.core.analytic_network import sdf_network  # noqa: F401 - the tests' analytic graphs
+from lipsdf.service.core.analytic_network import sphere_network as analytic_sphere_network
 from lipsdf.service.core.bundle import write_bundle
 from lipsdf.service.core.kernels import MAX_ABS_DPHI, phi
 
 SPHERE_RADIUS = 0.5  # normalised units
 
 
-def sdf_network(nodes, constants, name: str) -> bytes:
-    """Wrap analytic nodes (input ``points`` -> outputs ``value``, ``gradient``) into a checked ONNX model."""
-    graph = helper.make_graph(
-        nodes,
-        name,
-        [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["n", 3])],
-        [
-            helper.make_tensor_value_info("value", TensorProto.FLOAT, ["n", 1]),
-            helper.make_tensor_value_info("gradient", TensorProto.FLOAT, ["n", 3]),
-        ],
-        constants,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    return model.SerializeToString()
-
-
 def sphere_network(radius: float = SPHERE_RADIUS, slope: float = 1.0) -> bytes:
-    """ONNX graph: points (n, 3) -> value (n, 1) = slope (|x| - radius), gradient (n, 3) = slope x / |x|.
-
-    A slope below 1 is a 1-Lipschitz field with the sphere's zero set that underestimates the distance, as a
-    fitted network does far from the surface.
-    """
-    constants = [
-        numpy_helper.from_array(np.array([1], dtype=np.int64), "axis"),
-        numpy_helper.from_array(np.array(radius, dtype=np.float32), "radius"),
-        numpy_helper.from_array(np.array(1e-30, dtype=np.float32), "tiny"),
-        numpy_helper.from_array(np.array(slope, dtype=np.float32), "slope"),
-    ]
-    nodes = [
-        helper.make_node("Mul", ["points", "points"], ["squares"]),
-        helper.make_node("ReduceSum", ["squares", "axis"], ["squared_norm"], keepdims=1),
-        helper.make_node("Sqrt", ["squared_norm"], ["norm"]),
-        helper.make_node("Sub", ["norm", "radius"], ["distance"]),
-        helper.make_node("Mul", ["distance", "slope"], ["value"]),
-        helper.make_node("Max", ["norm", "tiny"], ["safe_norm"]),
-        helper.make_node("Div", ["points", "safe_norm"], ["direction"]),
-        helper.make_node("Mul", ["direction", "slope"], ["gradient"]),
-    ]
-    return sdf_network(nodes, constants, "sphere_sdf")
+    """The analytic sphere network (:func:`lipsdf.service.core.analytic_network.sphere_network`) of radius 0.5."""
+    return analytic_sphere_network(radius, slope)
 
 
 def bumpy_detail(count: int = 200, sigma: float = 0.15, amplitude: float = 0.03, seed: int = 0):

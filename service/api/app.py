@@ -37,6 +37,14 @@ All inputs and outputs are in the world units of the original mesh. Query bodies
 binary outputs. Errors are `{"error": {"code", "message"}}`. See docs/api.md."""
 
 
+def engine_config(settings: Settings) -> EngineConfig:
+    """The engine configuration ``settings`` name (what every loaded model runs with)."""
+    return EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
+                        march_chunk_points=settings.march_chunk_points,
+                        closest_point_search=settings.closest_point_search, far_field=settings.far_field,
+                        detail_index=settings.detail_index, chunks_per_request=settings.chunks_per_request)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app serving the store named in ``settings``.
 
@@ -55,11 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     store = ModelStore(
         settings.store,
         executor,
-        EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
-                     march_chunk_points=settings.march_chunk_points,
-                     closest_point_search=settings.closest_point_search,
-                     far_field=settings.far_field,
-                     detail_index=settings.detail_index, chunks_per_request=settings.chunks_per_request),
+        engine_config(settings),
         max_loaded=settings.max_loaded_models,
         max_bundle_bytes=settings.max_bundle_bytes,
     )
