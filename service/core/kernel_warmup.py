@@ -4,7 +4,7 @@ The detail field, the certificates and the marchers are numba functions compiled
 disk under ``NUMBA_CACHE_DIR`` where it is writable). With an empty cache, as in a fresh container, the first
 queries of a server compiled them while holding the interpreter: on spot's ``default`` bundle the first value
 took 0.9 s, the first clearance 0.9 s, the first raycast 4.4 s and the first ``warm`` 9.8 s against 2.1 s, and
-every request in flight waited meanwhile (bench/results/load.md, session 22). :func:`compile_kernels` runs every
+every request in flight waited meanwhile (bench/results/startup.md). :func:`compile_kernels` runs every
 query kind once on a small analytic model (a sphere network and a two-level Wendland detail field, written and
 read back through the bundle format so its arrays have a fitted bundle's types), so ``lipsdf serve`` pays the
 compilation once at startup, before it accepts a connection.
