@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +32,6 @@ class _InlineExecutor:
     """Runs each submitted function at once, in the calling thread: the warm-up needs no pool."""
 
     def submit(self, fn, /, *args, **kwargs):
-        from concurrent.futures import Future  # noqa: PLC0415
-
         future: Future = Future()
         try:
             future.set_result(fn(*args, **kwargs))
