@@ -12,7 +12,6 @@ spheres or rays, binary).
 from __future__ import annotations
 
 import argparse
-import io
 import os
 import shutil
 import sys
@@ -27,15 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
-from serve_process import serve  # noqa: E402 - bench/ is the script's directory
-
-NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
-
-
-def npy(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(array, dtype=np.float64))
-    return buffer.getvalue()
+from load import NPY, npy  # noqa: E402 - bench/ is the script's directory
+from serve_process import serve  # noqa: E402
 
 
 def first_requests(store: Path, compile_at_start: bool, bundle) -> dict:
