@@ -67,7 +67,7 @@ def main(argv: list[str]) -> int:
     inside = winding_inside(mesh, points)
     points, inside = balance_classes(mesh, points, inside, rng, config.surface_noise)
     labels = np.where(inside, -1.0, 1.0).astype(np.float32)
-    surface = separating_surface_points(mesh, config.samples, rng).astype(np.float32)
+    surface, normals = separating_surface_points(mesh, config.samples, rng, normals=True)
     test_rng = np.random.default_rng(1)
     box = test_rng.uniform(-1 - BOX_PADDING, 1 + BOX_PADDING, size=(50_000, 3))
     exact = signed_mesh_distance(mesh, box)
@@ -76,14 +76,14 @@ def main(argv: list[str]) -> int:
     for weight in weights:
         started = time.perf_counter()
         model, _ = train_network(points.astype(np.float32), labels, config.replace(surface_weight=weight),
-                                 device=torch.device("cpu"), surface=surface)
+                                 device=torch.device("cpu"), surface=surface, surface_normals=normals)
         seconds = time.perf_counter() - started
         f, _ = evaluate_network(model, box)
         on_surface, gradients = evaluate_network(model, check)
         norm = np.linalg.norm(gradients, axis=1)
         distance = np.abs(on_surface) / np.maximum(norm, 1e-9)
         print(json.dumps({
-            "mesh": name, "surface_weight": weight, "train_s": round(seconds),
+            "mesh": name, "surface_weight": weight, "surface_slope_weight": config.surface_slope_weight, "train_s": round(seconds),
             "surface_f_mean": float(np.abs(on_surface).mean()), "surface_f_p99": float(np.quantile(np.abs(on_surface), 0.99)),
             "distance_p99": float(np.quantile(distance, 0.99)), "distance_max": float(distance.max()),
             "grad_on_surface": float(norm.mean()),

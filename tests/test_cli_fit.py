@@ -134,6 +134,11 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
     assert config_from_options({"preset": "paper"}).surface_weight == 0.0
     with pytest.raises(ValueError, match="surface_weight"):
         config_from_options({"surface_weight": -1.0})
+    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--surface-slope-weight", "0.5"])
+    assert config_from_args(args).surface_slope_weight == 0.5
+    for bad in (-0.5, True, 101.0):
+        with pytest.raises(ValueError, match="surface_slope_weight"):
+            config_from_options({"surface_slope_weight": bad})
     args = build_parser().parse_args(["mesh.obj", "--out", "x", "--solver-regularisation", "0.01"])
     assert config_from_args(args).solver_regularisation == 0.01
     assert config_from_options({"solver_regularisation": 0}).solver_regularisation == 0.0

@@ -920,7 +920,7 @@ def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
 
 
 def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np.ndarray | None,
-                         config: FitConfig, device, rng: np.random.Generator, reporter: Reporter):
+                         surface_normals: np.ndarray | None, config: FitConfig, device, rng: np.random.Generator, reporter: Reporter):
     """Train the configured network, then each of ``config.network_fallback`` in turn while the last one's
     mean |f| on fresh separating surface samples exceeds ``config.network_fallback_above``.
 
@@ -952,7 +952,8 @@ def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np
                             f"(lambda {config.lambdas[phase]:g}, phase {phase + 1}/{len(config.lambdas)})")
 
         started = time.perf_counter()
-        model, history = train_network(points, labels, trained, device=device, surface=surface, on_epoch=on_epoch,
+        model, history = train_network(points, labels, trained, device=device, surface=surface,
+                                       surface_normals=surface_normals, on_epoch=on_epoch,
                                        should_stop=reporter.stopping)
         if reporter.stopping():
             raise FitCancelled("fit cancelled")
@@ -1055,10 +1056,10 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
     timer.start("training")
     reporter.update("training", 0.0, f"{config.epochs} epochs on {device.type}")
     # drawn only when used, so that a fit without the surface term keeps its random stream
-    surface = (separating_surface_points(tm, config.samples, rng).astype(np.float32)
-               if config.surface_weight > 0.0 else None)
-    model, history, trained, network_choice = _train_sized_network(tm, points, labels, surface, config, device,
-                                                                   rng, reporter)
+    surface, surface_normals = (separating_surface_points(tm, config.samples, rng, normals=True)
+                                if config.surface_weight > 0.0 else (None, None))
+    model, history, trained, network_choice = _train_sized_network(tm, points, labels, surface, surface_normals,
+                                                                   config, device, rng, reporter)
     surface_check = sample_surface(tm, 20_000, rng)
     _, surface_gradients = evaluate_network(model, surface_check)
     surface_grad_norm = np.linalg.norm(surface_gradients, axis=1)

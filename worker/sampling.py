@@ -60,13 +60,18 @@ def separates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, of
     ``offset`` to either side along the normal. False on the sheets of an open or non-manifold mesh that bound
     nothing (F need not vanish there); true almost everywhere on a closed mesh.
     """
-    ahead = winding_inside(mesh, points + offset * normals)
-    behind = winding_inside(mesh, points - offset * normals)
+    ahead, behind = labels_across(mesh, points, normals, offset)
     return ahead != behind
 
 
+def labels_across(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray,
+                  offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """(inside at points + offset normals, inside at points - offset normals): (n,) bool each."""
+    return winding_inside(mesh, points + offset * normals), winding_inside(mesh, points - offset * normals)
+
+
 def separating_surface_points(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator, *,
-                              offset: float = 2e-3) -> np.ndarray:
+                              offset: float = 2e-3, normals: bool = False):
     """Area-uniform surface points where the mesh separates inside from outside.
 
     A point is kept when the winding-number label differs ``offset`` to either
@@ -77,9 +82,18 @@ def separating_surface_points(mesh: trimesh.Trimesh, count: int, rng: np.random.
     Returns
     -------
     points : (k, 3) float64, k <= count
+    outward : (k, 3) float64, only with ``normals``
+      Unit face normals turned to point from the inside label to the outside
+      one (a face's own orientation is not trusted: scans and open meshes mix them).
     """
     points, faces = trimesh.sample.sample_surface(mesh, int(count), seed=rng)
-    return np.asarray(points[separates(mesh, points, mesh.face_normals[faces], offset)], dtype=np.float64)
+    face_normals = np.asarray(mesh.face_normals[faces], dtype=np.float64)
+    ahead, behind = labels_across(mesh, points, face_normals, offset)
+    keep = ahead != behind
+    kept = np.asarray(points[keep], dtype=np.float64)
+    if not normals:
+        return kept
+    return kept, np.where(ahead[keep, None], -face_normals[keep], face_normals[keep])
 
 
 def draw_training_points(

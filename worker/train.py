@@ -54,6 +54,18 @@ def surface_loss(values: torch.Tensor, hinge_weight: float, weight: float) -> to
     return (weight * hinge_weight) * values.abs().mean()
 
 
+def surface_slope_loss(ahead: torch.Tensor, behind: torch.Tensor, offset: float, hinge_weight: float,
+                       weight: float) -> torch.Tensor:
+    """``weight * lambda * mean relu(eps - (f(x + eps n) - f(x - eps n)) / 2)``, n the outward normal.
+
+    A 1-Lipschitz f rises at most 2 eps over the 2 eps across the surface; the
+    shortfall is the distance f's slope below 1 there costs its zero set, in
+    the surface term's units (a flatter f leaves the detail field more to
+    correct and makes ``|F| / |grad F|`` larger than ``|F|``).
+    """
+    return (weight * hinge_weight) * torch.relu(offset - 0.5 * (ahead - behind)).mean()
+
+
 def make_optimizers(model: LipschitzSDF, config: FitConfig) -> list[torch.optim.Optimizer]:
     """Muon (batched over the ten equal-shaped matrices) for the SLL weights, AdamW for everything else."""
     matrices = [layer.weight for layer in model.layers]
@@ -88,6 +100,7 @@ def train_network(
     *,
     device: torch.device,
     surface: np.ndarray | None = None,
+    surface_normals: np.ndarray | None = None,
     on_epoch: Callable[[int, float], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> tuple[LipschitzSDF, TrainHistory]:
@@ -104,6 +117,9 @@ def train_network(
       ``config.surface_weight`` > 0, every step of the last
       ``config.surface_phases`` lambda phases adds :func:`surface_loss` on
       ``config.batch_size // 4`` of them.
+    surface_normals : (s, 3) float32, optional
+      Outward unit normals at ``surface``; with ``config.surface_slope_weight``
+      > 0 the same steps add :func:`surface_slope_loss` at the same points.
     on_epoch : callable, optional
       Called as ``on_epoch(epoch_index, mean_loss)`` after every epoch.
     should_stop : callable, optional
@@ -120,6 +136,10 @@ def train_network(
     surface_points = (torch.from_numpy(np.ascontiguousarray(surface, dtype=np.float32)).to(device)
                       if use_surface else None)
     surface_batch = max(1, config.batch_size // 4)
+    use_slope = use_surface and surface_normals is not None and config.surface_slope_weight > 0.0
+    surface_offsets = (torch.from_numpy(np.ascontiguousarray(surface_normals * config.surface_slope_offset,
+                                                             dtype=np.float32)).to(device)
+                       if use_slope else None)
     steps_per_epoch = math.ceil(count / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     shuffler = torch.Generator(device="cpu").manual_seed(config.seed)
@@ -147,12 +167,19 @@ def train_network(
             if surface_now:
                 # one forward pass for both terms: cheaper than a second, small one
                 picks = torch.randint(len(surface_points), (surface_batch,), generator=shuffler).to(device)
-                rows = torch.cat([rows, surface_points[picks]])
+                on_surface = surface_points[picks]
+                rows = torch.cat([rows, on_surface] + ([on_surface + surface_offsets[picks],
+                                                        on_surface - surface_offsets[picks]] if use_slope else []))
             with autocast:
                 values = model(rows).float()
-            loss = hkr_loss(values[:len(batch)], targets[batch], config.margin, hinge_weight)
+            batch_rows = len(batch)
+            loss = hkr_loss(values[:batch_rows], targets[batch], config.margin, hinge_weight)
             if surface_now:
-                loss = loss + surface_loss(values[len(batch):], hinge_weight, config.surface_weight)
+                surface_values = values[batch_rows:].reshape(-1, len(picks))
+                loss = loss + surface_loss(surface_values[0], hinge_weight, config.surface_weight)
+                if use_slope:
+                    loss = loss + surface_slope_loss(surface_values[1], surface_values[2], config.surface_slope_offset,
+                                                     hinge_weight, config.surface_slope_weight)
             for opt in optimizers:
                 opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -32,6 +32,8 @@ class FitConfig:
     lambdas: tuple[float, ...] = (10.0, 100.0, 1000.0)  # hKR hinge weight, one per equal share of the epochs
     surface_weight: float = 0.0  # weight (x lambda) of mean |f| on separating surface samples in the loss: pulls f's zero set onto the mesh (0 = the paper's hKR only)
     surface_phases: int = 3  # ...in the last this many lambda phases (the zero set settles in the last)
+    surface_slope_weight: float = 0.0  # weight (x lambda) of how far f falls short of rising 2 eps across the separating surface, mean relu(eps - (f(x + eps n) - f(x - eps n)) / 2) with n outward, in the surface term's phases: steepens f toward slope 1 at its zero set (0 = off)
+    surface_slope_offset: float = 2e-3  # ...eps, normalised units
     bf16: bool = False  # bf16 autocast of matmuls on CPU (AMX) / CUDA
     # --- detail field (paper 3.2-3.4) ---
     centers: int = 100_000  # RBF centres sampled on the surface (in all, refinement included)
@@ -97,6 +99,12 @@ class FitConfig:
         if not (isinstance(self.surface_weight, (int, float)) and not isinstance(self.surface_weight, bool)
                 and 0.0 <= self.surface_weight <= 100.0):
             raise ValueError(f"surface_weight must be a number in [0, 100], got {self.surface_weight!r}")
+        if not (isinstance(self.surface_slope_weight, (int, float)) and not isinstance(self.surface_slope_weight, bool)
+                and 0.0 <= self.surface_slope_weight <= 100.0):
+            raise ValueError(f"surface_slope_weight must be a number in [0, 100], got {self.surface_slope_weight!r}")
+        if not (isinstance(self.surface_slope_offset, (int, float)) and not isinstance(self.surface_slope_offset, bool)
+                and 0.0 < self.surface_slope_offset <= 0.1):
+            raise ValueError(f"surface_slope_offset must be a number in (0, 0.1], got {self.surface_slope_offset!r}")
         if isinstance(self.surface_phases, bool) or not isinstance(self.surface_phases, int) \
                 or self.surface_phases < 1:
             raise ValueError(f"surface_phases must be a positive integer, got {self.surface_phases!r}")
@@ -248,7 +256,7 @@ USER_OPTIONS = {
     "network_fallback": list, "network_fallback_above": float,
     "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
-    "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "neighbour_budget": float, "surface_weight": float, "region_box": list, "bf16": bool,
+    "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "neighbour_budget": float, "surface_weight": float, "surface_slope_weight": float, "region_box": list, "bf16": bool,
     "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
 }
 
