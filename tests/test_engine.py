@@ -638,3 +638,32 @@ def test_a_format_1_bundle_is_one_level_and_answers_as_before(tmp_path, executor
     spheres = np.hstack([points[:200], rng.uniform(0.01, 0.3, size=(200, 1))])
     for a, b in zip(new_model.clearance(spheres), old_model.clearance(spheres)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_taylor_radius_is_where_the_integrated_slope_bound_reaches_the_value():
+    from lipsdf.service.core.engine import _taylor_radius
+    from lipsdf.service.core.ray_march import _taylor_radius as one_ball
+
+    rng = np.random.default_rng(21)
+    free = rng.uniform(0.0, 0.01, 500) * (rng.random(500) < 0.7)
+    excess = rng.uniform(0.0, 0.05, 500)
+    gradient_norm = rng.uniform(0.0, 2.0, 500)
+    hessian = rng.lognormal(3.0, 2.0, 500)
+    radius = _taylor_radius(free, excess, gradient_norm, hessian)
+    u = radius - free
+    # F can change by free + (1 + |grad d(x)|) u + H u (u / 2 + free) within r = free + u: exactly |F(x)| at r
+    change = free + (1.0 + gradient_norm) * u + hessian * u * (0.5 * u + free)
+    np.testing.assert_allclose(change, free + excess, rtol=1e-12, atol=1e-15)
+    # at least the radius of the slope bounded by its largest value on the ball: free + excess / (A + H r) = r
+    a, b = 1.0 + gradient_norm, 1.0 + gradient_norm - hessian * free
+    slope_on_ball = (np.sqrt(b * b + 4.0 * hessian * (a * free + excess)) - b) / (2.0 * hessian)
+    np.testing.assert_allclose(free + excess / (a + hessian * slope_on_ball), slope_on_ball, rtol=1e-9)
+    assert (radius >= slope_on_ball * (1.0 - 1e-12)).all()
+    # inside the support, where the Hessian term outweighs the slope at x, the integral proves a fifth more or better
+    curved = (free == 0) & (hessian * slope_on_ball > a)
+    assert curved.sum() > 10 and (radius[curved] > 1.2 * slope_on_ball[curved]).all()
+    np.testing.assert_array_equal(_taylor_radius(free, excess, gradient_norm, np.zeros(500)),
+                                  free + excess / (1.0 + gradient_norm))
+    assert (_taylor_radius(free, excess, gradient_norm, np.full(500, np.inf)) == 0).all()
+    # the compiled marcher's copy gives the same numbers, bit for bit
+    assert all(one_ball(*row) == r for row, r in zip(zip(free, excess, gradient_norm, hessian), radius))

@@ -265,21 +265,22 @@ class EngineConfig:
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
-    """Largest r with ``r <= free + excess / (1 + |grad d(x)| + H r)``: the zero-free radius the Taylor bound proves.
+    """Largest r that the Taylor bound of ``|grad d|`` proves zero-free around x.
 
-    On ``B(x, r)``, ``|grad F| <= 1 + |grad d(x)| + H r``; the radius is the
-    fixed point of the safe-step rule, the root of
-    ``H r^2 + (A - H free) r - (A free + excess) = 0`` with ``A = 1 + |grad d(x)|``.
-    Zero where H is infinite (no Taylor bound).
+    Along any path from x, F = f for the first ``free`` (1-Lipschitz), and
+    beyond it, at distance t from x, ``|grad F| <= 1 + |grad d(x)| + H t``, so F changes by
+    at most ``free + A u + H u (u / 2 + free)`` over a distance ``r = free + u``
+    (``A = 1 + |grad d(x)|``). The radius is where that reaches ``|F(x)|``:
+    ``u`` is the root of ``H u^2 / 2 + (A + H free) u - excess = 0``, excess
+    = ``|F(x)| - free``. (Bounding the slope on the whole ball by its largest
+    value, ``A + H r``, would prove a radius up to 1.41x smaller.) Zero where
+    H is infinite (no Taylor bound).
     """
     a = 1.0 + gradient_norm
-    c = a * free + excess
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        b = a - hessian * free
-        root = np.sqrt(b * b + 4.0 * hessian * c)
-        # the two algebraically equal forms, each without cancellation on its side
-        r = np.where(b >= 0.0, 2.0 * c / (b + root), (root - b) / (2.0 * hessian))
-        r = np.where(hessian > 0.0, r, free + excess / a)
+        b = a + hessian * free
+        # 2 excess / (b + sqrt(b^2 + 2 H excess)): the root without cancellation (b >= 1)
+        r = free + 2.0 * excess / (b + np.sqrt(b * b + 2.0 * hessian * excess))
     return np.where(np.isfinite(hessian) & np.isfinite(r), r, 0.0)
 
 

@@ -121,15 +121,8 @@ def _near_rows(network, detail_values, nearest_lower, sigmas, reach, rows, radiu
 def _taylor_radius(free, excess, gradient_norm, hessian):
     """``engine._taylor_radius`` for one ball."""
     a = 1.0 + gradient_norm
-    c = a * free + excess
-    b = a - hessian * free
-    root = np.sqrt(b * b + 4.0 * hessian * c)
-    if b >= 0.0:
-        r = 2.0 * c / (b + root)
-    else:
-        r = (root - b) / (2.0 * hessian)
-    if not hessian > 0.0:
-        r = free + excess / a
+    b = a + hessian * free
+    r = free + 2.0 * excess / (b + np.sqrt(b * b + 2.0 * hessian * excess))
     if np.isfinite(hessian) and np.isfinite(r):
         return r
     return 0.0
