@@ -645,23 +645,24 @@ def test_taylor_radius_is_where_the_integrated_slope_bound_reaches_the_value():
     from lipsdf.service.core.ray_march import _taylor_radius as one_ball
 
     rng = np.random.default_rng(21)
-    free = rng.uniform(0.0, 0.01, 500) * (rng.random(500) < 0.7)
+    free = rng.uniform(0.0, 0.01, 500) * (rng.random(500) < 0.5)
     excess = rng.uniform(0.0, 0.05, 500)
-    gradient_norm = rng.uniform(0.0, 2.0, 500)
+    # |grad d(x)| is 0 where x lies outside the support (free > 0)
+    gradient_norm = np.where(free > 0, 0.0, rng.uniform(0.0, 2.0, 500))
     hessian = rng.lognormal(3.0, 2.0, 500)
     radius = _taylor_radius(free, excess, gradient_norm, hessian)
     u = radius - free
-    # F can change by free + (1 + |grad d(x)|) u + H u (u / 2 + free) within r = free + u: exactly |F(x)| at r
-    change = free + (1.0 + gradient_norm) * u + hessian * u * (0.5 * u + free)
+    # F can change by free + (1 + |grad d(x)|) u + H u^2 / 2 within r = free + u: exactly |F(x)| at r
+    change = free + (1.0 + gradient_norm) * u + 0.5 * hessian * u * u
     np.testing.assert_allclose(change, free + excess, rtol=1e-12, atol=1e-15)
     # at least the radius of the slope bounded by its largest value on the ball: free + excess / (A + H r) = r
     a, b = 1.0 + gradient_norm, 1.0 + gradient_norm - hessian * free
     slope_on_ball = (np.sqrt(b * b + 4.0 * hessian * (a * free + excess)) - b) / (2.0 * hessian)
     np.testing.assert_allclose(free + excess / (a + hessian * slope_on_ball), slope_on_ball, rtol=1e-9)
     assert (radius >= slope_on_ball * (1.0 - 1e-12)).all()
-    # inside the support, where the Hessian term outweighs the slope at x, the integral proves a fifth more or better
-    curved = (free == 0) & (hessian * slope_on_ball > a)
-    assert curved.sum() > 10 and (radius[curved] > 1.2 * slope_on_ball[curved]).all()
+    # where the Hessian term outweighs the slope at x, the integral proves a fifth more or better
+    curved = hessian * slope_on_ball > a
+    assert curved.sum() > 20 and (u[curved] > 1.2 * (slope_on_ball - free)[curved]).all()
     np.testing.assert_array_equal(_taylor_radius(free, excess, gradient_norm, np.zeros(500)),
                                   free + excess / (1.0 + gradient_norm))
     assert (_taylor_radius(free, excess, gradient_norm, np.full(500, np.inf)) == 0).all()

@@ -267,20 +267,21 @@ class EngineConfig:
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
     """Largest r that the Taylor bound of ``|grad d|`` proves zero-free around x.
 
-    Along any path from x, F = f for the first ``free`` (1-Lipschitz), and
-    beyond it, at distance t from x, ``|grad F| <= 1 + |grad d(x)| + H t``, so F changes by
-    at most ``free + A u + H u (u / 2 + free)`` over a distance ``r = free + u``
-    (``A = 1 + |grad d(x)|``). The radius is where that reaches ``|F(x)|``:
-    ``u`` is the root of ``H u^2 / 2 + (A + H free) u - excess = 0``, excess
-    = ``|F(x)| - free``. (Bounding the slope on the whole ball by its largest
-    value, ``A + H r``, would prove a radius up to 1.41x smaller.) Zero where
+    Along any path from x, F = f for the first ``free`` (1-Lipschitz); beyond
+    it ``|grad F| <= 1 + |grad d(x)| + H s`` at a distance s past that point,
+    since grad d vanishes where the supports begin (every kernel is C1 there)
+    and ``|grad d(x)| = 0`` when ``free > 0``. So F changes by at most ``free +
+    A u + H u^2 / 2`` within ``r = free + u`` (``A = 1 + |grad d(x)|``), and
+    the radius is where that reaches ``|F(x)|``: u is the root of ``H u^2 / 2
+    + A u - excess = 0``, excess = ``|F(x)| - free``. (Bounding the slope on
+    the whole ball by its largest value, ``A + H r``, proves a radius up to
+    1.41x smaller inside the support, and much smaller outside it.) Zero where
     H is infinite (no Taylor bound).
     """
     a = 1.0 + gradient_norm
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        b = a + hessian * free
-        # 2 excess / (b + sqrt(b^2 + 2 H excess)): the root without cancellation (b >= 1)
-        r = free + 2.0 * excess / (b + np.sqrt(b * b + 2.0 * hessian * excess))
+        # 2 excess / (a + sqrt(a^2 + 2 H excess)): the root without cancellation (a >= 1)
+        r = free + 2.0 * excess / (a + np.sqrt(a * a + 2.0 * hessian * excess))
     return np.where(np.isfinite(hessian) & np.isfinite(r), r, 0.0)
 
 

@@ -121,8 +121,7 @@ def _near_rows(network, detail_values, nearest_lower, sigmas, reach, rows, radiu
 def _taylor_radius(free, excess, gradient_norm, hessian):
     """``engine._taylor_radius`` for one ball."""
     a = 1.0 + gradient_norm
-    b = a + hessian * free
-    r = free + 2.0 * excess / (b + np.sqrt(b * b + 2.0 * hessian * excess))
+    r = free + 2.0 * excess / (a + np.sqrt(a * a + 2.0 * hessian * excess))
     if np.isfinite(hessian) and np.isfinite(r):
         return r
     return 0.0
