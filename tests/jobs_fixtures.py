@@ -17,9 +17,10 @@ from lipsdf.service.jobs.model import JobSpec
 if TYPE_CHECKING:
     import httpx
 
-# Fits in a few seconds on one core; the fast preset keeps its quality report.
+# Fits in a few seconds on one core; the fast preset keeps its quality report. Without the zero-set round and
+# the preview picture (about 3 s and 1 s of a tiny fit; the fit tests cover both): these tests are about jobs.
 TINY_OPTIONS = {"preset": "fast", "samples": 8000, "epochs": 2, "layers": 3, "width": 16, "centers": 800,
-                "threads": 1}
+                "threads": 1, "zero_set_rounds": 0, "preview": False}
 # Long enough in training to be caught running, still quick to stop.
 SLOW_OPTIONS = {**TINY_OPTIONS, "epochs": 400}
 REPO = Path(__file__).resolve().parents[1]
