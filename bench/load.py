@@ -3,18 +3,21 @@
     python bench/load.py BUNDLE_DIR [--flood-points 2000000] [--seconds 20] [--fit-mesh MESH] [--output FILE]
 
 Serves a copy of the bundle with a real ``lipsdf serve`` (its own process, on loopback) and drives it with asyncio
-and httpx from this process. Four phases per server configuration:
+and httpx from this process. Four phases per server configuration (and one per ``--rates`` value):
 
 1. idle: 200 small requests (1-1000 points, value, JSON), one at a time;
 2. small load: 8 clients sending such requests for ``--seconds``, nothing else;
 3. flood: the same 8 clients while one more sends ``--flood-points`` binary value requests back to back; the p99
    of the small ones against phase 2's is the fair-sharing measure (issue 17: within 5x of the same requests
    on an otherwise idle server);
-4. mix: 32 clients for ``--seconds`` over two models (the bundle stored twice, ``m`` and ``m2``): small value /
-   gradient / clearance requests, JSON and binary, a 250k-point binary request now and then, raycasts and model
+4. mix: 32 clients in a closed loop (each sends again when answered) for ``--seconds`` over two models (the
+   bundle stored twice, ``m`` and ``m2``): small value / gradient / clearance requests, JSON and binary, a 250k-point binary request now and then, raycasts and model
    listings; with ``--fit-mesh``, a fit job of that mesh (``--fit-preset``, default ``fast``) is submitted as
    the mix starts and runs beside it in the server's embedded worker (``LIPSDF_WORKER_NICE`` sets how much it
-   yields), and the report says which stage it reached.
+   yields), and the report says which stage it reached;
+5. with ``--rates R ...``: the mix's requests arriving open loop at R a second (Poisson, over at most 32
+   connections, latency counted from each arrival), one phase per rate: the closed loop saturates the server
+   whatever its speed, these say what a user sees at a given offered load.
 
 Each ``--config NAME:key=value[,key=value]`` is a server configuration (extra ``LIPSDF_*`` settings); they run
 one after the other, ``--rounds`` times in turn, so they are compared on one machine in one run (this machine's
@@ -68,8 +71,11 @@ class Recorder:
         self.latency: dict[str, list[float]] = {}
         self.status: dict[int, int] = {}
 
-    async def send(self, client: httpx.AsyncClient, kind: str, method: str, path: str, **kwargs):
-        started = time.perf_counter()
+    async def send(self, client: httpx.AsyncClient, kind: str, method: str, path: str, *, due: float | None = None,
+                   **kwargs):
+        """One request; its latency counts from ``due`` (a perf_counter time) when given: an open-loop
+        arrival that waited for a free connection has waited as its user would."""
+        started = time.perf_counter() if due is None else due
         response = await client.request(method, path, **kwargs)
         self.latency.setdefault(kind, []).append(time.perf_counter() - started)
         self.status[response.status_code] = self.status.get(response.status_code, 0) + 1
@@ -119,6 +125,72 @@ async def flood_phase(url, world, rng, flood_points: int, seconds: float, floodi
     return recorder
 
 
+async def mix_request(recorder: Recorder, client: httpx.AsyncClient, local, world, scale: float, large: bytes,
+                      due: float | None = None):
+    """One request of the mix, drawn with ``local``: small value (JSON) / gradient / clearance (binary) 30 / 20 /
+    20%, raycasts of 100 rays 10%, a 250k-point value 3%, model listings the rest; over both models."""
+    choice = local.random()
+    points = small_points(local, world)
+    model = MODELS[int(local.integers(len(MODELS)))]
+    if choice < 0.3:
+        await recorder.send(client, "small value (JSON)", "POST", f"/v1/models/{model}/value",
+                            json={"points": points.tolist()}, due=due)
+    elif choice < 0.5:
+        await recorder.send(client, "small gradient (binary)", "POST", f"/v1/models/{model}/gradient",
+                            content=npy(points), headers=NPY, due=due)
+    elif choice < 0.7:
+        spheres = np.column_stack([points, local.uniform(0.01, 0.05, len(points)) * scale])
+        await recorder.send(client, "small clearance (binary)", "POST", f"/v1/models/{model}/clearance",
+                            content=npy(spheres), headers=NPY, due=due)
+    elif choice < 0.8:
+        origins = world(local.normal(size=(100, 3)) * 2.0)
+        rays = np.hstack([origins, world(np.zeros((100, 3))) - origins])
+        await recorder.send(client, "raycast (100 rays, binary)", "POST", f"/v1/models/{model}/raycast",
+                            content=npy(rays), headers=NPY, due=due)
+    elif choice < 0.83:
+        await recorder.send(client, "large value (250k, binary)", "POST", f"/v1/models/{model}/value",
+                            content=large, headers=NPY, due=due)
+    else:
+        await recorder.send(client, "model listing", "GET", "/v1/models", due=due)
+
+
+async def offered_phase(url, world, scale, rng, seconds: float, rate: float) -> Recorder:
+    """The mix's requests arriving at ``rate`` a second (Poisson, open loop) over at most 32 connections.
+
+    Unlike the mix's closed loop, where each client sends again as soon as it is answered and so keeps the
+    server saturated whatever its speed, the arrivals here do not wait for answers: the latencies say what a
+    user sees at that offered load. A request counts from its arrival, connection wait included.
+    """
+    recorder = Recorder()
+    large = npy(world(rng.uniform(-1.0, 1.0, size=(250_000, 3))))
+    local = np.random.default_rng(int(rng.integers(1 << 30)))
+    connections = [loopback_client(url, 600) for _ in range(32)]
+    free: asyncio.Queue = asyncio.Queue()
+    for connection in connections:
+        free.put_nowait(connection)
+
+    async def arrive(due: float, seed: int):
+        client = await free.get()
+        try:
+            await mix_request(recorder, client, np.random.default_rng(seed), world, scale, large, due=due)
+        finally:
+            free.put_nowait(client)
+
+    tasks = []
+    due = time.perf_counter()
+    stop = due + seconds
+    while True:
+        due += local.exponential(1.0 / rate)
+        if due >= stop:
+            break
+        await asyncio.sleep(max(0.0, due - time.perf_counter()))
+        tasks.append(asyncio.create_task(arrive(due, int(local.integers(1 << 30)))))
+    await asyncio.gather(*tasks)
+    for connection in connections:
+        await connection.aclose()
+    return recorder
+
+
 async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str] | None = None) -> Recorder:
     recorder = Recorder()
     stop = time.monotonic() + seconds
@@ -128,29 +200,7 @@ async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str
         local = np.random.default_rng(seed)
         async with loopback_client(url, 600) as client:
             while time.monotonic() < stop:
-                choice = local.random()
-                points = small_points(local, world)
-                model = MODELS[int(local.integers(len(MODELS)))]
-                if choice < 0.3:
-                    await recorder.send(client, "small value (JSON)", "POST", f"/v1/models/{model}/value",
-                                        json={"points": points.tolist()})
-                elif choice < 0.5:
-                    await recorder.send(client, "small gradient (binary)", "POST", f"/v1/models/{model}/gradient",
-                                        content=npy(points), headers=NPY)
-                elif choice < 0.7:
-                    spheres = np.column_stack([points, local.uniform(0.01, 0.05, len(points)) * scale])
-                    await recorder.send(client, "small clearance (binary)", "POST", f"/v1/models/{model}/clearance",
-                                        content=npy(spheres), headers=NPY)
-                elif choice < 0.8:
-                    origins = world(local.normal(size=(100, 3)) * 2.0)
-                    rays = np.hstack([origins, world(np.zeros((100, 3))) - origins])
-                    await recorder.send(client, "raycast (100 rays, binary)", "POST", f"/v1/models/{model}/raycast",
-                                        content=npy(rays), headers=NPY)
-                elif choice < 0.83:
-                    await recorder.send(client, "large value (250k, binary)", "POST", f"/v1/models/{model}/value",
-                                        content=large, headers=NPY)
-                else:
-                    await recorder.send(client, "model listing", "GET", "/v1/models")
+                await mix_request(recorder, client, local, world, scale, large)
 
     async def fit_job():
         mesh, preset = fit
@@ -189,6 +239,10 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds, flooding=False)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
                      asyncio.run(mix_phase(url, world, scale, rng, args.seconds, fit))]
+        phases = ["idle", "small load", "flood", "mix"]
+        for rate in args.rates:
+            recorders.append(asyncio.run(offered_phase(url, world, scale, rng, args.seconds, rate)))
+            phases.append(f"offered {rate:g}/s")
         rss = peak_rss_mb(server.pid)
     idle_p99 = np.percentile(recorders[0].latency["small value (idle)"], 99)
     alone_p99 = np.percentile(recorders[1].latency["small value (8 clients, no flood)"], 99)
@@ -197,7 +251,7 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
     lines.append("")
     lines.append("| phase | request kind | requests | p50 ms | p95 ms | p99 ms |")
     lines.append("| --- | --- | --- | --- | --- | --- |")
-    for phase, recorder in zip(("idle", "small load", "flood", "mix"), recorders):
+    for phase, recorder in zip(phases, recorders):
         for kind, count, p50, p95, p99 in recorder.rows():
             lines.append(f"| {phase} | {kind} | {count} | {p50:.1f} | {p95:.1f} | {p99:.1f} |")
     statuses = {}
@@ -236,6 +290,8 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--fit-mesh", type=Path, help="a mesh fitted by a job submitted as the mix starts")
     parser.add_argument("--fit-preset", default="fast")
+    parser.add_argument("--rates", type=float, nargs="*", default=[],
+                        help="after the mix, the same requests arriving open loop at each of these rates a second")
     args = parser.parse_args(argv)
     bundle = read_bundle(args.bundle)
     configurations = [parse_configuration(text) for text in args.config] or [
