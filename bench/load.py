@@ -11,8 +11,8 @@ and httpx from this process. Four phases per server configuration (and one per `
    of the small ones against phase 2's is the fair-sharing measure (issue 17: within 5x of the same requests
    on an otherwise idle server);
 4. mix: 32 clients in a closed loop (each sends again when answered) for ``--seconds`` over two models (the
-   bundle stored twice, ``m`` and ``m2``): small value / gradient / clearance requests, JSON and binary, a 250k-point binary request now and then, raycasts and model
-   listings; with ``--fit-mesh``, a fit job of that mesh (``--fit-preset``, default ``fast``) is submitted as
+   bundle stored twice, ``m`` and ``m2``): small value / gradient / clearance requests, JSON and binary, a
+   250k-point binary request now and then, raycasts and model listings; with ``--fit-mesh``, a fit job of that mesh (``--fit-preset``, default ``fast``) is submitted as
    the mix starts and runs beside it in the server's embedded worker (``LIPSDF_WORKER_NICE`` sets how much it
    yields), and the report says which stage it reached;
 5. with ``--rates R ...``: the mix's requests arriving open loop at R a second (Poisson, over at most 32
