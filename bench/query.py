@@ -27,6 +27,7 @@ also apt-get install libusb-1.0-0).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import math
 import os
@@ -231,16 +232,17 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     bundle = read_bundle(args.bundle)
     executor = ThreadPoolExecutor(args.threads)
-    model = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points))
+    engine = EngineConfig(chunk_points=args.chunk_points, parallel_chunks=args.threads)
+    model = SdfModel(bundle, executor, engine)
     # the same bundle with the zero-set cover off: the reference marcher and certificates, same process
-    without_cover = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, zero_set_cover=False))
+    without_cover = SdfModel(bundle, executor, dataclasses.replace(engine, zero_set_cover=False))
     # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
-    numpy_steps = SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, compiled_march=False))
+    numpy_steps = SdfModel(bundle, executor, dataclasses.replace(engine, compiled_march=False))
     # the closest point's other ways near the surface, against the nearest-point search with secant steps of
     # `model`: secant steps from the query alone (the descent), Newton steps that evaluate the gradient each
     # time, and the reference where every step bounds the gradient (both from the query)
-    projections = {steps: SdfModel(bundle, executor, EngineConfig(chunk_points=args.chunk_points, projection_steps=steps,
-                                                                  closest_point_search="descent"))
+    projections = {steps: SdfModel(bundle, executor, dataclasses.replace(engine, projection_steps=steps,
+                                                                         closest_point_search="descent"))
                    for steps in ("secant", "newton", "bounded")}
     o3d, scene, vertices, triangles = load_scene(args.mesh)
     Tensor = o3d.core.Tensor

@@ -668,3 +668,43 @@ def test_taylor_radius_is_where_the_integrated_slope_bound_reaches_the_value():
     assert (_taylor_radius(free, excess, gradient_norm, np.full(500, np.inf)) == 0).all()
     # the compiled marcher's copy gives the same numbers, bit for bit
     assert all(one_ball(*row) == r for row, r in zip(zip(free, excess, gradient_norm, hessian), radius))
+
+
+def test_a_query_of_a_few_chunks_is_cut_to_fill_the_threads(tmp_path, executor):
+    from lipsdf.service.core.engine import MIN_SPLIT_ROWS, chunk_bounds
+
+    for n, rows, parallel in [(10_000, 8192, 2), (20_000, 8192, 2), (5_000, 8192, 2), (1_500, 1024, 2),
+                              (250_000, 1024, 2), (20_000, 8192, 1), (3_000, 8192, 4), (700, 1024, 2), (0, 64, 2)]:
+        bounds = chunk_bounds(n, rows, parallel)
+        sizes = np.array([stop - start for start, stop in bounds])
+        assert sizes.sum() == n and [start for start, _ in bounds] == list(np.cumsum(sizes) - sizes)
+        assert n == 0 or (sizes.max() <= rows and sizes.max() - sizes.min() <= 1)
+        if n >= parallel * MIN_SPLIT_ROWS and len(bounds) < 100:
+            assert len(bounds) % parallel == 0
+    assert [stop - start for start, stop in chunk_bounds(10_000, 8192, 2)] == [5000, 5000]
+    assert len(chunk_bounds(700, 1024, 2)) == 1  # too few rows to be worth a second chunk
+
+    class Counting:
+        """The executor, recording each chunk's rows."""
+        def __init__(self):
+            self.rows = []
+
+        def submit(self, fn, *args, **kwargs):
+            self.rows.append(len(args[0]))
+            return executor.submit(fn, *args, **kwargs)
+
+    bundle = read_bundle(make_sphere_bundle(tmp_path / "s", center=CENTER, scale=SCALE, centers=bumpy_detail()[0],
+                                            weights=bumpy_detail()[1], sigma=bumpy_detail()[2]).path)
+    counting = Counting()
+    split = SdfModel(bundle, counting, EngineConfig(march_chunk_points=8192, parallel_chunks=2))
+    whole = SdfModel(bundle, executor, EngineConfig(march_chunk_points=8192))
+    rng = np.random.default_rng(9)
+    origins = random_points(rng, 3000)
+    directions = rng.normal(size=(3000, 3))
+    for model in (split, whole):
+        model.warm(timeout=None)  # the certificates: the raycast then uses the same cover in both
+    counting.rows.clear()
+    hits = split.raycast(origins, directions)
+    assert counting.rows == [1500, 1500]
+    for a, b in zip(hits, whole.raycast(origins, directions)):
+        np.testing.assert_array_equal(a, b)

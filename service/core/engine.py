@@ -86,6 +86,9 @@ VALUE_BOUND_SHARES = (0.8, 0.5)
 # requests with fewer rows run in the caller's order: there the sort costs more than it saves
 # (value near the surface: +7-20% time at 32-128 rows, -16% at 512, -32% at 8192; spot, 2 threads)
 MIN_ORDERED_ROWS = 256
+# Chunks of a query are cut no smaller than this to fill the executor's threads (each chunk pays a few
+# onnxruntime calls and, in the marchers, per-step bookkeeping).
+MIN_SPLIT_ROWS = 1024
 
 
 def build_value_only_network(network: bytes) -> bytes:
@@ -206,6 +209,11 @@ class EngineConfig:
     chunks_per_request : int
       Chunks of one query waiting on the executor at once (fair sharing:
       others' chunks interleave with a large request's).
+    parallel_chunks : int
+      Threads of the executor: a query of a few chunks is cut into a multiple
+      of this many chunks of equal size (none under ``MIN_SPLIT_ROWS`` rows),
+      so that its last chunk does not run alone (10,000 rays on 2 threads in
+      chunks of 8,192 and 1,808: 1.5x slower than two of 5,000).
     cover_levels : int
       Depth of the cover, root included (finest cells: the domain's longest
       side / (16 * 2^(levels - 1))); each level costs about 4x the last to build.
@@ -257,11 +265,24 @@ class EngineConfig:
     zero_set_cover: bool = True
     cover_levels: int = COVER_LEVELS
     chunks_per_request: int = 4
+    parallel_chunks: int = 1
     value_bound: bool = True
     compiled_march: bool = True
     projection_steps: str = "secant"
     closest_point_search: str = "nearest"
     far_field: str = "cover"
+
+
+def chunk_bounds(n: int, rows: int, parallel: int = 1) -> list[tuple[int, int]]:
+    """(start, stop) of the chunks of ``n`` rows: at most ``rows`` each, their count a multiple of ``parallel``
+    where the rows allow chunks of at least ``MIN_SPLIT_ROWS``, and of equal size (to one row)."""
+    count = -(-n // rows)
+    if parallel > 1 and n:
+        count = min(-(-count // parallel) * parallel, max(count, n // MIN_SPLIT_ROWS))
+    if count == 0:
+        return []
+    edges = [index * n // count for index in range(count + 1)]
+    return list(zip(edges[:-1], edges[1:]))
 
 
 def _taylor_radius(free: np.ndarray, excess: np.ndarray, gradient_norm: np.ndarray, hessian: np.ndarray) -> np.ndarray:
@@ -321,6 +342,7 @@ class SdfModel:
         self._use_cover = bool(config.zero_set_cover)
         self._cover_levels = max(1, int(config.cover_levels))
         self._chunks_per_request = max(1, int(config.chunks_per_request))
+        self._parallel_chunks = max(1, int(config.parallel_chunks))
         self._value_bound = bool(config.value_bound)
         if config.projection_steps not in PROJECTION_STEPS:
             raise ValueError(f"projection_steps must be one of {PROJECTION_STEPS}, got {config.projection_steps!r}")
@@ -521,8 +543,7 @@ class SdfModel:
             inverse[order] = np.arange(len(order))
             return tuple(part[inverse] for part in parts)
         n = arrays[0].shape[0]
-        rows = rows or self._chunk_points
-        bounds = [(start, min(start + rows, n)) for start in range(0, n, rows)]
+        bounds = chunk_bounds(n, rows or self._chunk_points, self._parallel_chunks)
         if not bounds:
             return function(*(array[:0] for array in arrays))
         check_deadline()
