@@ -139,6 +139,8 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
     for bad in (-0.5, True, 101.0):
         with pytest.raises(ValueError, match="surface_slope_weight"):
             config_from_options({"surface_slope_weight": bad})
+    with pytest.raises(ValueError, match="needs surface_weight"):
+        config_from_options({"surface_slope_weight": 1.0, "surface_weight": 0.0})
     args = build_parser().parse_args(["mesh.obj", "--out", "x", "--solver-regularisation", "0.01"])
     assert config_from_args(args).solver_regularisation == 0.01
     assert config_from_options({"solver_regularisation": 0}).solver_regularisation == 0.0

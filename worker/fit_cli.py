@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "training loss: pulls f's zero set onto the mesh (0 = off, the presets' value)")
     parser.add_argument("--surface-slope-weight", type=float,
                         help="weight (x the hinge weight) of how far f falls short of slope 1 across the separating "
-                             "surface, in the surface term's phases: steepens f at its zero set (0 = off)")
+                             "surface, in the surface term's phases (needs --surface-weight > 0): steepens f at its zero set (0 = off)")
     parser.add_argument("--region-box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                         help="partial detail field: centres only in this box (mesh units)")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast in training")

@@ -102,6 +102,8 @@ class FitConfig:
         if not (isinstance(self.surface_slope_weight, (int, float)) and not isinstance(self.surface_slope_weight, bool)
                 and 0.0 <= self.surface_slope_weight <= 100.0):
             raise ValueError(f"surface_slope_weight must be a number in [0, 100], got {self.surface_slope_weight!r}")
+        if self.surface_slope_weight > 0.0 and not self.surface_weight > 0.0:
+            raise ValueError("surface_slope_weight needs surface_weight > 0: it runs on the surface term's samples")
         if not (isinstance(self.surface_slope_offset, (int, float)) and not isinstance(self.surface_slope_offset, bool)
                 and 0.0 < self.surface_slope_offset <= 0.1):
             raise ValueError(f"surface_slope_offset must be a number in (0, 0.1], got {self.surface_slope_offset!r}")
