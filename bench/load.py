@@ -10,7 +10,8 @@ and httpx from this process. Four phases per server configuration (and one per `
 3. flood: the same 8 clients while one more sends ``--flood-points`` binary value requests back to back; the p99
    of the small ones against phase 2's is the fair-sharing measure (issue 17: within 5x of the same requests
    on an otherwise idle server);
-4. mix: 32 clients in a closed loop (each sends again when answered) for ``--seconds`` over two models (the
+4. mix: 32 clients in a closed loop (each sends again when answered) for ``--seconds`` after a ``--ramp-up``
+   in which they start one after another (not timed) over two models (the
    bundle stored twice, ``m`` and ``m2``): small value / gradient / clearance requests, JSON and binary, a
    250k-point binary request now and then, raycasts and model listings; with ``--fit-mesh``, a fit job of that mesh (``--fit-preset``, default ``fast``) is submitted as
    the mix starts and runs beside it in the server's embedded worker (``LIPSDF_WORKER_NICE`` sets how much it
@@ -50,6 +51,7 @@ from serve_process import peak_rss_mb, serve  # noqa: E402 - bench/ is the scrip
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
 MODELS = ("m", "m2")
+MIX_CLIENTS = 32
 
 
 def npy(array: np.ndarray) -> bytes:
@@ -66,10 +68,13 @@ def loopback_client(url: str, timeout: float) -> httpx.AsyncClient:
 
 
 class Recorder:
-    def __init__(self):
+    def __init__(self, measure_from: float = 0.0):
         self.fit_stages: dict[str, int] = {}  # the fit job's stage -> times seen (twice a second)
         self.latency: dict[str, list[float]] = {}
         self.status: dict[int, int] = {}
+        # requests started before this perf_counter time (the phase's ramp-up) count in status, not in latency
+        self.measure_from = measure_from
+        self.ramp_up_requests = 0
 
     async def send(self, client: httpx.AsyncClient, kind: str, method: str, path: str, *, due: float | None = None,
                    **kwargs):
@@ -77,7 +82,10 @@ class Recorder:
         arrival that waited for a free connection has waited as its user would."""
         started = time.perf_counter() if due is None else due
         response = await client.request(method, path, **kwargs)
-        self.latency.setdefault(kind, []).append(time.perf_counter() - started)
+        if started >= self.measure_from:
+            self.latency.setdefault(kind, []).append(time.perf_counter() - started)
+        else:
+            self.ramp_up_requests += 1
         self.status[response.status_code] = self.status.get(response.status_code, 0) + 1
         return response
 
@@ -191,13 +199,18 @@ async def offered_phase(url, world, scale, rng, seconds: float, rate: float) -> 
     return recorder
 
 
-async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str] | None = None) -> Recorder:
-    recorder = Recorder()
-    stop = time.monotonic() + seconds
+async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str] | None = None,
+                    ramp_up_s: float = 0.0) -> Recorder:
+    """32 closed-loop clients for ``ramp_up_s + seconds``; they start one after another over the ramp-up (as
+    locust spawns users), and the requests started during it are not timed: 32 clients starting at once
+    measure their connections' set-up burst, not the server's steady state (bench/results/load.md, session 24)."""
+    recorder = Recorder(measure_from=time.perf_counter() + ramp_up_s)
+    stop = time.monotonic() + ramp_up_s + seconds
     large = npy(world(rng.uniform(-1.0, 1.0, size=(250_000, 3))))
 
     async def client_loop(seed):
         local = np.random.default_rng(seed)
+        await asyncio.sleep(ramp_up_s * seed / MIX_CLIENTS)
         async with loopback_client(url, 600) as client:
             while time.monotonic() < stop:
                 await mix_request(recorder, client, local, world, scale, large)
@@ -214,7 +227,7 @@ async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str
                 state = (await client.get(job)).json()
                 recorder.fit_stages[state["stage"]] = recorder.fit_stages.get(state["stage"], 0) + 1
 
-    await asyncio.gather(*(client_loop(i) for i in range(32)), *([fit_job()] if fit else []))
+    await asyncio.gather(*(client_loop(i) for i in range(MIX_CLIENTS)), *([fit_job()] if fit else []))
     return recorder
 
 
@@ -231,6 +244,8 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
     rng = np.random.default_rng(0)
     lines = []
     fit = (args.fit_mesh, args.fit_preset) if args.fit_mesh else None
+    # every process of the server loads both models and builds their certificates before it accepts a connection
+    settings = {"warm_at_start": "true", **settings}
     with serve(store, query_threads=args.threads, workers=1 if fit else 0, settings=settings) as (url, server):
         # loads the models and builds their certificates before timing
         for model in MODELS:
@@ -238,7 +253,7 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
         recorders = [asyncio.run(idle_phase(url, world, rng)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds, flooding=False)),
                      asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
-                     asyncio.run(mix_phase(url, world, scale, rng, args.seconds, fit))]
+                     asyncio.run(mix_phase(url, world, scale, rng, args.seconds, fit, args.ramp_up))]
         phases = ["idle", "small load", "flood", "mix"]
         for rate in args.rates:
             recorders.append(asyncio.run(offered_phase(url, world, scale, rng, args.seconds, rate)))
@@ -264,7 +279,8 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
                  f"the flood ({np.percentile(beside, 99) / idle_p99:.1f}x one client's {idle_p99 * 1e3:.1f} ms, "
                  f"one request at a time). Statuses: "
                  f"{', '.join(f'{k}: {v}' for k, v in sorted(statuses.items()))}. Peak RSS of the server "
-                 f"{rss:.0f} MB.")
+                 f"{rss:.0f} MB (each serving process's peak, summed). The mix's ramp-up: "
+                 f"{recorders[3].ramp_up_requests} requests started in its first {args.ramp_up:g} s, not timed.")
     if fit:
         seen = recorders[3].fit_stages
         lines.append(f"The fit job ({args.fit_mesh.name}, `{args.fit_preset}`) during the mix, its stage twice a "
@@ -288,6 +304,8 @@ def main(argv=None) -> int:
     parser.add_argument("--config", action="append", default=[],
                         help="NAME:key=value[,key=value]: a server configuration (LIPSDF_* settings)")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--ramp-up", type=float, default=2.0,
+                        help="seconds over which the mix's clients start, before its --seconds; not timed")
     parser.add_argument("--fit-mesh", type=Path, help="a mesh fitted by a job submitted as the mix starts")
     parser.add_argument("--fit-preset", default="fast")
     parser.add_argument("--rates", type=float, nargs="*", default=[],

@@ -39,11 +39,14 @@ def serve(store: Path, *, query_threads: int = 2, workers: int = 0, settings: di
           start_timeout_s: float = 60.0) -> Iterator[tuple[str, subprocess.Popen]]:
     """Run ``lipsdf serve`` on ``store``; yield (base URL, process); SIGTERM it on exit.
 
-    ``settings`` are extra ``LIPSDF_*`` environment variables (names without the prefix, any case).
+    ``settings`` are extra ``LIPSDF_*`` environment variables (names without the prefix, any case); a
+    ``query_threads`` among them replaces ``query_threads`` (``--query-threads``, which the environment would not).
     """
+    settings = dict(settings or {})
+    query_threads = int(settings.pop("query_threads", query_threads))
     port = free_port()
     environment = {**os.environ, "LIPSDF_LOG_LEVEL": "warning",
-                   **{f"LIPSDF_{name.upper()}": str(value) for name, value in (settings or {}).items()}}
+                   **{f"LIPSDF_{name.upper()}": str(value) for name, value in settings.items()}}
     # the server's log goes to a file: a pipe nobody reads would stall a long run once its buffer fills
     log = tempfile.TemporaryFile()
     server = subprocess.Popen([sys.executable, "-m", "lipsdf.worker.cli", "serve", "--store", str(store),
@@ -73,9 +76,21 @@ def serve(store: Path, *, query_threads: int = 2, workers: int = 0, settings: di
         log.close()
 
 
+def serving_pids(pid: int) -> list[int]:
+    """``pid`` and, under ``lipsdf serve --processes N``, its serving children (not its fit workers)."""
+    children = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                children.append(int(child))
+    return [pid, *children]
+
+
 def peak_rss_mb(pid: int) -> float:
-    """Peak resident memory of a process so far (VmHWM), MB."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    """Peak resident memory so far (VmHWM) of ``lipsdf serve``, summed over its serving processes, MB."""
+    total = 0.0
+    for serving in serving_pids(pid):
+        for line in Path(f"/proc/{serving}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                total += int(line.split()[1]) / 1024
+    return total

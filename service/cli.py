@@ -23,7 +23,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--store", type=Path, metavar="DIR", help="directory of bundles (default: ./store)")
     parser.add_argument("--host", help="address to listen on (default: 127.0.0.1)")
     parser.add_argument("--port", type=int, help="TCP port (default: 8000)")
-    parser.add_argument("--query-threads", type=int, metavar="N", help="threads running query chunks (default: CPU cores)")
+    parser.add_argument("--processes", type=int, metavar="N",
+                        help="server processes sharing the port, each with its own query threads (default: 1)")
+    parser.add_argument("--query-threads", type=int, metavar="N",
+                        help="threads running query chunks, per process (default: CPU cores / processes)")
     parser.add_argument("--onnx-threads", type=int, metavar="N", help="onnxruntime threads per chunk (default: 1)")
     parser.add_argument("--max-points", type=int, metavar="N", help="most points per request (default: 2000000)")
     parser.add_argument("--max-loaded-models", type=int, metavar="N", help="models kept loaded (default: 4)")
@@ -67,12 +70,18 @@ def serve_main(argv: list[str]) -> int:
     if settings.compile_kernels_at_start:
         # before the socket opens: a first request must not wait seconds for the kernels (kernel_warmup)
         logger.info("compiled the query kernels in %.1f s", compile_kernels(engine_config(settings)))
+    # The app logs one line per request itself (with its request id), so uvicorn's access log is off.
+    uvicorn_options = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
+                           log_config=logging_config(settings.log_format, settings.log_level), access_log=False,
+                           timeout_keep_alive=settings.timeout_keep_alive_s,
+                           timeout_graceful_shutdown=settings.graceful_shutdown_s,
+                           limit_concurrency=settings.limit_concurrency)
+    if settings.processes > 1:
+        from lipsdf.service.processes import serve_processes  # noqa: PLC0415
+
+        serve_processes(settings, overrides, uvicorn_options)
+        return 0
     app = create_app(settings)
     freeze_startup_objects()
-    # The app logs one line per request itself (with its request id), so uvicorn's access log is off.
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                log_config=logging_config(settings.log_format, settings.log_level), access_log=False,
-                timeout_keep_alive=settings.timeout_keep_alive_s,
-                timeout_graceful_shutdown=settings.graceful_shutdown_s,
-                limit_concurrency=settings.limit_concurrency)
+    uvicorn.run(app, **uvicorn_options)
     return 0

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -54,8 +54,13 @@ class Settings(BaseSettings):
     store: Path = Field(Path("store"), description="Directory of model bundles (one sub-directory per model).")
     host: str = Field("127.0.0.1", description="Address to listen on.")
     port: int = Field(8000, ge=0, le=65535, description="TCP port to listen on.")
+    processes: int = Field(1, ge=1, le=64,
+                           description="Server processes sharing the listening socket, each with its own event loop, "
+                                       "interpreter lock, query threads and loaded models (docs/deploy.md, "
+                                       "\"Processes\"); fit workers are started once, by the parent.")
     query_threads: int = Field(default_factory=_cpu_count, ge=1,
-                               description="Worker threads the chunks of all queries run on (default: CPU cores).")
+                               description="Worker threads the chunks of all queries run on, per process (default: "
+                                           "CPU cores divided among the processes).")
     onnx_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per chunk.")
     chunk_points: int = Field(1024, ge=1, le=1_000_000,
                               description="Points per chunk of value, gradient and clearance queries (bounds memory "
@@ -105,6 +110,10 @@ class Settings(BaseSettings):
     max_bundle_bytes: int = Field(512 * 1024 * 1024, ge=1024,
                                   description="Largest uncompressed bundle accepted from an upload.")
     max_loaded_models: int = Field(4, ge=1, description="Models kept loaded in memory (least recently used evicted).")
+    warm_at_start: bool = Field(False, description="Each server process loads the most recently written models "
+                                                   "(up to max_loaded_models) and builds their certificates before "
+                                                   "it accepts connections, so that no query meets a cold model "
+                                                   "(with processes > 1 a child restarted after a crash, too).")
     malloc_arena_max: int = Field(2, ge=0, description="glibc malloc arenas of the server process (0: glibc's "
                                                        "default, 8 per core); few arenas bound fragmentation.")
     malloc_mmap_threshold_bytes: int = Field(1024 * 1024, ge=0, le=32 * 1024 * 1024,
@@ -138,6 +147,12 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job whose worker keeps dying before it is failed.")
     job_lease_s: float = Field(30.0, gt=0, description="Seconds a worker's claim lasts without a heartbeat.")
     job_poll_s: float = Field(1.0, gt=0, description="Seconds an idle worker waits between looks at the queue.")
+
+    @model_validator(mode="after")
+    def _threads_per_process(self):
+        if "query_threads" not in self.model_fields_set and self.processes > 1:
+            self.query_threads = max(1, _cpu_count() // self.processes)
+        return self
 
     @field_validator("large_requests_running", "max_inflight_points", "request_deadline_s", "limit_concurrency",
                      "queue_url", mode="before")

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import logging
+import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
@@ -14,6 +17,7 @@ from lipsdf.service.core.query_scheduling import LargeRequestGate, SmallFirstExe
 
 from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig
+from lipsdf.service.core.errors import ModelNotFound, ModelUnavailable
 from lipsdf.service.core.scenes import SceneStore
 from lipsdf.service.core.store import ModelStore
 from lipsdf.service.jobs import JobFiles, open_queue
@@ -30,6 +34,11 @@ from .scenes import router as scenes_router
 from .security import APIKeyMiddleware, parse_api_keys
 from .visual import router as visual_router
 
+logger = logging.getLogger("lipsdf.service")
+
+# how long warm_at_start waits for one model's certificates before it lets the process serve anyway
+WARM_AT_START_WAIT_S = 120.0
+
 DESCRIPTION = """Signed distance queries on fitted lipsdf models (1-Lipschitz network + RBF detail field).
 
 All inputs and outputs are in the world units of the original mesh. Query bodies are JSON, or an
@@ -44,6 +53,30 @@ def engine_config(settings: Settings) -> EngineConfig:
                         closest_point_search=settings.closest_point_search, far_field=settings.far_field,
                         detail_index=settings.detail_index, chunks_per_request=settings.chunks_per_request,
                         parallel_chunks=settings.query_threads)
+
+
+def warm_recent_models(store: ModelStore, count: int) -> list[str]:
+    """Load the ``count`` most recently written models of ``store`` and build their certificates; their ids.
+
+    A bundle that does not load is skipped (``/readyz`` and its queries report it as they would without this).
+    """
+    def written(model_id: str) -> float:
+        try:
+            return os.stat(store.root / model_id).st_mtime
+        except OSError:
+            return 0.0
+
+    warmed = []
+    for model_id in sorted(store.model_ids(), key=written, reverse=True)[:count]:
+        started = time.monotonic()
+        try:
+            store.get_model(model_id).warm(WARM_AT_START_WAIT_S)
+        except (ModelNotFound, ModelUnavailable) as exc:
+            logger.warning("warm at start: skipped %s: %s", model_id, exc)
+            continue
+        logger.info("warm at start: %s in %.1f s", model_id, time.monotonic() - started)
+        warmed.append(model_id)
+    return warmed
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -79,6 +112,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         supervisor.start()
+        if settings.warm_at_start:
+            # before the first connection is accepted: uvicorn listens once the lifespan has started
+            await run_in_threadpool(warm_recent_models, store, settings.max_loaded_models)
         yield
         await run_in_threadpool(supervisor.stop)
         executor.shutdown(wait=False, cancel_futures=True)

@@ -5,21 +5,29 @@ process, shared by every app a test builds, so tests compare deltas). What
 belongs to one app's store and queue (models loaded, jobs by state, fit
 durations) is read from that app when ``/metrics`` is scraped.
 
+Under ``lipsdf serve --processes N`` (:mod:`lipsdf.service.processes`) the
+counters and histograms of every process are kept in files of one shared
+directory (prometheus_client's multiprocess mode) and a scrape of any process
+sums them; the gauges read from the app are that process's.
+
 Hooks: :func:`observe_request` (the request middleware), :func:`record_points`
 (the query routes).
 """
 
 from __future__ import annotations
 
+import os
 import threading
 
 from fastapi import APIRouter, Request, Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest, multiprocess
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
 from starlette.concurrency import run_in_threadpool
 
 from lipsdf.service.jobs.model import FAILED, STATES, SUCCEEDED
 
+# prometheus_client reads it as it is first imported: set by the parent of ``lipsdf serve --processes N``
+MULTIPROCESS_DIRECTORY_VARIABLE = "PROMETHEUS_MULTIPROC_DIR"
 REGISTRY = CollectorRegistry()
 
 REQUESTS = Counter("lipsdf_http_requests_total", "HTTP requests by route template, method and status.",
@@ -126,8 +134,17 @@ def _app_registry(app) -> CollectorRegistry:
     return registry
 
 
+def _process_wide_registry() -> CollectorRegistry:
+    """:data:`REGISTRY`, or with a shared metrics directory every process's counters summed from its files."""
+    if not os.environ.get(MULTIPROCESS_DIRECTORY_VARIABLE):
+        return REGISTRY
+    registry = CollectorRegistry()
+    multiprocess.MultiProcessCollector(registry)
+    return registry
+
+
 def _exposition(app) -> bytes:
-    return generate_latest(REGISTRY) + generate_latest(_app_registry(app))
+    return generate_latest(_process_wide_registry()) + generate_latest(_app_registry(app))
 
 
 router = APIRouter()
