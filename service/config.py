@@ -84,7 +84,7 @@ class Settings(BaseSettings):
                                    "small_request_share), or first in, first out.")
     small_request_points: int = Field(16_384, ge=1, description="Requests of at most this many rows (points, "
                                                                 "rays, spheres) are small in small_first scheduling.")
-    small_request_share: float = Field(0.5, gt=0, lt=1,
+    small_request_share: float = Field(0.85, gt=0, lt=1,
                                        description="Share of the query threads' time small requests get while "
                                                    "large ones also wait (small_first scheduling); large "
                                                    "requests keep the rest, so neither starves.")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import zipfile
 
@@ -324,3 +325,18 @@ def test_readyz_reports_a_broken_bundle(api, store):
     assert ready.status_code == 503 and "sphere" in ready.json()["problems"]
     assert_error(api.post("/v1/models/sphere/value", json={"points": [[0, 0, 0]]}), 500, "model_unavailable")
     assert api.post("/v1/models/bumpy/value", json={"points": [[0, 0, 0]]}).status_code == 200
+
+
+def test_warm_at_start_loads_the_latest_models_before_the_first_request(store, caplog):
+    (store / "broken").mkdir()
+    (store / "broken" / "manifest.json").write_text("{not json")
+    for age, model_id in enumerate(("broken", "bumpy", "sphere")):
+        os.utime(store / model_id, (1.7e9 - age, 1.7e9 - age))
+    settings = Settings(store=store, query_threads=2, warm_at_start=True, max_loaded_models=2)
+    with caplog.at_level("WARNING", logger="lipsdf.service"), TestClient(create_app(settings)) as client:
+        # max_loaded_models = 2 of the three bundles, the most recently written first: the broken one and bumpy
+        for model_id, loaded in (("bumpy", True), ("sphere", False)):
+            body = client.get(f"/v1/models/{model_id}/certificates").json()
+            assert body["loaded"] is loaded and body["ready"] is loaded, body
+        assert client.get("/readyz").status_code == 503  # the broken bundle is still reported, not hidden
+    assert any("skipped broken" in record.getMessage() for record in caplog.records)

@@ -12,8 +12,11 @@ large ones the rest; either class takes all of it while the other has none.
 A small request then waits behind the chunks already running and other small
 requests' chunks, not behind large ones', and a large one keeps at least
 ``1 - small_share`` of the pool however many small requests arrive: nobody
-starves. Half each is the default: 0.75 answered the mix's small requests no
-faster (bench/results/load.md, session 17). In the soak, against first in,
+starves. The default gives small requests 0.85: under issue 17's mix (32
+closed-loop clients, 2 cores) their p99 fell from 262-343 ms at half each to
+168-195 ms, with as many 250k-point requests answered and a flood's 2M-point
+requests as fast (bench/results/load.md, session 24; session 17 had seen no
+gain from 0.75, measured with the mix's start-up burst in its p99). In the soak, against first in,
 first out on the same machine, small requests' median fell 220 -> 23 ms and
 the 250k-point requests were answered at the same rate, each waiting 2.2x
 longer with about twice as many in flight (bench/results/soak.md).
@@ -55,8 +58,8 @@ from .load_limits import DeadlineExceeded, time_left
 
 # a request of at most this many rows is small: the mix's 1-1000-point queries and 100-ray raycasts
 DEFAULT_SMALL_POINTS = 16_384
-# the threads' time small requests get while large ones also wait (module docstring: why half)
-DEFAULT_SMALL_SHARE = 0.5
+# the threads' time small requests get while large ones also wait (module docstring: why 0.85)
+DEFAULT_SMALL_SHARE = 0.85
 
 _REQUEST_POINTS: contextvars.ContextVar[int | None] = contextvars.ContextVar("lipsdf_request_points", default=None)
 
