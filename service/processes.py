@@ -2,8 +2,9 @@
 
 One process answers every request's HTTP and Python work on one event loop
 under one interpreter lock, however many query threads it has: on issue 17's
-mix (bench/results/load.md, session 24) a single process used 1.1-1.6 of 2
-cores while its small requests waited 150-250 ms at the median. With N
+mix (bench/results/load.md, session 24) a single process used 1.4-1.6 of 2
+cores, its lock held half the time, while its small requests waited 100-250
+ms at the median (at half the threads' time for them). With N
 processes the kernel hands each new connection to one of them, and each has
 its own event loop, lock, query threads (``query_threads`` each; by default
 the cores divided among them), loaded models and certificates. uvicorn's
