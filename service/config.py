@@ -142,6 +142,18 @@ class Settings(BaseSettings):
     worker_concurrency: int = Field(1, ge=1, description="Fits each worker process runs at once.")
     worker_nice: int = Field(10, ge=0, le=19, description="Added to a worker process's CPU niceness at its start: "
                                                          "fits take the cores queries leave idle (0: as the server).")
+    fits_yield_to_queries: bool = Field(True, description="A fit on the service's host stops at its next pause "
+                                                          "point while a server process there has a query in "
+                                                          "flight, and goes on after 50 ms without one "
+                                                          "(docs/deploy.md, \"Fits beside queries\").")
+    fit_min_share: float = Field(0.1, ge=0.0, le=1.0, description="Share of the time a fit waiting for queries is "
+                                                                   "owed, run in 2 s slices whatever the queries do "
+                                                                   "(0: it waits as long as they last).")
+    query_activity_dir: Path | None = Field(None, description="Where server processes publish whether queries are "
+                                                               "in flight, for fits on the same host (default: a "
+                                                               "fresh directory under /dev/shm while embedded "
+                                                               "workers run; set it for `lipsdf worker` beside "
+                                                               "`lipsdf serve --workers 0`).")
     job_max_upload_bytes: int = Field(256 * 1024 * 1024, ge=1024, description="Largest mesh upload (job submission body).")
     job_max_queued: int = Field(100, ge=1, description="Most jobs waiting in the queue; more are refused with 429.")
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job whose worker keeps dying before it is failed.")
@@ -155,7 +167,7 @@ class Settings(BaseSettings):
         return self
 
     @field_validator("large_requests_running", "max_inflight_points", "request_deadline_s", "limit_concurrency",
-                     "queue_url", mode="before")
+                     "queue_url", "query_activity_dir", mode="before")
     @classmethod
     def _empty_is_unset(cls, value):
         # the documented way to lift a bound from the environment: LIPSDF_MAX_INFLIGHT_POINTS= (or "none")

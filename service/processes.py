@@ -36,6 +36,7 @@ from collections.abc import Iterator
 
 from .api.metrics import MULTIPROCESS_DIRECTORY_VARIABLE
 from .config import Settings
+from .core.query_activity import ACTIVITY_DIRECTORY_VARIABLE
 
 logger = logging.getLogger("lipsdf.service")
 
@@ -78,10 +79,14 @@ def serve_processes(settings: Settings, overrides: dict, uvicorn_options: dict) 
     os.environ.update(child_environment(settings, overrides))
     supervisor = WorkerSupervisor(settings.store, settings.workers, concurrency=settings.worker_concurrency,
                                   nice=settings.worker_nice, lease_s=settings.job_lease_s,
-                                  poll_s=settings.job_poll_s, queue_url=settings.queue_url)
+                                  poll_s=settings.job_poll_s, queue_url=settings.queue_url,
+                                  yield_to_queries=settings.fits_yield_to_queries,
+                                  activity_directory=settings.query_activity_dir, min_share=settings.fit_min_share)
     logger.info("serving with %d processes of %d query threads each", settings.processes, settings.query_threads)
     with shared_metrics_directory():
         supervisor.start()
+        if supervisor.activity_directory is not None:  # every child publishes there (it runs no workers)
+            os.environ[ACTIVITY_DIRECTORY_VARIABLE] = str(supervisor.activity_directory)
         try:
             uvicorn.run(CHILD_APP, factory=True, workers=settings.processes, **uvicorn_options)
         finally:

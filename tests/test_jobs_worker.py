@@ -208,3 +208,21 @@ def test_the_worker_logs_in_the_servers_format(tmp_path, log_format):
     else:
         assert not any(line.startswith("{") for line in lines)
         assert any(" INFO lipsdf.worker " in line and "worker fmt: serving store" in line for line in lines)
+
+
+def test_an_embedded_fit_waits_while_the_server_answers_queries(embedded_app, mesh):
+    client, store, app = embedded_app
+    # one fit first, so the worker holds the fitting stack (a worker that has not imported it waits before that)
+    warm = _follow(client, submit(client, mesh, TINY_OPTIONS, model_id="before-queries").json()["id"], 240)[-1]
+    assert warm["state"] == "succeeded" and warm["waited_for_queries_s"] < 1.0
+    with app.state.query_activity.active():  # a query in flight, as the routes hold it
+        waiting = submit(client, mesh, TINY_OPTIONS, model_id="beside-queries").json()["id"]
+        wait_for(lambda: job(client, waiting)["message"] == "waiting: the server is answering queries", 30,
+                 what="the fit to say it waits")
+        time.sleep(2.0)
+        held = job(client, waiting)
+        assert held["state"] == "running" and held["stage"] == "loading", held
+    final = _follow(client, waiting, 240)[-1]
+    assert final["state"] == "succeeded", final
+    assert final["waited_for_queries_s"] >= 2.0
+    assert client.post("/v1/models/beside-queries/value", json={"points": [[0, 0, 0]]}).status_code == 200

@@ -148,9 +148,15 @@ def test_every_child_warmed_the_model_before_serving(server):
         assert states == {"zero_set_cover": "ready", "far_field_bound": "ready", "far_field": "ready"}, states
 
 
-def test_fit_workers_run_once(server):
+def test_fit_workers_run_once_and_yield_to_every_child_s_queries(server):
     _, _, parent = server
-    assert len(fit_workers(parent)) == 1
+    [worker] = fit_workers(parent)
+    command = worker.cmdline()
+    activity = Path(command[command.index("--query-activity-dir") + 1])
+    children = serving_children(parent)
+    assert all(child.environ()["LIPSDF_QUERY_ACTIVITY_DIR"] == str(activity) for child in children)
+    # both children have answered queries (the first test): each publishes in the worker's directory
+    assert {path.name for path in activity.iterdir()} == {f"{child.pid}.activity" for child in children}
 
 
 def test_a_killed_child_is_replaced_while_the_other_answers(server):
@@ -169,9 +175,10 @@ def test_sigterm_stops_every_process_and_removes_the_metrics_directory(server):
     _, process, parent = server
     children = parent.children(recursive=True)
     metrics_directory = Path(serving_children(parent)[0].environ()["PROMETHEUS_MULTIPROC_DIR"])
-    assert metrics_directory.is_dir()
+    activity_directory = Path(serving_children(parent)[0].environ()["LIPSDF_QUERY_ACTIVITY_DIR"])
+    assert metrics_directory.is_dir() and activity_directory.is_dir()
     process.send_signal(signal.SIGTERM)
     assert process.wait(timeout=60) == 0
     gone, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, [child.cmdline() for child in alive]
-    assert not metrics_directory.exists()
+    assert not metrics_directory.exists() and not activity_directory.exists()

@@ -129,9 +129,11 @@ class Reporter:
     """Receives progress; subclass or pass callbacks. Overall progress never decreases."""
 
     def __init__(self, on_update: Callable[[str, float, float, str], None] | None = None,
-                 should_stop: Callable[[], bool] | None = None) -> None:
+                 should_stop: Callable[[], bool] | None = None,
+                 pause_point: Callable[[], None] | None = None) -> None:
         self._on_update = on_update
         self._should_stop = should_stop
+        self._pause_point = pause_point
         self.overall = 0.0
         self.stage = None
 
@@ -142,11 +144,17 @@ class Reporter:
         self.stage = stage
         if self._on_update is not None:
             self._on_update(stage, fraction, self.overall, message)
+        self.pause_point()
         if self._should_stop is not None and self._should_stop():
             raise FitCancelled("fit cancelled")
 
     def stopping(self) -> bool:
         return bool(self._should_stop and self._should_stop())
+
+    def pause_point(self) -> None:
+        """Where the fit may wait for its host's queries (:mod:`lipsdf.service.core.query_activity`)."""
+        if self._pause_point is not None:
+            self._pause_point()
 
 
 class _PassReporter:
@@ -954,7 +962,7 @@ def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np
         started = time.perf_counter()
         model, history = train_network(points, labels, trained, device=device, surface=surface,
                                        surface_normals=surface_normals, on_epoch=on_epoch,
-                                       should_stop=reporter.stopping)
+                                       should_stop=reporter.stopping, pause_point=reporter.pause_point)
         if reporter.stopping():
             raise FitCancelled("fit cancelled")
         record = {"width": width, "layers": layers, "training_s": round(time.perf_counter() - started, 3)}

@@ -36,6 +36,7 @@ from pathlib import Path
 
 from lipsdf.service.core.bundle import install_directory
 from lipsdf.service.core.fit_config import config_from_options
+from lipsdf.service.core.query_activity import FitPacer
 from lipsdf.service.jobs import JobFiles, JobQueue, open_queue
 from lipsdf.service.jobs.model import ERROR_FIT_FAILED, ERROR_INTERNAL, Job, Lease
 
@@ -53,8 +54,12 @@ class _Attempt:
     the job is no longer ours (``lost``) or the worker is shutting down.
     """
 
-    def __init__(self, queue: JobQueue, lease: Lease, lease_s: float, shutting_down: threading.Event):
+    def __init__(self, queue: JobQueue, lease: Lease, lease_s: float, shutting_down: threading.Event,
+                 pacer: FitPacer | None = None):
         self.queue = queue
+        self.pacer = pacer
+        self._overall = 0.0
+        self._message = ""
         self.lease = lease
         self.lease_s = lease_s
         self.lost = threading.Event()
@@ -81,7 +86,24 @@ class _Attempt:
     def should_stop(self) -> bool:
         return self.lost.is_set() or self._shutting_down.is_set()
 
+    def pause_point(self) -> None:
+        """Wait here while the server on this host answers queries (a no-op without a pacer)."""
+        if self.pacer is not None:
+            self.pacer.pause_point(on_wait=self._on_wait, interrupted=self.should_stop)
+
+    def _on_wait(self, waiting: bool) -> None:
+        # said in the job's record, so a fit that does not move reads as waiting, not as stuck
+        message = "waiting: the server is answering queries" if waiting else self._message
+        try:
+            if not self.queue.update_progress(self.lease, self.lease_s, self._stage or "loading", self._overall,
+                                              message, None):
+                self.lost.set()
+        except Exception:
+            logger.warning("progress report for job %s failed", self.lease.job_id, exc_info=True)
+        self._last_write = time.perf_counter()
+
     def on_update(self, stage: str, stage_fraction: float, overall: float, message: str) -> None:
+        self._overall, self._message = overall, message
         now = time.perf_counter()
         stage_changed = stage != self._stage
         if stage_changed:
@@ -120,8 +142,9 @@ class JobWorker:
     """
 
     def __init__(self, store, queue: JobQueue, *, worker_id: str, concurrency: int = 1, lease_s: float = 30.0,
-                 poll_s: float = 1.0, parent_pid: int | None = None):
+                 poll_s: float = 1.0, parent_pid: int | None = None, pacer: FitPacer | None = None):
         self.store = Path(store)
+        self.pacer = pacer
         self.queue = queue
         self.files = JobFiles(self.store)
         self.worker_id = worker_id
@@ -167,6 +190,8 @@ class JobWorker:
         """
         if self._stack_loaded.is_set() or not self.queue.counts()["queued"]:
             return
+        if self.pacer is not None:  # importing torch is seconds of CPU: not while queries run
+            self.pacer.pause_point(interrupted=self.stopping.is_set)
         with self._stack_lock:
             if not self._stack_loaded.is_set():
                 import lipsdf.worker.fit  # noqa: F401, PLC0415
@@ -193,7 +218,7 @@ class JobWorker:
 
     def run_job(self, job: Job, lease: Lease) -> None:
         """Fit one claimed job and record how it ended."""
-        attempt = _Attempt(self.queue, lease, self.lease_s, self.stopping)
+        attempt = _Attempt(self.queue, lease, self.lease_s, self.stopping, self.pacer)
         staging = self.files.staging_folder(job.id, lease.attempt)
         try:
             outcome = self._fit(job, lease, attempt, staging)
@@ -210,6 +235,8 @@ class JobWorker:
     def _fit(self, job: Job, lease: Lease, attempt: _Attempt, staging: Path) -> str:
         started = time.perf_counter()
         attempt.on_update("loading", 0.0, 0.0, f"reading {job.file_name}")
+        waited_before = self.pacer.waited_s if self.pacer is not None else 0.0
+        attempt.pause_point()
         from lipsdf.service.core.mesh_input import MeshError, load_mesh_bytes  # noqa: PLC0415 - the fitting stack
         from lipsdf.worker.detail import SolverError  # noqa: PLC0415
         from lipsdf.worker.export import ExportError  # noqa: PLC0415
@@ -221,12 +248,14 @@ class JobWorker:
             attempt.details["device"] = resolve_device(config.device).type
             mesh = load_mesh_bytes(self.files.upload_path(job.mesh_file).read_bytes(), job.file_name)
             result = fit_mesh(mesh, staging / job.model_id, config, name=job.model_id,
-                              reporter=Reporter(attempt.on_update, attempt.should_stop),
+                              reporter=Reporter(attempt.on_update, attempt.should_stop, attempt.pause_point),
                               timings={"loading": time.perf_counter() - started})
             fit = result.bundle.manifest["fit"]
             # The summary's timings include writing the bundle, which the manifest cannot.
             details = {"device": fit["device"], "threads": fit["threads"],
                        "timings_s": result.summary.get("timings_s", fit["timings_s"]), "worker_id": lease.worker_id}
+            if self.pacer is not None:  # the process's total: exact with one slot, an upper bound with several
+                details["waited_for_queries_s"] = round(self.pacer.waited_s - waited_before, 3)
             if not self.queue.begin_install(lease):
                 return "finished but is no longer ours (cancelled or requeued): bundle discarded"
             install_directory(staging / job.model_id, self.store / job.model_id)
@@ -292,6 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lease-seconds", type=float, metavar="S",
                         help="a claim lapses after S seconds without a heartbeat (default: 30)")
     parser.add_argument("--poll-seconds", type=float, metavar="S", help="idle wait between looks at the queue (default: 1)")
+    parser.add_argument("--query-activity-dir", type=Path, metavar="DIR",
+                        help="fits wait while a server publishing in DIR (LIPSDF_QUERY_ACTIVITY_DIR, set for "
+                             "`lipsdf serve` too) answers queries; embedded workers get their service's")
+    parser.add_argument("--fit-min-share", type=float, metavar="S",
+                        help="share of the time a fit waiting for queries is owed (default: 0.1, "
+                             "LIPSDF_FIT_MIN_SHARE)")
     parser.add_argument("--worker-id", help="name in logs and job records (default: host-pid-random)")
     parser.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # embedded workers follow their service
     return parser
@@ -308,7 +343,8 @@ def worker_main(argv: list[str]) -> int:
 
     overrides = {"store": args.store, "worker_concurrency": args.concurrency,
                  "worker_nice": args.nice, "job_lease_s": args.lease_seconds,
-                 "job_poll_s": args.poll_seconds}
+                 "job_poll_s": args.poll_seconds, "query_activity_dir": args.query_activity_dir,
+                 "fit_min_share": args.fit_min_share}
     try:
         settings = Settings(**{name: value for name, value in overrides.items() if value is not None})
     except ValidationError as exc:
@@ -328,7 +364,9 @@ def worker_main(argv: list[str]) -> int:
     logging.config.dictConfig(logging_config(settings.log_format, settings.log_level))
     worker = JobWorker(settings.store, open_queue(settings.store, settings.queue_url), worker_id=args.worker_id or _default_worker_id(),
                        concurrency=settings.worker_concurrency, lease_s=settings.job_lease_s,
-                       poll_s=settings.job_poll_s, parent_pid=args.parent_pid)
+                       poll_s=settings.job_poll_s, parent_pid=args.parent_pid,
+                       pacer=(FitPacer(settings.query_activity_dir, min_share=settings.fit_min_share)
+                              if settings.fits_yield_to_queries and settings.query_activity_dir is not None else None))
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: worker.stop())
     logger.info("worker %s: serving store %s (%d slot(s), lease %.3g s)", worker.worker_id, settings.store,

@@ -103,6 +103,7 @@ def train_network(
     surface_normals: np.ndarray | None = None,
     on_epoch: Callable[[int, float], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    pause_point: Callable[[], None] | None = None,
 ) -> tuple[LipschitzSDF, TrainHistory]:
     """Train f on labelled points.
 
@@ -124,6 +125,8 @@ def train_network(
       Called as ``on_epoch(epoch_index, mean_loss)`` after every epoch.
     should_stop : callable, optional
       Polled every epoch; training stops early (cancellation) when it returns True.
+    pause_point : callable, optional
+      Called before every step; it may block (the fit waiting for its host's queries).
     """
     torch.manual_seed(config.seed)
     model = LipschitzSDF(config.layers, config.width, config.groupsort).to(device)
@@ -158,6 +161,8 @@ def train_network(
         order = torch.randperm(count, generator=shuffler).to(device)
         epoch_loss = torch.zeros((), device=device)
         for step in range(steps_per_epoch):
+            if pause_point is not None:
+                pause_point()
             factor = lr_factor(history.steps / total_steps, config.lr_decay)
             for opt, lrs in zip(optimizers, base_lrs):
                 for group, lr in zip(opt.param_groups, lrs):

@@ -13,6 +13,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
 from lipsdf.service.core.load_limits import Admission
+from lipsdf.service.core.query_activity import NoQueryActivity, QueryActivity
 from lipsdf.service.core.query_scheduling import LargeRequestGate, SmallFirstExecutor
 
 from lipsdf.service.config import Settings
@@ -107,15 +108,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     supervisor = WorkerSupervisor(settings.store, settings.workers, concurrency=settings.worker_concurrency,
                                   nice=settings.worker_nice,
                                   lease_s=settings.job_lease_s, poll_s=settings.job_poll_s,
-                                  queue_url=settings.queue_url)
+                                  queue_url=settings.queue_url, yield_to_queries=settings.fits_yield_to_queries,
+                                  activity_directory=settings.query_activity_dir, min_share=settings.fit_min_share)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         supervisor.start()
+        if supervisor.activity_directory is not None:
+            app.state.query_activity = QueryActivity(supervisor.activity_directory)
         if settings.warm_at_start:
             # before the first connection is accepted: uvicorn listens once the lifespan has started
             await run_in_threadpool(warm_recent_models, store, settings.max_loaded_models)
         yield
+        app.state.query_activity.close()
+        app.state.query_activity = NoQueryActivity()
         await run_in_threadpool(supervisor.stop)
         executor.shutdown(wait=False, cancel_futures=True)
 
@@ -127,6 +133,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.jobs = jobs
     app.state.workers = supervisor
     app.state.admission = Admission(settings.max_inflight_points)
+    app.state.query_activity = NoQueryActivity()  # published from the lifespan's start
     app.state.large_requests = LargeRequestGate(settings.large_requests_running,
                                                 small_points=settings.small_request_points)
     app.state.executor = executor

@@ -121,9 +121,10 @@ async def read_query(request: Request, spec: QuerySpec) -> tuple[dict, dict]:
 async def run_query(request: Request, points: int, function, *args):
     """``function(*args)`` in the thread pool, admitted against the server's load bound, under its deadline, and
     scheduled by its size: a large request waits its turn, then its chunks share the threads with small ones'
-    (:mod:`lipsdf.service.core.query_scheduling`)."""
+    (:mod:`lipsdf.service.core.query_scheduling`); fits on this host wait while it runs
+    (:mod:`lipsdf.service.core.query_activity`)."""
     state = request.app.state
-    with state.admission.admit(points), deadline(state.settings.request_deadline_s):
+    with state.admission.admit(points), state.query_activity.active(), deadline(state.settings.request_deadline_s):
         async with state.large_requests.enter(points):
             with request_priority(points):
                 return await run_in_threadpool(function, *args)

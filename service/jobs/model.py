@@ -123,4 +123,6 @@ class Job:
             "max_attempts": self.max_attempts,
             "device": self.details.get("device"),
             "timings_s": self.details.get("timings_s", {}),
+            # seconds the fit waited while its host's server answered queries (null: its worker does not yield)
+            "waited_for_queries_s": self.details.get("waited_for_queries_s"),
         }

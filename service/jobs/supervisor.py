@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -21,6 +22,8 @@ import threading
 import time
 import uuid
 from pathlib import Path
+
+from lipsdf.service.core.query_activity import DEFAULT_MIN_SHARE, make_activity_directory
 
 logger = logging.getLogger("lipsdf.service")
 
@@ -48,10 +51,19 @@ class WorkerSupervisor:
     queue_url : str, optional
       The shared queue (``LIPSDF_QUEUE_URL``) the workers claim from; passed in
       their environment, not their command line, as it may hold a password.
+    yield_to_queries : bool
+      The workers' fits wait while the service answers queries
+      (:mod:`lipsdf.service.core.query_activity`); the service publishes in
+      :attr:`activity_directory`, ``activity_directory`` if given, else one
+      made at :meth:`start` and removed at :meth:`stop`.
+    min_share : float
+      Share of the time a waiting fit is owed (``--fit-min-share``).
     """
 
     def __init__(self, store, count: int, *, concurrency: int = 1, nice: int = 0, lease_s: float = 30.0,
-                 poll_s: float = 1.0, stop_grace_s: float = 15.0, queue_url: str | None = None):
+                 poll_s: float = 1.0, stop_grace_s: float = 15.0, queue_url: str | None = None,
+                 yield_to_queries: bool = False, activity_directory: str | os.PathLike | None = None,
+                 min_share: float = DEFAULT_MIN_SHARE):
         self.store = Path(store)
         self.count = int(count)
         self.concurrency = int(concurrency)
@@ -60,6 +72,10 @@ class WorkerSupervisor:
         self.poll_s = float(poll_s)
         self.stop_grace_s = float(stop_grace_s)
         self.queue_url = queue_url
+        self.yield_to_queries = bool(yield_to_queries)
+        self.activity_directory = Path(activity_directory) if activity_directory is not None else None
+        self.min_share = float(min_share)
+        self._made_activity_directory = False
         self._processes: list[subprocess.Popen | None] = [None] * self.count
         self._next_start = [0.0] * self.count
         self._given_up: set[int] = set()
@@ -72,7 +88,9 @@ class WorkerSupervisor:
         return [sys.executable, "-m", "lipsdf.worker.cli", "worker", "--store", str(self.store),
                 "--concurrency", str(self.concurrency), "--nice", str(self.nice), "--lease-seconds", str(self.lease_s),
                 "--poll-seconds", str(self.poll_s), "--parent-pid", str(os.getpid()),
-                "--worker-id", f"{self._tag}-w{index}"]
+                "--worker-id", f"{self._tag}-w{index}",
+                *(["--query-activity-dir", str(self.activity_directory), "--fit-min-share", str(self.min_share)]
+                  if self.yield_to_queries and self.activity_directory is not None else [])]
 
     def _spawn(self, index: int) -> None:
         env = {**os.environ, "LIPSDF_QUEUE_URL": self.queue_url} if self.queue_url else None
@@ -84,6 +102,9 @@ class WorkerSupervisor:
         """Start the workers and the thread that restarts dead ones."""
         if self.count == 0:
             return
+        if self.yield_to_queries and self.activity_directory is None:
+            self.activity_directory = make_activity_directory()
+            self._made_activity_directory = True
         with self._lock:
             for index in range(self.count):
                 self._spawn(index)
@@ -135,3 +156,5 @@ class WorkerSupervisor:
                                    process.pid, self.stop_grace_s)
                     process.kill()
                     process.wait()
+        if self._made_activity_directory:
+            shutil.rmtree(self.activity_directory, ignore_errors=True)
