@@ -47,6 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
+from lipsdf.service.core.query_activity import WAITING_MESSAGE  # noqa: E402
 from serve_process import peak_rss_mb, serve  # noqa: E402 - bench/ is the script's directory
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
@@ -70,6 +71,7 @@ def loopback_client(url: str, timeout: float) -> httpx.AsyncClient:
 class Recorder:
     def __init__(self, measure_from: float = 0.0):
         self.fit_stages: dict[str, int] = {}  # the fit job's stage -> times seen (twice a second)
+        self.fit_job: tuple[str, float] | None = None  # the fit job's URL path and when it was submitted
         self.latency: dict[str, list[float]] = {}
         self.status: dict[int, int] = {}
         # requests started before this perf_counter time (the phase's ramp-up) count in status, not in latency
@@ -222,13 +224,29 @@ async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str
                                          data={"options": json.dumps({"preset": preset}), "model_id": "fitted"})
             response.raise_for_status()
             job = f"/v1/jobs/{response.json()['id']}"
+            recorder.fit_job = (job, time.monotonic())
             while time.monotonic() < stop:
                 await asyncio.sleep(0.5)
                 state = (await client.get(job)).json()
-                recorder.fit_stages[state["stage"]] = recorder.fit_stages.get(state["stage"], 0) + 1
+                stage = state["stage"] + (" (waiting for queries)" if state["message"] == WAITING_MESSAGE else "")
+                recorder.fit_stages[stage] = recorder.fit_stages.get(stage, 0) + 1
 
     await asyncio.gather(*(client_loop(i) for i in range(MIX_CLIENTS)), *([fit_job()] if fit else []))
     return recorder
+
+
+def wait_for_fit(url: str, fit_job: tuple[str, float], timeout_s: float = 900.0) -> str:
+    """How the mix's fit job ended, and how long after its submission (it may run on after the mix)."""
+    job, submitted = fit_job
+    while True:
+        state = httpx.get(f"{url}{job}", timeout=30).json()
+        waited = state.get("waited_for_queries_s")
+        if state["state"] in ("succeeded", "failed", "cancelled"):
+            return (f"{state['state']} {time.monotonic() - submitted:.0f} s after its submission"
+                    + (f", {waited:.1f} s of it waiting for queries" if waited is not None else ""))
+        if time.monotonic() - submitted > timeout_s:
+            return f"was still {state['state']} ({state['stage']}) {timeout_s:.0f} s after its submission"
+        time.sleep(0.5)
 
 
 def run_configuration(label: str, settings: dict, args, world, scale) -> list[str]:
@@ -259,6 +277,7 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
             recorders.append(asyncio.run(offered_phase(url, world, scale, rng, args.seconds, rate)))
             phases.append(f"offered {rate:g}/s")
         rss = peak_rss_mb(server.pid)
+        fit_outcome = wait_for_fit(url, recorders[3].fit_job) if fit else None
     idle_p99 = np.percentile(recorders[0].latency["small value (idle)"], 99)
     alone_p99 = np.percentile(recorders[1].latency["small value (8 clients, no flood)"], 99)
     beside = recorders[2].latency.get("small value (beside the flood)", [np.nan])
@@ -284,7 +303,8 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
     if fit:
         seen = recorders[3].fit_stages
         lines.append(f"The fit job ({args.fit_mesh.name}, `{args.fit_preset}`) during the mix, its stage twice a "
-                     f"second: {', '.join(f'{stage} {count / 2:g} s' for stage, count in seen.items())}.")
+                     f"second: {', '.join(f'{stage} {count / 2:g} s' for stage, count in seen.items())}. "
+                     f"It {fit_outcome}.")
     lines.append("")
     return lines
 

@@ -13,6 +13,7 @@ import pytest
 
 from lipsdf.service.api import create_app
 from lipsdf.service.config import Settings
+from lipsdf.service.core.query_activity import WAITING_MESSAGE
 from lipsdf.service.jobs import open_queue
 from lipsdf.worker.fit import STAGES
 
@@ -217,7 +218,7 @@ def test_an_embedded_fit_waits_while_the_server_answers_queries(embedded_app, me
     assert warm["state"] == "succeeded" and warm["waited_for_queries_s"] < 1.0
     with app.state.query_activity.active():  # a query in flight, as the routes hold it
         waiting = submit(client, mesh, TINY_OPTIONS, model_id="beside-queries").json()["id"]
-        wait_for(lambda: job(client, waiting)["message"] == "waiting: the server is answering queries", 30,
+        wait_for(lambda: job(client, waiting)["message"] == WAITING_MESSAGE, 30,
                  what="the fit to say it waits")
         time.sleep(2.0)
         held = job(client, waiting)

@@ -36,7 +36,7 @@ from pathlib import Path
 
 from lipsdf.service.core.bundle import install_directory
 from lipsdf.service.core.fit_config import config_from_options
-from lipsdf.service.core.query_activity import FitPacer
+from lipsdf.service.core.query_activity import WAITING_MESSAGE, FitPacer
 from lipsdf.service.jobs import JobFiles, JobQueue, open_queue
 from lipsdf.service.jobs.model import ERROR_FIT_FAILED, ERROR_INTERNAL, Job, Lease
 
@@ -92,8 +92,7 @@ class _Attempt:
             self.pacer.pause_point(on_wait=self._on_wait, interrupted=self.should_stop)
 
     def _on_wait(self, waiting: bool) -> None:
-        # said in the job's record, so a fit that does not move reads as waiting, not as stuck
-        message = "waiting: the server is answering queries" if waiting else self._message
+        message = WAITING_MESSAGE if waiting else self._message
         try:
             if not self.queue.update_progress(self.lease, self.lease_s, self._stage or "loading", self._overall,
                                               message, None):

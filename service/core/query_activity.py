@@ -48,6 +48,8 @@ CHECK_INTERVAL_S = 0.01
 # a yielding fit that is owed this much running time runs it in one piece (module docstring)
 SLICE_S = 2.0
 DEFAULT_MIN_SHARE = 0.1
+# a waiting fit's job says this (its stage unchanged), so it reads as waiting, not as stuck
+WAITING_MESSAGE = "waiting: the server is answering queries"
 
 _SLOT = struct.Struct("<d")
 _SUFFIX = ".activity"
