@@ -122,7 +122,15 @@ class BackgroundBuild(Generic[T]):
             self._value = build()
         except BaseException as exc:  # noqa: BLE001 - recorded and reported; requests go on without it
             self._error = exc
-            LOG.warning("building the %s failed; queries go on without it: %s", self.name, exc)
+            if _executor_shut_down(exc):  # its owner is closing (a server stopping, a benchmark ending)
+                LOG.info("building the %s stopped: the query threads were shut down", self.name)
+            else:
+                LOG.warning("building the %s failed; queries go on without it: %s", self.name, exc)
         finally:
             self._seconds = time.perf_counter() - started
             self._done.set()
+
+
+def _executor_shut_down(exc: BaseException) -> bool:
+    """Whether ``exc`` is what an executor raises at a submission after its shutdown (concurrent.futures' words)."""
+    return isinstance(exc, RuntimeError) and "after shutdown" in str(exc)
