@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT))
 
 from lipsdf.service.core.bundle import read_bundle  # noqa: E402
 from lipsdf.service.core.query_activity import WAITING_MESSAGE  # noqa: E402
-from serve_process import peak_rss_mb, serve  # noqa: E402 - bench/ is the script's directory
+from serve_process import current_rss_mb, peak_rss_mb, serve  # noqa: E402 - bench/ is the script's directory
 
 NPY = {"content-type": "application/x-npy", "accept": "application/x-npz"}
 MODELS = ("m", "m2")
@@ -77,6 +77,10 @@ class Recorder:
         # requests started before this perf_counter time (the phase's ramp-up) count in status, not in latency
         self.measure_from = measure_from
         self.ramp_up_requests = 0
+        self.started = time.perf_counter()
+        self.ended: float | None = None
+        self.timeline: list[tuple[float, str, float]] = []  # (seconds into the phase at its end, kind, latency s)
+        self.rss: list[tuple[float, float]] = []  # (seconds into the phase, the serving processes' RSS in MB)
 
     async def send(self, client: httpx.AsyncClient, kind: str, method: str, path: str, *, due: float | None = None,
                    **kwargs):
@@ -85,14 +89,18 @@ class Recorder:
         started = time.perf_counter() if due is None else due
         response = await client.request(method, path, **kwargs)
         if started >= self.measure_from:
-            self.latency.setdefault(kind, []).append(time.perf_counter() - started)
+            now = time.perf_counter()
+            self.latency.setdefault(kind, []).append(now - started)
+            self.timeline.append((now - self.started, kind, now - started))
         else:
             self.ramp_up_requests += 1
         self.status[response.status_code] = self.status.get(response.status_code, 0) + 1
         return response
 
-    def rows(self) -> list[tuple[str, int, float, float, float]]:
-        return [(kind, len(values), *np.percentile(np.array(values) * 1e3, [50, 95, 99]))
+    def rows(self) -> list[tuple[str, int, float, float, float, float]]:
+        """(kind, requests, requests a second over the timed part of the phase, p50, p95, p99 ms) per kind."""
+        timed_s = max((self.ended or time.perf_counter()) - max(self.started, self.measure_from), 1e-9)
+        return [(kind, len(values), len(values) / timed_s, *np.percentile(np.array(values) * 1e3, [50, 95, 99]))
                 for kind, values in sorted(self.latency.items())]
 
 
@@ -202,7 +210,7 @@ async def offered_phase(url, world, scale, rng, seconds: float, rate: float) -> 
 
 
 async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str] | None = None,
-                    ramp_up_s: float = 0.0) -> Recorder:
+                    ramp_up_s: float = 0.0, server_pid: int | None = None) -> Recorder:
     """32 closed-loop clients for ``ramp_up_s + seconds``; they start one after another over the ramp-up (as
     locust spawns users), and the requests started during it are not timed: 32 clients starting at once
     measure their connections' set-up burst, not the server's steady state (bench/results/load.md, session 24)."""
@@ -231,7 +239,14 @@ async def mix_phase(url, world, scale, rng, seconds: float, fit: tuple[Path, str
                 stage = state["stage"] + (" (waiting for queries)" if state["message"] == WAITING_MESSAGE else "")
                 recorder.fit_stages[stage] = recorder.fit_stages.get(stage, 0) + 1
 
-    await asyncio.gather(*(client_loop(i) for i in range(MIX_CLIENTS)), *([fit_job()] if fit else []))
+    async def sample_rss():
+        while time.monotonic() < stop:
+            recorder.rss.append((time.perf_counter() - recorder.started, current_rss_mb(server_pid)))
+            await asyncio.sleep(0.5)
+
+    await asyncio.gather(*(client_loop(i) for i in range(MIX_CLIENTS)), *([fit_job()] if fit else []),
+                         *([sample_rss()] if server_pid else []))
+    recorder.ended = time.perf_counter()
     return recorder
 
 
@@ -247,6 +262,13 @@ def wait_for_fit(url: str, fit_job: tuple[str, float], timeout_s: float = 900.0)
         if time.monotonic() - submitted > timeout_s:
             return f"was still {state['state']} ({state['stage']}) {timeout_s:.0f} s after its submission"
         time.sleep(0.5)
+
+
+def run_phase(coroutine) -> Recorder:
+    """Run one phase; its recorder's end is when it returned (the requests a second count to it)."""
+    recorder = asyncio.run(coroutine)
+    recorder.ended = recorder.ended or time.perf_counter()
+    return recorder
 
 
 def run_configuration(label: str, settings: dict, args, world, scale) -> list[str]:
@@ -268,13 +290,13 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
         # loads the models and builds their certificates before timing
         for model in MODELS:
             httpx.post(f"{url}/v1/models/{model}/warm", params={"wait_s": 120}, timeout=130)
-        recorders = [asyncio.run(idle_phase(url, world, rng)),
-                     asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds, flooding=False)),
-                     asyncio.run(flood_phase(url, world, rng, args.flood_points, args.seconds)),
-                     asyncio.run(mix_phase(url, world, scale, rng, args.seconds, fit, args.ramp_up))]
+        recorders = [run_phase(idle_phase(url, world, rng)),
+                     run_phase(flood_phase(url, world, rng, args.flood_points, args.seconds, flooding=False)),
+                     run_phase(flood_phase(url, world, rng, args.flood_points, args.seconds)),
+                     run_phase(mix_phase(url, world, scale, rng, args.seconds, fit, args.ramp_up, server.pid))]
         phases = ["idle", "small load", "flood", "mix"]
         for rate in args.rates:
-            recorders.append(asyncio.run(offered_phase(url, world, scale, rng, args.seconds, rate)))
+            recorders.append(run_phase(offered_phase(url, world, scale, rng, args.seconds, rate)))
             phases.append(f"offered {rate:g}/s")
         rss = peak_rss_mb(server.pid)
         fit_outcome = wait_for_fit(url, recorders[3].fit_job) if fit else None
@@ -283,11 +305,11 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
     beside = recorders[2].latency.get("small value (beside the flood)", [np.nan])
     lines.append(f"### {label}")
     lines.append("")
-    lines.append("| phase | request kind | requests | p50 ms | p95 ms | p99 ms |")
-    lines.append("| --- | --- | --- | --- | --- | --- |")
+    lines.append("| phase | request kind | requests | requests/s | p50 ms | p95 ms | p99 ms |")
+    lines.append("| --- | --- | --- | --- | --- | --- | --- |")
     for phase, recorder in zip(phases, recorders):
-        for kind, count, p50, p95, p99 in recorder.rows():
-            lines.append(f"| {phase} | {kind} | {count} | {p50:.1f} | {p95:.1f} | {p99:.1f} |")
+        for kind, count, rate, p50, p95, p99 in recorder.rows():
+            lines.append(f"| {phase} | {kind} | {count} | {rate:.1f} | {p50:.1f} | {p95:.1f} | {p99:.1f} |")
     statuses = {}
     for recorder in recorders:
         for status, count in recorder.status.items():
@@ -306,7 +328,42 @@ def _run_phases(store: Path, label: str, settings: dict, args, world, scale) -> 
                      f"second: {', '.join(f'{stage} {count / 2:g} s' for stage, count in seen.items())}. "
                      f"It {fit_outcome}.")
     lines.append("")
+    MIX_RECORDS.append((label, recorders[3]))
     return lines
+
+
+MIX_RECORDS: list[tuple[str, Recorder]] = []  # every configuration's mix, for --plot
+
+
+def plot_mixes(path: Path, ramp_up_s: float) -> None:
+    """Per configuration: the mix's requests' latencies as they ended, by kind, and the server's RSS over time."""
+    import matplotlib  # noqa: PLC0415 - only for --plot
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    figure, axes = plt.subplots(len(MIX_RECORDS), 2, figsize=(13, 3.2 * len(MIX_RECORDS)), squeeze=False,
+                                gridspec_kw={"width_ratios": [3, 1]})
+    for (label, recorder), (latency_axis, rss_axis) in zip(MIX_RECORDS, axes):
+        kinds = sorted({kind for _, kind, _ in recorder.timeline})
+        for kind in kinds:
+            points = np.array([(t, latency) for t, k, latency in recorder.timeline if k == kind])
+            latency_axis.scatter(points[:, 0], points[:, 1] * 1e3, s=3, label=kind)
+        latency_axis.axhline(250, color="k", linestyle=":", linewidth=1)
+        latency_axis.axvline(ramp_up_s, color="grey", linestyle="--", linewidth=1)
+        latency_axis.set_yscale("log")
+        latency_axis.set_ylabel("latency ms")
+        latency_axis.set_title(f"{label}: the mix (dotted: 250 ms; dashed: end of the ramp-up)", fontsize=9)
+        latency_axis.legend(fontsize=6, markerscale=3, loc="upper left", ncol=2)
+        if recorder.rss:
+            samples = np.array(recorder.rss)
+            rss_axis.plot(samples[:, 0], samples[:, 1])
+        rss_axis.set_ylabel("server RSS MB")
+        rss_axis.set_ylim(bottom=0)
+    for axis in axes[-1]:
+        axis.set_xlabel("seconds into the mix")
+    figure.tight_layout()
+    figure.savefig(path, dpi=90)
 
 
 def parse_configuration(text: str) -> tuple[str, dict]:
@@ -328,6 +385,7 @@ def main(argv=None) -> int:
                         help="seconds over which the mix's clients start, before its --seconds; not timed")
     parser.add_argument("--fit-mesh", type=Path, help="a mesh fitted by a job submitted as the mix starts")
     parser.add_argument("--fit-preset", default="fast")
+    parser.add_argument("--plot", type=Path, help="a PNG of every configuration's mix: latencies over time, RSS")
     parser.add_argument("--rates", type=float, nargs="*", default=[],
                         help="after the mix, the same requests arriving open loop at each of these rates a second")
     args = parser.parse_args(argv)
@@ -347,6 +405,8 @@ def main(argv=None) -> int:
             label = f"{name}, round {round_index + 1}" if args.rounds > 1 else name
             lines += run_configuration(label, settings, args, world, bundle.scale)
     text = "\n".join(lines) + "\n"
+    if args.plot:
+        plot_mixes(args.plot, args.ramp_up)
     print(text)
     if args.output:
         args.output.write_text(text)

@@ -94,3 +94,13 @@ def peak_rss_mb(pid: int) -> float:
             if line.startswith("VmHWM:"):
                 total += int(line.split()[1]) / 1024
     return total
+
+
+def current_rss_mb(pid: int) -> float:
+    """Resident memory now (VmRSS) of ``lipsdf serve``, summed over its serving processes, MB."""
+    total = 0.0
+    for serving in serving_pids(pid):
+        for line in Path(f"/proc/{serving}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                total += int(line.split()[1]) / 1024
+    return total
