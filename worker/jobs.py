@@ -235,7 +235,6 @@ class JobWorker:
         started = time.perf_counter()
         attempt.on_update("loading", 0.0, 0.0, f"reading {job.file_name}")
         waited_before = self.pacer.waited_s if self.pacer is not None else 0.0
-        attempt.pause_point()
         from lipsdf.service.core.mesh_input import MeshError, load_mesh_bytes  # noqa: PLC0415 - the fitting stack
         from lipsdf.worker.detail import SolverError  # noqa: PLC0415
         from lipsdf.worker.export import ExportError  # noqa: PLC0415
@@ -245,6 +244,9 @@ class JobWorker:
         try:
             config = config_from_options(job.options)
             attempt.details["device"] = resolve_device(config.device).type
+            if attempt.details["device"] != "cpu":  # a GPU fit leaves the server's cores alone: it need not wait
+                attempt.pacer = None
+            attempt.pause_point()
             mesh = load_mesh_bytes(self.files.upload_path(job.mesh_file).read_bytes(), job.file_name)
             result = fit_mesh(mesh, staging / job.model_id, config, name=job.model_id,
                               reporter=Reporter(attempt.on_update, attempt.should_stop, attempt.pause_point),
@@ -253,7 +255,7 @@ class JobWorker:
             # The summary's timings include writing the bundle, which the manifest cannot.
             details = {"device": fit["device"], "threads": fit["threads"],
                        "timings_s": result.summary.get("timings_s", fit["timings_s"]), "worker_id": lease.worker_id}
-            if self.pacer is not None:  # the process's total: exact with one slot, an upper bound with several
+            if attempt.pacer is not None:  # the process's total: exact with one slot, an upper bound with several
                 details["waited_for_queries_s"] = round(self.pacer.waited_s - waited_before, 3)
             if not self.queue.begin_install(lease):
                 return "finished but is no longer ours (cancelled or requeued): bundle discarded"
