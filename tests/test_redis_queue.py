@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -220,3 +221,50 @@ def test_a_killed_worker_s_job_is_requeued_and_a_running_job_can_be_cancelled(sh
     final = job(client, job_id)
     assert final["state"] == "cancelled" and final["attempts"] == 2, final
     assert not (store / "phoenix").exists()
+
+
+def _start_redis(port: int, directory: Path) -> subprocess.Popen:
+    """redis-server with its append-only file fsynced at every write, as docs/jobs.md asks of a production one."""
+    import redis  # noqa: PLC0415
+
+    server = subprocess.Popen([_redis_server_executable(), "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+                               "--appendonly", "yes", "--appendfsync", "always", "--dir", str(directory)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def answers():
+        try:
+            return redis.Redis.from_url(f"redis://127.0.0.1:{port}").ping()
+        except redis.ConnectionError:
+            return False
+
+    wait_for(answers, 10, interval=0.05, what="redis-server to answer")
+    return server
+
+
+def test_a_running_job_survives_a_redis_restart_and_runs_once(tmp_path, mesh, monkeypatch):
+    """Redis stopped and started again while a fit trains: the job completes in its first attempt, claimed once."""
+    port, data = _free_port(), tmp_path / "redis"
+    data.mkdir()
+    url = f"redis://127.0.0.1:{port}/0"
+    monkeypatch.setenv("LIPSDF_QUEUE_URL", url)
+    store = tmp_path / "store"
+    server = _start_redis(port, data)
+    try:
+        settings = Settings(store=store, query_threads=1, workers=0)
+        with running_server(create_app(settings)) as api, httpx.Client(base_url=api, timeout=30) as client:
+            job_id = submit(client, mesh, {**TINY_OPTIONS, "epochs": 150}, model_id="survivor").json()["id"]
+            log = tmp_path / "worker.log"
+            with worker_process(store, log, lease_s=10.0, worker_id="steady"):
+                wait_for(lambda: job(client, job_id)["stage"] == "training", 60, interval=0.05, what="training")
+                server.terminate()  # SIGTERM: Redis finishes its append-only file and exits
+                server.wait(timeout=10)
+                time.sleep(2.0)  # the worker's heartbeats and progress reports fail meanwhile
+                server = _start_redis(port, data)
+                final = _final(client, job_id, timeout=180)
+            assert final["state"] == "succeeded" and final["attempts"] == 1, final
+            assert re.findall(r"job (\w+) claimed", log.read_text()) == [job_id], "claimed once"
+            assert [claim["job_id"] for claim in open_queue(store, url).claims()] == [job_id]
+            assert client.post("/v1/models/survivor/value", json={"points": [[0, 0, 0]]}).status_code == 200
+    finally:
+        server.terminate()
+        server.wait(timeout=10)

@@ -6,6 +6,7 @@ import contextlib
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -143,3 +144,57 @@ def test_a_server_killed_mid_upload_leaves_the_old_model_whole(tmp_path):
                            headers=AUTH).json()["distance"]
         np.testing.assert_allclose(value, [-0.5], atol=1e-6)  # the old model (scale 1), whole
     assert sorted(p.name for p in store.iterdir()) == ["sphere"]
+
+
+def test_a_server_killed_mid_deletion_leaves_no_partial_model(tmp_path):
+    """kill -9 while a model's directory is being removed: after a restart it is gone whole, the others answer."""
+    store = tmp_path / "store"
+    make_sphere_bundle(store / "doomed", name="doomed")
+    make_sphere_bundle(store / "kept", name="kept")
+    # files the deletion must remove one by one: long enough to stop the server in the middle of it
+    ballast = store / "doomed" / "ballast"
+    ballast.mkdir()
+    for index in range(20_000):
+        (ballast / str(index)).touch()
+    process, url = start_serve(store, tmp_path / "first.log")
+    try:
+        def delete():
+            with contextlib.suppress(httpx.TransportError):  # the server dies before it answers
+                httpx.delete(f"{url}/v1/models/doomed", headers=AUTH, timeout=30)
+
+        threading.Thread(target=delete, daemon=True).start()
+        retired = wait_for_path(store, ".doomed.deleted-*", timeout=20)
+        deadline = time.monotonic() + 20
+        while remaining(retired / "ballast") == 20_000 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        os.kill(process.pid, 9)  # renamed aside, some of its files removed
+        process.wait(timeout=20)
+        assert 0 < remaining(retired / "ballast") < 20_000, "killed in the middle of the removal"
+    finally:
+        process.kill()
+        process.wait(timeout=20)
+    with serve_process(store, tmp_path / "second.log") as restarted:
+        assert httpx.get(f"{restarted}/readyz", headers=AUTH).json() == {"status": "ready", "problems": {}}
+        assert [m["id"] for m in httpx.get(f"{restarted}/v1/models", headers=AUTH).json()["models"]] == ["kept"]
+        assert httpx.get(f"{restarted}/v1/models/doomed", headers=AUTH).status_code == 404
+        value = httpx.post(f"{restarted}/v1/models/kept/value", json={"points": [[0.0, 0.0, 0.0]]},
+                           headers=AUTH).json()["distance"]
+        np.testing.assert_allclose(value, [-0.5], atol=1e-6)
+    assert sorted(p.name for p in store.iterdir()) == ["kept"], "the retired directory is removed at reopening"
+
+
+def wait_for_path(directory: Path, pattern: str, timeout: float) -> Path:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = next(directory.glob(pattern), None)
+        if found is not None:
+            return found
+        time.sleep(0.0005)
+    raise AssertionError(f"nothing matched {pattern} in {directory} within {timeout} s")
+
+
+def remaining(directory: Path) -> int:
+    try:
+        return sum(1 for _ in os.scandir(directory))
+    except FileNotFoundError:
+        return 0
