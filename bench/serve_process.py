@@ -86,21 +86,21 @@ def serving_pids(pid: int) -> list[int]:
     return [pid, *children]
 
 
-def peak_rss_mb(pid: int) -> float:
-    """Peak resident memory so far (VmHWM) of ``lipsdf serve``, summed over its serving processes, MB."""
+def _summed_status_mb(pid: int, field: str) -> float:
+    """A memory line of /proc/PID/status (``VmHWM``, ``VmRSS``) of ``lipsdf serve``, summed over its serving processes, MB."""
     total = 0.0
     for serving in serving_pids(pid):
         for line in Path(f"/proc/{serving}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+            if line.startswith(f"{field}:"):
                 total += int(line.split()[1]) / 1024
     return total
+
+
+def peak_rss_mb(pid: int) -> float:
+    """Peak resident memory so far (VmHWM) of ``lipsdf serve``, summed over its serving processes, MB."""
+    return _summed_status_mb(pid, "VmHWM")
 
 
 def current_rss_mb(pid: int) -> float:
     """Resident memory now (VmRSS) of ``lipsdf serve``, summed over its serving processes, MB."""
-    total = 0.0
-    for serving in serving_pids(pid):
-        for line in Path(f"/proc/{serving}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                total += int(line.split()[1]) / 1024
-    return total
+    return _summed_status_mb(pid, "VmRSS")

@@ -145,7 +145,8 @@ class Settings(BaseSettings):
     fits_yield_to_queries: bool = Field(True, description="A fit on the service's host stops at its next pause "
                                                           "point while a server process there has a query in "
                                                           "flight, and goes on after 50 ms without one "
-                                                          "(docs/deploy.md, \"Fits beside queries\").")
+                                                          "(docs/jobs.md, \"Fits wait while their host's server "
+                                                          "answers queries\").")
     fit_min_share: float = Field(0.1, ge=0.0, le=1.0, description="Share of the time a fit waiting for queries is "
                                                                    "owed, run in 2 s slices whatever the queries do "
                                                                    "(0: it waits as long as they last).")
