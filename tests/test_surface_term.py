@@ -91,3 +91,19 @@ def test_the_slope_term_steepens_f_at_the_surface():
                                  device=torch.device("cpu"), surface=surface, surface_normals=normals)
         slope[weight] = np.linalg.norm(evaluate_network(model, check)[1], axis=1).mean()
     assert slope[3.0] > slope[0.0] + 0.03, slope
+
+
+def test_pause_points_are_called_every_step_and_change_nothing():
+    # a fit that waits at its pause points (a job beside a busy server) must train the very same network
+    mesh = procedural_mesh("torus")
+    rng = np.random.default_rng(0)
+    config = TINY.replace(epochs=2)
+    points = draw_training_points(mesh.trimesh, config.samples, rng, noise=config.surface_noise)
+    labels = np.where(winding_inside(mesh.trimesh, points), -1.0, 1.0).astype(np.float32)
+    calls = []
+    plain, history = train_network(points.astype(np.float32), labels, config, device=torch.device("cpu"))
+    paused, _ = train_network(points.astype(np.float32), labels, config, device=torch.device("cpu"),
+                              pause_point=lambda: calls.append(1))
+    assert len(calls) == history.steps > 0
+    for a, b in zip(plain.state_dict().values(), paused.state_dict().values()):
+        assert torch.equal(a, b)
