@@ -8,7 +8,7 @@ import torch
 
 from lipsdf.service.core.bundle import read_bundle
 from lipsdf.service.core.detail import DetailField
-from lipsdf.service.core.engine import SdfModel
+from lipsdf.service.core.engine import EngineConfig, SdfModel
 from lipsdf.worker.fit import fit_mesh
 from lipsdf.worker.quality import mesh_distance
 
@@ -80,3 +80,25 @@ def test_rays_towards_the_box_hit_it_from_outside(fitted):
     beyond = hit & (t > lengths + 0.01 * mesh.scale)
     assert beyond.mean() < 0.05 and (model.value(targets[beyond]) > 0.0).all()
     assert np.abs(model.value(points[hit])).max() < 1e-3 * mesh.scale
+
+
+def test_the_far_field_shortcut_changes_no_answer_of_the_fitted_box(fitted):
+    mesh, result, model = fitted
+    reference = SdfModel(read_bundle(result.bundle.path), model._executor, EngineConfig(far_field_shortcut=False))
+    model.warm(timeout=None)
+    reference.warm(timeout=None)
+    rng = np.random.default_rng(5)
+    normalised = rng.uniform(-1.3, 1.3, size=(20_000, 3))
+    points = mesh.center + mesh.scale * normalised
+    np.testing.assert_array_equal(model.value(points), reference.value(points))
+    for got, expected in zip(model.gradient(points), reference.gradient(points)):
+        np.testing.assert_array_equal(got, expected)
+    spheres = np.column_stack([points, rng.uniform(0.0, 0.2, len(points)) * mesh.scale])
+    for got, expected in zip(model.clearance(spheres), reference.clearance(spheres)):
+        np.testing.assert_array_equal(got, expected)
+    far_field = model._far_field_for_queries()
+    distance, _ = far_field.distance(normalised, gradient=False)
+    sign = model._shortcut_for_queries(far_field).settle(normalised, distance)
+    assert np.mean(sign != 0) > 0.2  # a substantial share answered without the network
+    settled = sign != 0
+    assert np.array_equal(sign[settled], np.where(mesh.trimesh.contains(normalised[settled]), -1, 1).astype(np.int8))

@@ -34,6 +34,7 @@ from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
 from .load_limits import DeadlineExceeded, check_deadline, no_deadline, time_left
 from .far_field import FAR_FIELDS, FarField
+from .far_field_shortcut import FarFieldShortcut
 from .nearest_point_search import CLOSEST_POINT_SEARCHES, CrossedLeafIndex, project_from_cover
 from .detail import GridLookup
 from .multilevel import MultilevelDetail
@@ -256,6 +257,12 @@ class EngineConfig:
       network far from the surface, once the model's far field is built
       (started by the first such query, or :meth:`warm`; not waited for:
       F until then); ``"network"``: F itself (the reference).
+    far_field_shortcut : bool
+      With the far field on, store the network's values at the far field's
+      grid corners away from the detail support (:mod:`.far_field_shortcut`,
+      built after the far field, up to 8.6 MB a model) and answer value,
+      gradient and clearance without the network at points where they prove
+      that the far field's distance wins: the same answers, bit for bit.
     """
 
     onnx_threads: int = 1
@@ -271,6 +278,7 @@ class EngineConfig:
     projection_steps: str = "secant"
     closest_point_search: str = "nearest"
     far_field: str = "cover"
+    far_field_shortcut: bool = True
 
 
 def chunk_bounds(n: int, rows: int, parallel: int = 1) -> list[tuple[int, int]]:
@@ -363,6 +371,8 @@ class SdfModel:
         self._cover = BackgroundBuild("zero_set_cover", self._build_cover, ZeroSetCover.describe)
         self._far_bound = BackgroundBuild("far_field_bound", self._build_far_field_bound, FarFieldBound.describe)
         self._far_field = BackgroundBuild("far_field", self._build_far_field, FarField.describe)
+        self._use_shortcut = self._tight_far_field and bool(config.far_field_shortcut)
+        self._shortcut = BackgroundBuild("far_field_shortcut", self._build_shortcut, FarFieldShortcut.describe)
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -585,9 +595,7 @@ class SdfModel:
         far_field = self._far_field_for_queries()
 
         def run(chunk):
-            x = self._to_normalised(chunk)
-            value = self.field(x)
-            return ((value if far_field is None else far_field.tighten(x, value)) * self.scale,)
+            return (self._far_field_answer(self._to_normalised(chunk), far_field) * self.scale,)
 
         return self._map_chunks(run, points, locality=points)[0]
 
@@ -610,10 +618,7 @@ class SdfModel:
         far_field = self._far_field_for_queries()
 
         def run(chunk):
-            x = self._to_normalised(chunk)
-            value, grad = self.field(x, gradient=True)
-            if far_field is not None:
-                value, grad = far_field.tighten(x, value, grad)
+            value, grad = self._far_field_answer(self._to_normalised(chunk), far_field, gradient=True)
             return value * self.scale, grad
 
         return self._map_chunks(run, points, locality=points)
@@ -821,6 +826,7 @@ class SdfModel:
         """
         builds = ([self._cover] if self._use_cover else []) + [self._far_bound]
         builds += [self._far_field] if self._tight_far_field else []
+        builds += [self._shortcut] if self._use_shortcut else []
         for build in builds:
             build.start()
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -836,7 +842,9 @@ class SdfModel:
         """
         cover = self._cover.describe() if self._use_cover else {"state": "disabled"}
         far_field = self._far_field.describe() if self._tight_far_field else {"state": "disabled"}
-        return {"zero_set_cover": cover, "far_field_bound": self._far_bound.describe(), "far_field": far_field}
+        shortcut = self._shortcut.describe() if self._use_shortcut else {"state": "disabled"}
+        return {"zero_set_cover": cover, "far_field_bound": self._far_bound.describe(), "far_field": far_field,
+                "far_field_shortcut": shortcut}
 
     @property
     def domain_box(self) -> tuple[np.ndarray, np.ndarray]:
@@ -867,6 +875,50 @@ class SdfModel:
         if not self._tight_far_field:
             return None
         return self._far_field.get(wait=False)
+
+    def _build_shortcut(self) -> FarFieldShortcut:
+        with no_deadline():
+            return FarFieldShortcut(self._far_field.get(wait=True), self.detail.support_distance_lower_bound,
+                                    self._network_values)
+
+    def _shortcut_for_queries(self, far_field: FarField | None) -> FarFieldShortcut | None:
+        """The far-field shortcut once built, for queries that have the far field; None until then (not waited for)."""
+        if far_field is None or not self._use_shortcut:
+            return None
+        return self._shortcut.get(wait=False)
+
+    def _far_field_answer(self, x: np.ndarray, far_field: FarField | None, gradient: bool = False):
+        """G (and grad G) at normalised points: F raised by the far field, without the network where the shortcut settles.
+
+        Parameters
+        ----------
+        x : (m, 3) float
+        far_field : FarField or None
+          None: F itself.
+        gradient : bool
+
+        Returns
+        -------
+        value : (m,) float64
+          Normalised units, negative inside.
+        gradient : (m, 3) float64
+          Only with ``gradient``.
+        """
+        if far_field is None:
+            return self.field(x, gradient=gradient)
+        distance, slope = far_field.distance(x, gradient)
+        shortcut = self._shortcut_for_queries(far_field)
+        sign = shortcut.settle(x, distance) if shortcut is not None else np.zeros(len(x), dtype=np.int8)
+        rest = np.flatnonzero(sign == 0)
+        value = sign * distance
+        found = (distance[rest], None if slope is None else slope[rest])
+        if not gradient:
+            value[rest] = far_field.tighten(x[rest], self.field(x[rest]), found=found)
+            return value
+        grad = sign[:, None] * slope
+        rest_value, rest_gradient = self.field(x[rest], gradient=True)
+        value[rest], grad[rest] = far_field.tighten(x[rest], rest_value, rest_gradient, found=found)
+        return value, grad
 
     def _build_far_field_bound(self) -> FarFieldBound:
         with no_deadline():
@@ -1011,13 +1063,28 @@ class SdfModel:
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
             radius = chunk[:, 3] / self.scale
-            value, network = self._field_parts(c)
-            free = self._certify_free(c, radius, value, network, cover)
-            if far_field is not None:
-                found = far_field.distance(c, gradient=False)
+            if far_field is None:
+                value, network = self._field_parts(c)
+                return value * self.scale - chunk[:, 3], self._certify_free(c, radius, value, network, cover)
+            distance, _ = far_field.distance(c, gradient=False)
+            shortcut = self._shortcut_for_queries(far_field)
+            sign = shortcut.settle(c, distance) if shortcut is not None else np.zeros(len(c), dtype=np.int8)
+            value = sign * distance
+            free = np.zeros(len(c), dtype=bool)
+            settled = np.flatnonzero(sign != 0)
+            if settled.size:
+                # |F| < D there, and F's own proofs prove balls within |F|: the far field's proof and the
+                # cover's are the ones that can succeed
+                free[settled] = (sign[settled] > 0) & (distance[settled] > radius[settled])
+                unproven = settled[~free[settled]]
+                free[unproven] = self._certify_by_cover(c[unproven], radius[unproven], cover)[0]
+            rest = np.flatnonzero(sign == 0)
+            if rest.size:
+                rest_value, network = self._field_parts(c[rest])
+                free[rest] = self._certify_free(c[rest], radius[rest], rest_value, network, cover)
                 # the closed ball misses every box that may hold a zero: F keeps the sign of its centre there
-                free |= (value > 0.0) & (found[0] > radius)
-                value = far_field.tighten(c, value, found=found)
+                free[rest] |= (rest_value > 0.0) & (distance[rest] > radius[rest])
+                value[rest] = far_field.tighten(c[rest], rest_value, found=(distance[rest], None))
             return value * self.scale - chunk[:, 3], free
 
         return self._map_chunks(run, spheres, locality=spheres[:, :3])
@@ -1193,9 +1260,16 @@ class SdfModel:
         # the cover last, for the spheres F's own proof left (where F underestimates the distance): looking
         # every sphere up first cost more than the proofs it spared (bench/results/query.md, session 13)
         rest = np.flatnonzero(~free)
-        if cover is not None and rest.size:
-            leaves = cover.locate(c[rest])
-            settled = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius[rest])
-            free[rest[settled]] = True
-            margin[rest[settled]] = leaves.bound[settled] - radius[rest[settled]]
+        free[rest], margin[rest] = self._certify_by_cover(c[rest], radius[rest], cover)
         return (free, margin) if with_margin else free
+
+    @staticmethod
+    def _certify_by_cover(c: np.ndarray, radius: np.ndarray, cover: ZeroSetCover | None):
+        """(free, margin) of spheres from the cover alone: the centre in a positive free leaf whose bound exceeds the radius."""
+        free = np.zeros(len(c), dtype=bool)
+        margin = np.zeros(len(c))
+        if cover is not None and len(c):
+            leaves = cover.locate(c)
+            free = leaves.free & (leaves.sign > 0.0) & (leaves.bound > radius)
+            margin[free] = leaves.bound[free] - radius[free]
+        return free, margin

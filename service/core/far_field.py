@@ -237,6 +237,23 @@ class FarField:
     def nbytes(self) -> int:
         return int(self._corners.nbytes)
 
+    @property
+    def grid_lo(self) -> np.ndarray:
+        """(3,) float64: the grid's lower corner, normalised."""
+        return self._lo.copy()
+
+    @property
+    def grid_cell(self) -> float:
+        """Side of a grid cell, normalised."""
+        return self._cell
+
+    @property
+    def corner_distances(self) -> np.ndarray:
+        """(nx + 1, ny + 1, nz + 1) float32: D at the grid's corners (read-only view)."""
+        view = self._corners.view()
+        view.flags.writeable = False
+        return view
+
     def describe(self) -> dict:
         """Grid corners, unproven outer cells, bytes and build seconds, for reports."""
         return {"corners": int(self._corners.size), "cell": self._cell,
