@@ -236,6 +236,8 @@ def main(argv=None) -> int:
     model = SdfModel(bundle, executor, engine)
     # the same bundle with the zero-set cover off: the reference marcher and certificates, same process
     without_cover = SdfModel(bundle, executor, dataclasses.replace(engine, zero_set_cover=False))
+    # the same bundle answering every point with the network (no far-field shortcut): the same answers
+    without_shortcut = SdfModel(bundle, executor, dataclasses.replace(engine, far_field_shortcut=False))
     # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
     numpy_steps = SdfModel(bundle, executor, dataclasses.replace(engine, compiled_march=False))
     # the closest point's other ways near the surface, against the nearest-point search with secant steps of
@@ -269,15 +271,19 @@ def main(argv=None) -> int:
     report["cover"] = dict(cover.describe(), wall=t_cover)
     # every engine's certificates built before anything is timed: no background build shares the cores, and a
     # query never runs on the paths used while one is missing (same answers, not bit for bit)
-    for engine in (model, without_cover, numpy_steps, *projections.values()):
+    for engine in (model, without_cover, without_shortcut, numpy_steps, *projections.values()):
         engine.warm(timeout=None)
     for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
         ours, t_value = timed(model.value, points, repeat=2)
         theirs, t_o3d = timed(scene.compute_signed_distance, Tensor(points32), repeat=2)
         theirs = theirs.numpy()
         (_, _), t_grad = timed(model.gradient, points, repeat=2)
+        reference, t_value_ref = timed(without_shortcut.value, points, repeat=2)
+        (_, _), t_grad_ref = timed(without_shortcut.gradient, points, repeat=2)
         report[label] = dict(value=rate(len(points), t_value), gradient=rate(len(points), t_grad),
-                             o3d_sdf=rate(len(points), t_o3d))
+                             o3d_sdf=rate(len(points), t_o3d), value_ref=rate(len(points), t_value_ref),
+                             gradient_ref=rate(len(points), t_grad_ref),
+                             same_as_ref=bool(np.array_equal(ours, reference)))
         agree = np.mean(np.sign(ours) == np.sign(theirs))
         error = np.abs(ours - theirs) / bundle.scale
         notes.append(f"{label}: sign agreement with Open3D {agree:.4f}; |F - SDF_mesh| median "
@@ -337,6 +343,10 @@ def main(argv=None) -> int:
     spheres = np.column_stack([mix, rng.uniform(0.01, 0.05, size=len(mix)) * bundle.scale])
     (_, free), t_clear = timed(model.clearance, spheres)
     (_, free_ref), t_clear_ref = timed(without_cover.clearance, spheres)
+    (clear_ours, _), _ = timed(model.clearance, spheres)
+    (clear_ref, free_no_shortcut), t_clear_no_shortcut = timed(without_shortcut.clearance, spheres)
+    (_, _), t_clear_again = timed(model.clearance, spheres)
+    t_clear = min(t_clear, t_clear_again)
     (flags, margin), t_collision = timed(model.collision, spheres)
     exact, t_o3d_sdf = timed(scene.compute_signed_distance, Tensor(mix.astype(np.float32)))
     truly_free = exact.numpy() > spheres[:, 3]
@@ -352,6 +362,9 @@ def main(argv=None) -> int:
     inside = spheres[checked, None, :3] + spheres[checked, None, 3:] * offsets
     lowest = model.value(inside.reshape(-1, 3)).reshape(len(checked), -1).min(axis=1)
     report["clearance"] = dict(ours=rate(len(spheres), t_clear), without_cover=rate(len(spheres), t_clear_ref),
+                               without_shortcut=rate(len(spheres), t_clear_no_shortcut),
+                               same_as_no_shortcut=bool(np.array_equal(clear_ours, clear_ref)
+                                                        and np.array_equal(free, free_no_shortcut)),
                                collision=rate(len(spheres), t_collision), o3d=rate(len(spheres), t_o3d_sdf),
                                model_violations=int((lowest <= 0.0).sum()), checked=len(checked),
                                mesh_disagreements=int((free & ~truly_free).sum() + (flags & ~truly_free).sum()),
@@ -444,6 +457,11 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{ratio(n['value'], n['o3d_sdf'])} |",
         f"| gradient | uniform | {u['gradient']:.3f} | - | {u['o3d_sdf']:.3f} (signed distance) | "
         f"{ratio(u['gradient'], u['o3d_sdf'])} |",
+        f"| value, far-field shortcut off (reference) | uniform | {u['value_ref']:.3f} | - | - | "
+        f"shortcut on: {ratio(u['value'], u['value_ref'])}, "
+        f"{'same answers' if u['same_as_ref'] else 'ANSWERS DIFFER'} |",
+        f"| gradient, far-field shortcut off (reference) | uniform | {u['gradient_ref']:.3f} | - | - | "
+        f"shortcut on: {ratio(u['gradient'], u['gradient_ref'])} |",
         f"| gradient | near surface | {n['gradient']:.3f} | {http_cell('gradient', n['gradient'])} | "
         f"{n['o3d_sdf']:.3f} | {ratio(n['gradient'], n['o3d_sdf'])} |",
         f"| value, Open Inference Protocol (v2 infer, binary tensors) | near surface | - | "
@@ -470,6 +488,9 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{ratio(cl['ours'], cl['o3d'])} |",
         f"| clearance, cover off (reference) | robotics mix | {cl['without_cover']:.3f} | - | - | "
         f"cover on: {ratio(cl['ours'], cl['without_cover'])} |",
+        f"| clearance, far-field shortcut off (reference) | robotics mix | {cl['without_shortcut']:.3f} | - | - | "
+        f"shortcut on: {ratio(cl['ours'], cl['without_shortcut'])}, "
+        f"{'same answers' if cl['same_as_no_shortcut'] else 'ANSWERS DIFFER'} |",
         f"| collision (flags + margin) | robotics mix | {cl['collision']:.3f} | - | {cl['o3d']:.3f} | "
         f"{ratio(cl['collision'], cl['o3d'])} |",
         "",

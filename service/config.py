@@ -78,6 +78,12 @@ class Settings(BaseSettings):
                              "larger ('cover': a much tighter lower bound on the distance far from the surface; "
                              "the first such query of a loaded model waits for its certificates), or with F "
                              "itself ('network').")
+    far_field_shortcut: bool = Field(
+        True, description="With the far field on, keep the network's values at the far field's grid corners "
+                          "away from the detail support (up to 8.6 MB a loaded model) and answer value, "
+                          "gradient and clearance without the network where they prove the far field's "
+                          "distance is the answer: the same answers, 1.3-2x faster on points away from "
+                          "the surface.")
     query_scheduling: Literal["small_first", "fifo"] = Field(
         "small_first", description="Order of the chunks waiting on the thread pool: small requests' first, "
                                    "sharing the threads with large ones (small_request_points, "

@@ -7,7 +7,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 
+from lipsdf.service.api.app import create_app
+from lipsdf.service.config import Settings
 from lipsdf.service.core.engine import EngineConfig, SdfModel
 from tests.service_fixtures import SPHERE_RADIUS, make_sphere_bundle
 
@@ -123,3 +126,23 @@ def test_the_built_shortcut_reports_its_corners_and_bytes(models):
     assert state["state"] == "ready"
     assert 0 < state["stored_corners"] < state["corners"]
     assert state["bytes"] == 4 * state["corners"]
+
+
+def test_the_server_builds_the_shortcut_unless_configured_not_to(tmp_path):
+    store = tmp_path / "store"
+    centers, weights = detail_on_the_sphere(100, seed=8)
+    make_sphere_bundle(store / "slow", name="slow", center=CENTER, scale=SCALE, centers=centers, weights=weights,
+                       sigma=SIGMA, kernel="wendland-c2", network_slope=SLOPE)
+    points = box_points(400, 1.0, seed=9)
+    answers, states = {}, {}
+    for shortcut in (True, False):
+        settings = Settings(store=store, far_field_shortcut=shortcut, workers=0)
+        with TestClient(create_app(settings)) as api:
+            warm = api.post("/v1/models/slow/warm", params={"wait_s": 60}).json()
+            assert warm["ready"]
+            states[shortcut] = warm["certificates"]["far_field_shortcut"]["state"]
+            response = api.post("/v1/models/slow/value", json={"points": points.tolist()})
+            assert response.status_code == 200
+            answers[shortcut] = np.array(response.json()["distance"])
+    assert states == {True: "ready", False: "disabled"}
+    np.testing.assert_array_equal(answers[True], answers[False])

@@ -52,6 +52,7 @@ def engine_config(settings: Settings) -> EngineConfig:
     return EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
                         march_chunk_points=settings.march_chunk_points,
                         closest_point_search=settings.closest_point_search, far_field=settings.far_field,
+                        far_field_shortcut=settings.far_field_shortcut,
                         detail_index=settings.detail_index, chunks_per_request=settings.chunks_per_request,
                         parallel_chunks=settings.query_threads)
 
