@@ -1,5 +1,6 @@
 """The bundle format: round trips, and refusal of bad or tampered bundles."""
 
+import hashlib
 import io
 import json
 import zipfile
@@ -48,7 +49,7 @@ def test_round_trip(bundle_dir):
     assert bundle.scale == 2.5 and np.allclose(bundle.center, [1, 2, 3])
     assert bundle.centers.shape == (50, 3) and bundle.centers.dtype == np.float32
     assert bundle.weights.shape == (50,) and bundle.weights.dtype == np.float32
-    assert bundle.manifest["format_version"] == FORMAT_VERSION == 3
+    assert bundle.manifest["format_version"] == FORMAT_VERSION == 4
     assert bundle.manifest["detail"]["encoding"] == "float32"
     assert bundle.manifest["detail"]["count"] == 50
     assert [(level.sigma, level.kernel, level.count) for level in bundle.levels] == [(0.1, "quadratic", 50)]
@@ -190,7 +191,22 @@ def _two_levels(rng):
     return centers, weights, manifest
 
 
-def test_quantised_bundles_store_8_bytes_a_centre_and_decode_to_what_was_bounded(tmp_path):
+def _level_rows(centers, weights, counts):
+    """Each level's (centre, weight) rows in a canonical order: a level is a set, stored in Morton order."""
+    rows, start = [], 0
+    for count in counts:
+        block = np.column_stack([centers[start:start + count], weights[start:start + count]]).astype(np.float64)
+        rows.append(block[np.lexsort(block.T[::-1])])
+        start += count
+    return rows
+
+
+def _same_field(bundle, centers, weights, counts) -> bool:
+    return all(np.array_equal(a, b) for a, b in zip(_level_rows(bundle.centers, bundle.weights, counts),
+                                                    _level_rows(centers, weights, counts)))
+
+
+def test_quantised_bundles_pack_their_centres_and_decode_to_what_was_bounded(tmp_path):
     rng = np.random.default_rng(1)
     centers, weights, manifest = _two_levels(rng)
     snapped = quantise_centers(centers)
@@ -205,15 +221,74 @@ def test_quantised_bundles_store_8_bytes_a_centre_and_decode_to_what_was_bounded
     bundle = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded, encoding="quantised-16")
     assert bundle.manifest["detail"]["encoding"] == "quantised-16"
     again = read_bundle(tmp_path / "q")
-    assert np.array_equal(again.centers, snapped) and np.array_equal(again.weights, rounded)
+    assert _same_field(again, snapped, rounded, [40, 300])
     assert again.centers.dtype == np.float32 and again.weights.dtype == np.float32
-    many = quantise_centers(rng.uniform(-1, 1, size=(20000, 3)))
-    many_weights = quantise_weights(rng.normal(size=20000) * 0.003, [20000])
-    quantised_bytes = len(encode_detail(many, many_weights, "quantised-16"))
-    assert quantised_bytes < 8 * 20000 + 2000 and quantised_bytes < 0.51 * len(encode_detail(many, many_weights))
+    # centres on a surface (as a fit's are) pack to well under the 8 bytes of plain 16-bit arrays
+    directions = rng.normal(size=(50_000, 3))
+    on_sphere = quantise_centers(0.8 * directions / np.linalg.norm(directions, axis=1, keepdims=True))
+    sphere_weights = quantise_weights(rng.normal(size=50_000) * 0.003, [50_000])
+    packed_bytes = len(encode_detail(on_sphere, sphere_weights, "quantised-16"))
+    assert packed_bytes < 5.5 * 50_000 and packed_bytes < 0.35 * len(encode_detail(on_sphere, sphere_weights))
     # zip round trip keeps the encoding
     files = bundle_from_zip(bundle_to_zip(tmp_path / "q"))
-    assert np.array_equal(write_bundle_files(tmp_path / "copy", files).weights, rounded)
+    assert _same_field(write_bundle_files(tmp_path / "copy", files), snapped, rounded, [40, 300])
+
+
+def _with_detail(stored_manifest: dict, data: bytes, version: int | None = None) -> dict:
+    """Bundle files of ``data`` as detail.npz under a copy of ``stored_manifest`` (checksum matching)."""
+    manifest = json.loads(json.dumps(stored_manifest))
+    manifest["detail"]["sha256"] = hashlib.sha256(data).hexdigest()
+    if version is not None:
+        manifest["format_version"] = version
+    return {"manifest.json": json.dumps(manifest).encode(), "network.onnx": sphere_network(), "detail.npz": data}
+
+
+def test_format_3_quantised_bundles_with_plain_arrays_still_load(tmp_path):
+    rng = np.random.default_rng(3)
+    centers, weights, manifest = _two_levels(rng)
+    snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
+    stored = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded,
+                          encoding="quantised-16").manifest
+    step = 2.0 * CENTER_RANGE / 65535
+    scales = [2.0 ** np.ceil(np.log2(np.abs(part).max() / 32767)) for part in (rounded[:40], rounded[40:])]
+    buffer = io.BytesIO()
+    np.savez(buffer, centers_q=np.rint((snapped.astype(np.float64) + CENTER_RANGE) / step).astype(np.uint16),
+             center_range=np.float64(CENTER_RANGE),
+             weights_q=np.rint(rounded / np.repeat(scales, [40, 300])).astype(np.int16),
+             weight_scales=np.asarray(scales, dtype=np.float64))
+    old = write_bundle_files(tmp_path / "old", _with_detail(stored, buffer.getvalue(), version=3))
+    assert old.manifest["format_version"] == 3
+    # a format 3 bundle's arrays are in the order they were written
+    assert np.array_equal(old.centers, snapped) and np.array_equal(old.weights, rounded)
+    # the same plain arrays under format 4 are not what format 4 stores
+    with pytest.raises(BundleError, match="detail.npz"):
+        write_bundle_files(tmp_path / "bad", _with_detail(stored, buffer.getvalue()))
+
+
+def test_truncated_or_altered_packed_centres_are_refused(tmp_path):
+    rng = np.random.default_rng(4)
+    centers, weights, manifest = _two_levels(rng)
+    snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
+    stored = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded,
+                          encoding="quantised-16").manifest
+    with np.load(tmp_path / "q" / "detail.npz", allow_pickle=False) as archive:
+        arrays = {key: archive[key] for key in archive.files}
+    codes = arrays["centers_packed"]
+    other_level = codes_of(quantise_centers(rng.uniform(-1, 1, size=(341, 3))), [341])
+    for label, blob in (("truncated", codes[:-7]), ("not xz", np.zeros(len(codes), np.uint8)),
+                        ("one centre more", other_level), ("wrong dtype", codes.astype(np.int16))):
+        buffer = io.BytesIO()
+        np.savez(buffer, **dict(arrays, centers_packed=blob))
+        with pytest.raises(BundleError, match="detail.npz"):
+            write_bundle_files(tmp_path / label.replace(" ", "-"), _with_detail(stored, buffer.getvalue()))
+        assert not (tmp_path / label.replace(" ", "-")).exists()
+
+
+def codes_of(quantised_centers, counts) -> np.ndarray:
+    """The packed centre codes of float centres on the grid (zero weights), as a uint8 array."""
+    with np.load(io.BytesIO(encode_detail(quantised_centers, np.zeros(sum(counts), np.float32), "quantised-16",
+                                          counts)), allow_pickle=False) as archive:
+        return archive["centers_packed"]
 
 
 def test_a_quantised_bundle_refuses_arrays_off_its_grid_and_tampered_arrays(tmp_path):
@@ -238,10 +313,9 @@ def test_a_quantised_bundle_refuses_arrays_off_its_grid_and_tampered_arrays(tmp_
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         data = buffer.getvalue()
-        import hashlib
-
         manifest_copy = json.loads(json.dumps(stored))
         manifest_copy["detail"]["sha256"] = hashlib.sha256(data).hexdigest()
+        manifest_copy["format_version"] = 3  # the plain arrays' format: its own checks refuse them
         files = {"manifest.json": json.dumps(manifest_copy).encode(), "network.onnx": sphere_network(),
                  "detail.npz": data}
         with pytest.raises(BundleError, match="detail.npz"):

@@ -88,8 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preview", action=argparse.BooleanOptionalAction, default=None,
                         help="render preview.png into the bundle (default on)")
     parser.add_argument("--detail-encoding", choices=("quantised-16", "float32"),
-                        help="storage of the detail field: quantised-16 (8 bytes a centre, the default; the fit "
-                             "solves and bounds the decoded field) or float32 (16 bytes)")
+                        help="storage of the detail field: quantised-16 (16-bit grids packed "
+                             "losslessly, 4.3-4.6 bytes a centre, the default; the fit solves and bounds the "
+                             "decoded field) or float32 (16 bytes)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars, summary only")
     return parser
 

@@ -13,12 +13,16 @@ A bundle is a directory::
                     ``detail.levels`` (coarse first), in the encoding named by
                     ``detail.encoding``:
                     ``float32``: ``centers`` (N, 3) and ``weights`` (N,) float32;
-                    ``quantised-16`` (8 bytes a centre instead of 16):
-                    ``centers_q`` (N, 3) uint16 on a grid of 65535 steps over
-                    [-R, R] (``center_range`` = R), ``weights_q`` (N,) int16
-                    times a power-of-two scale per level (``weight_scales``).
-                    The field is the decoded one: the worker fits, bounds
-                    and checks it on the decoded centres and weights.
+                    ``quantised-16``: centres on a grid of 65535 steps over
+                    [-R, R] (``center_range`` = R), weights int16 times a
+                    power-of-two scale per level (``weight_scales``); from
+                    format 4 packed losslessly (:mod:`.centre_packing`,
+                    ``centers_packed`` and ``weights_packed``, 4.3-4.6 bytes
+                    a centre; a level's centres in Morton order), in format 3
+                    as plain ``centers_q`` (N, 3) uint16 and ``weights_q``
+                    (N,) int16 (8 bytes a centre). The field is the decoded
+                    one: the worker fits, bounds and checks it on the decoded
+                    centres and weights.
     preview.png     optional picture of the field
 
 Conventions: the field is ``F(x) = f(x) + d(x)``, negative inside. Normalised
@@ -51,14 +55,16 @@ from typing import Any
 
 import numpy as np
 
+from . import centre_packing
 from .atomic_swap import exchange
 from .errors import storage_guard
 from .kernels import KERNELS
 
-# 3: ``detail.encoding`` (float32 or quantised-16); 2: the detail field in levels
-# (``detail.levels``), float32; 1: one level, read as such.
-FORMAT_VERSION = 3
-READABLE_FORMAT_VERSIONS = (1, 2, 3)
+# 4: quantised-16 packed (centre_packing); 3: ``detail.encoding`` (float32 or
+# quantised-16 as plain arrays); 2: the detail field in levels (``detail.levels``),
+# float32; 1: one level, read as such.
+FORMAT_VERSION = 4
+READABLE_FORMAT_VERSIONS = (1, 2, 3, 4)
 MANIFEST_FILE = "manifest.json"
 NETWORK_FILE = "network.onnx"
 DETAIL_FILE = "detail.npz"
@@ -74,7 +80,8 @@ DETAIL_WEIGHTS = "weights"
 ENCODING_FLOAT32 = "float32"
 ENCODING_QUANTISED = "quantised-16"
 DETAIL_ENCODINGS = (ENCODING_FLOAT32, ENCODING_QUANTISED)
-QUANTISED_ARRAYS = ("centers_q", "center_range", "weights_q", "weight_scales")
+QUANTISED_ARRAYS = ("centers_q", "center_range", "weights_q", "weight_scales")  # format 3
+PACKED_ARRAYS = ("centers_packed", "center_range", "weights_packed", "weight_scales")  # format 4
 # quantised centres: 65535 steps over [-CENTER_RANGE, CENTER_RANGE] (normalised, where the mesh spans
 # [-1, 1] on its longest side): 6.1e-5 a step
 CENTER_RANGE = 2.0
@@ -321,8 +328,12 @@ def quantise_weights(weights, counts) -> np.ndarray:
 
 
 def _load_detail(data: bytes, count: int, encoding: str = ENCODING_FLOAT32,
-                 counts: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    expected = {DETAIL_CENTERS, DETAIL_WEIGHTS} if encoding == ENCODING_FLOAT32 else set(QUANTISED_ARRAYS)
+                 counts: list[int] | None = None, version: int = FORMAT_VERSION) -> tuple[np.ndarray, np.ndarray]:
+    packed = encoding == ENCODING_QUANTISED and version >= 4
+    if encoding == ENCODING_FLOAT32:
+        expected = {DETAIL_CENTERS, DETAIL_WEIGHTS}
+    else:
+        expected = set(PACKED_ARRAYS if packed else QUANTISED_ARRAYS)
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             keys = set(archive.files)
@@ -338,6 +349,8 @@ def _load_detail(data: bytes, count: int, encoding: str = ENCODING_FLOAT32,
         if centers.dtype != np.float32 or weights.dtype != np.float32:
             _fail(f"{DETAIL_FILE}: centers and weights must be float32")
     else:
+        if packed:
+            arrays = _unpack_quantised(arrays, counts or [count])
         centers, weights = _decode_quantised(arrays, counts or [count])
     if centers.ndim != 2 or centers.shape[1] != 3:
         _fail(f"{DETAIL_FILE}: centers must have shape (N, 3), got {centers.shape}")
@@ -348,6 +361,20 @@ def _load_detail(data: bytes, count: int, encoding: str = ENCODING_FLOAT32,
     if not (np.isfinite(centers).all() and np.isfinite(weights).all()):
         _fail(f"{DETAIL_FILE}: centers and weights must be finite")
     return centers, weights
+
+
+def _unpack_quantised(arrays: dict, counts: list[int]) -> dict:
+    """Format 4's packed arrays as format 3's plain ones (``centers_q``, ``weights_q``)."""
+    for key in ("centers_packed", "weights_packed"):
+        if arrays[key].dtype != np.uint8 or arrays[key].ndim != 1:
+            _fail(f"{DETAIL_FILE}: {key} must be a 1-d uint8 array")
+    try:
+        quantised, weights_q = centre_packing.unpack(arrays["centers_packed"].tobytes(),
+                                                     arrays["weights_packed"].tobytes(), counts)
+    except centre_packing.PackingError as exc:
+        _fail(f"{DETAIL_FILE}: {exc}")
+    return {"centers_q": quantised, "weights_q": weights_q, "center_range": arrays["center_range"],
+            "weight_scales": arrays["weight_scales"]}
 
 
 def _decode_quantised(arrays: dict, counts: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -396,7 +423,7 @@ def parse_bundle(files: dict[str, bytes], path: Path | None = None) -> Bundle:
     detail = manifest["detail"]
     counts = [int(level["count"]) for level in detail["levels"]] if "levels" in detail else [detail["count"]]
     centers, weights = _load_detail(files[DETAIL_FILE], detail["count"], detail.get("encoding", ENCODING_FLOAT32),
-                                    counts)
+                                    counts, manifest["format_version"])
     return Bundle(path=path, manifest=manifest, network=files[NETWORK_FILE], centers=centers, weights=weights)
 
 
@@ -425,7 +452,7 @@ def read_bundle(path: str | os.PathLike, *, max_bytes: int = DEFAULT_MAX_BUNDLE_
 
 def encode_detail(centers: np.ndarray, weights: np.ndarray, encoding: str = ENCODING_FLOAT32,
                   counts: list[int] | None = None) -> bytes:
-    """Serialize the detail field as an uncompressed .npz (no pickle) in ``encoding``.
+    """Serialize the detail field as an uncompressed .npz (no pickle) in ``encoding``, as format 4 stores it.
 
     ``quantised-16`` stores the arrays as they are only if they already lie
     on the grids (:func:`quantise_centers`, :func:`quantise_weights` per level
@@ -451,9 +478,11 @@ def encode_detail(centers: np.ndarray, weights: np.ndarray, encoding: str = ENCO
         scales.append(_weight_scale(weights[start:start + count].astype(np.float64)))
         start += count
     per_centre = np.repeat(np.asarray(scales), counts)
-    np.savez(buffer, centers_q=np.rint((centers.astype(np.float64) + CENTER_RANGE) / step).astype(np.uint16),
-             center_range=np.float64(CENTER_RANGE),
-             weights_q=np.rint(weights.astype(np.float64) / per_centre).astype(np.int16),
+    codes, packed_weights = centre_packing.pack(
+        np.rint((centers.astype(np.float64) + CENTER_RANGE) / step).astype(np.uint16),
+        np.rint(weights.astype(np.float64) / per_centre).astype(np.int16), counts)
+    np.savez(buffer, centers_packed=np.frombuffer(codes, dtype=np.uint8), center_range=np.float64(CENTER_RANGE),
+             weights_packed=np.frombuffer(packed_weights, dtype=np.uint8),
              weight_scales=np.asarray(scales, dtype=np.float64))
     return buffer.getvalue()
 

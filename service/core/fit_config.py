@@ -58,7 +58,7 @@ class FitConfig:
     solver_regularisation: float = 0.0  # lambda of the finest level's (A + lambda I) w = -f (zero-set centres and anchors keep 0): damps the weights' oscillation that loosens every certified bound, at lambda |w| of error at the centres (0 = exact interpolation)
     max_matrix_entries: int = 40_000_000  # memory cap on A's non-zeros (~0.5 GB); beyond it centres are thinned
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
-    detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (8 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
+    detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (16-bit grids packed losslessly, 4.3-4.6 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
     preview: bool = True  # render preview.png (cutting plane, support, |grad F|, shaded surface) into the bundle
