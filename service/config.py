@@ -80,7 +80,7 @@ class Settings(BaseSettings):
                              "itself ('network').")
     far_field_shortcut: bool = Field(
         True, description="With the far field on, keep the network's values at the far field's grid corners "
-                          "away from the detail support (up to 8.6 MB a loaded model) and answer value, "
+                          "away from the detail support (up to 9.8 MB a loaded model) and answer value, "
                           "gradient and clearance without the network where they prove the far field's "
                           "distance is the answer: the same answers, 1.3-2x faster on points away from "
                           "the surface.")

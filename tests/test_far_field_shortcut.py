@@ -82,6 +82,23 @@ def test_the_shortcut_answers_bit_for_bit_as_the_network_path(models):
     assert np.array_equal(sign[sign != 0], np.sign(exact(points[sign != 0])).astype(np.int8))
 
 
+def test_points_far_beyond_the_box_are_answered_from_the_outer_cubes(models):
+    with_shortcut, without = models
+    # a workspace 20x the model's box: nearly every point lies beyond the far field's grid
+    points = box_points(5000, 12.0, seed=12)
+    np.testing.assert_array_equal(with_shortcut.value(points), without.value(points))
+    for got, expected in zip(with_shortcut.gradient(points), without.gradient(points)):
+        np.testing.assert_array_equal(got, expected)
+    x, distance, sign = settled_signs(with_shortcut, points)
+    lo, hi = with_shortcut.domain_box
+    beyond = ~np.all((x > lo) & (x < hi), axis=1)
+    assert beyond.mean() > 0.99 and np.mean(sign[beyond] != 0) > 0.9
+    assert np.all(sign[beyond & (sign != 0)] == 1)  # all outside the sphere
+    # past the last cube (256x the grid's box) the network answers
+    far_away = CENTER + SCALE * np.array([[600.0, 0.0, 0.0], [0.0, -900.0, 0.0]])
+    assert np.array_equal(settled_signs(with_shortcut, far_away)[2], [0, 0])
+
+
 def test_a_settled_point_lies_outside_the_support_where_f_is_below_the_far_distance(models):
     with_shortcut, _ = models
     points = box_points(20_000, 0.75, seed=5)
@@ -125,7 +142,7 @@ def test_the_built_shortcut_reports_its_corners_and_bytes(models):
     state = with_shortcut.certificates()["far_field_shortcut"]
     assert state["state"] == "ready"
     assert 0 < state["stored_corners"] < state["corners"]
-    assert state["bytes"] == 4 * state["corners"]
+    assert state["bytes"] == 4 * (state["corners"] + 8 * 33 ** 3) and state["outer_corners"] > 0
 
 
 def test_the_server_builds_the_shortcut_unless_configured_not_to(tmp_path):

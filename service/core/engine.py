@@ -260,7 +260,7 @@ class EngineConfig:
     far_field_shortcut : bool
       With the far field on, store the network's values at the far field's
       grid corners away from the detail support (:mod:`.far_field_shortcut`,
-      built after the far field, up to 8.6 MB a model) and answer value,
+      built after the far field, up to 9.8 MB a model) and answer value,
       gradient and clearance without the network at points where they prove
       that the far field's distance wins: the same answers, bit for bit.
     """
