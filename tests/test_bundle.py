@@ -284,6 +284,20 @@ def test_truncated_or_altered_packed_centres_are_refused(tmp_path):
         assert not (tmp_path / label.replace(" ", "-")).exists()
 
 
+def test_a_manifest_claiming_more_centres_than_a_bundle_may_decode_to_is_refused(tmp_path):
+    rng = np.random.default_rng(5)
+    centers, weights, manifest = _two_levels(rng)
+    snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
+    stored = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded,
+                          encoding="quantised-16").manifest
+    huge = 200_000_000  # 3.2 GB as float32: a few MB of xz could claim it
+    stored["detail"]["count"] = huge
+    stored["detail"]["levels"][0]["count"] = huge - 300
+    files = _with_detail(stored, (tmp_path / "q" / "detail.npz").read_bytes())
+    with pytest.raises(BundleError, match="would decode to more than"):
+        write_bundle_files(tmp_path / "bad", files)
+
+
 def codes_of(quantised_centers, counts) -> np.ndarray:
     """The packed centre codes of float centres on the grid (zero weights), as a uint8 array."""
     with np.load(io.BytesIO(encode_detail(quantised_centers, np.zeros(sum(counts), np.float32), "quantised-16",

@@ -364,7 +364,13 @@ def _load_detail(data: bytes, count: int, encoding: str = ENCODING_FLOAT32,
 
 
 def _unpack_quantised(arrays: dict, counts: list[int]) -> dict:
-    """Format 4's packed arrays as format 3's plain ones (``centers_q``, ``weights_q``)."""
+    """Format 4's packed arrays as format 3's plain ones (``centers_q``, ``weights_q``).
+
+    A packed field decodes to far more bytes than it stores, so the centres a manifest may claim are
+    capped: decoded to float32 they take at most what a bundle may hold (``DEFAULT_MAX_BUNDLE_BYTES``).
+    """
+    if 16 * sum(counts) > DEFAULT_MAX_BUNDLE_BYTES:
+        _fail(f"{DETAIL_FILE}: {sum(counts)} centres would decode to more than {DEFAULT_MAX_BUNDLE_BYTES} bytes")
     for key in ("centers_packed", "weights_packed"):
         if arrays[key].dtype != np.uint8 or arrays[key].ndim != 1:
             _fail(f"{DETAIL_FILE}: {key} must be a 1-d uint8 array")
