@@ -1,4 +1,4 @@
-"""The ``lipsdf`` command: ``fit``, ``serve``, ``worker``, ``mesh`` and ``plot`` subcommands.
+"""The ``lipsdf`` command: ``fit``, ``serve``, ``worker``, ``mesh``, ``plot`` and ``repack`` subcommands.
 
 Heavy modules are imported only by the subcommand that needs them, so
 ``lipsdf serve`` runs in an image without torch.
@@ -16,6 +16,7 @@ commands:
   worker  run the fit jobs queued in a store
   mesh    extract a bundle's zero level set as a mesh (ply, obj, stl, glb)
   plot    draw a bundle's field on a cutting plane into a PNG
+  repack  rewrite bundles of older formats in today's, losslessly (smaller)
 
 Run 'lipsdf <command> --help' for a command's options."""
 
@@ -46,6 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         from lipsdf.service.visual_cli import plot_main
 
         return plot_main(rest)
+    if command == "repack":
+        from lipsdf.service.repack_cli import repack_main
+
+        return repack_main(rest)
     print(f"lipsdf: unknown command {command!r}\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -594,14 +594,32 @@ def write_bundle(
 ) -> Bundle:
     """Write a bundle atomically and return it as read back.
 
-    Fills in the checksums and the centre count, validates the result with the
-    same checks as :func:`read_bundle`, then writes into a hidden sibling
-    directory and renames it into place.
+    Fills in the checksums and the centre count (:func:`bundle_files`),
+    validates the result with the same checks as :func:`read_bundle`, then
+    writes into a hidden sibling directory and renames it into place.
 
     Parameters
     ----------
     destination : path
       Bundle directory to create or replace.
+    manifest, network, centers, weights, extra_files, encoding
+      As :func:`bundle_files`.
+    """
+    return write_bundle_files(destination, bundle_files(manifest, network, centers, weights, extra_files, encoding))
+
+
+def bundle_files(
+    manifest: dict,
+    network: bytes,
+    centers: np.ndarray,
+    weights: np.ndarray,
+    extra_files: dict[str, bytes] | None = None,
+    encoding: str = ENCODING_FLOAT32,
+) -> dict[str, bytes]:
+    """A bundle's files in today's format, ``{file name: bytes}``, not validated (:func:`parse_bundle` does that).
+
+    Parameters
+    ----------
     manifest : dict
       Manifest without checksums (they are computed here).
     network : bytes
@@ -638,13 +656,12 @@ def write_bundle(
         manifest["detail"]["levels"] = [{"sigma_normalised": manifest["detail"]["sigma_normalised"],
                                          "kernel": manifest["detail"]["kernel"],
                                          "count": manifest["detail"]["count"]}]
-    files = {
+    return {
         MANIFEST_FILE: json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False).encode("utf-8"),
         NETWORK_FILE: network,
         DETAIL_FILE: detail,
         **(extra_files or {}),
     }
-    return write_bundle_files(destination, files)
 
 
 def bundle_to_zip(path: str | os.PathLike) -> bytes:
