@@ -27,7 +27,7 @@ sign is that of f at the corner that gave U, which lies inside the ball
 (tests/test_far_field_shortcut.py), only without the network and the detail
 lookup.
 
-Build: f at up to the grid's 129^3 corners and the cubes' 8 x 33^3 (0.3-1.7 s
+Build: f at up to the grid's 129^3 corners and the cubes' 8 x 33^3 (0.3-2.0 s
 on 2 cores), float32, NaN where a corner is not stored (4 bytes a corner, at
 most 8.6 MB and 1.2 MB). Everything is in normalised coordinates.
 """
@@ -44,8 +44,9 @@ import numpy as np
 from .far_field import FarField
 from .far_field_bound import RELATIVE_ROUNDING, ROUNDING
 
-# Corners nearer the crossed leaves than this many cells are not stored: there D is
-# about |F|, and no point near them is settled (bench/results/query.md, session 26).
+# Corners nearer the crossed leaves than this many cells are not stored: there D is no
+# larger than |F| but by a fraction of a cell, too little for the test, and the network
+# evaluations they would cost at build are saved.
 MIN_CORNER_DISTANCE_CELLS = 2.0
 # Beyond the grid's box: nested cubes around it, each twice the last, of OUTER_CELLS^3 cells,
 # covering OUTER_LEVELS doublings (256x the box); farther points go to the network.
