@@ -32,9 +32,8 @@ def mesh() -> bytes:
 def embedded_app(tmp_path_factory):
     """A server with one embedded worker on a fresh store: (client, store, app)."""
     store = tmp_path_factory.mktemp("embedded") / "store"
-    # fit_min_share 0: a fit waits as long as queries last, so the waiting test below does not depend on how soon
-    # a loaded machine lets it look (with the default 0.1 a fit held 18 s is owed a 2 s slice, and a tiny fit
-    # finishes in it)
+    # fit_min_share 0: a fit waits as long as queries last, so the waiting test below does not depend on how fast
+    # this machine runs (with the default 0.1 a fit held 18 s is owed a 2 s slice, and a tiny fit finishes in it)
     settings = Settings(store=store, query_threads=1, workers=1, job_poll_s=0.1, job_lease_s=5, fit_min_share=0.0)
     app = create_app(settings)
     with running_server(app) as url, httpx.Client(base_url=url, timeout=30) as client:

@@ -241,6 +241,9 @@ class JobWorker:
         from lipsdf.worker.fit import FitCancelled, FitError, Reporter, fit_mesh  # noqa: PLC0415
         from lipsdf.worker.train import resolve_device  # noqa: PLC0415
 
+        # a job claimed before the worker saw it queued imports the stack here: later claims must not wait to
+        # import it again (beside a busy server they waited a whole 18 s min-share slice before claiming)
+        self._stack_loaded.set()
         try:
             config = config_from_options(job.options)
             attempt.details["device"] = resolve_device(config.device).type
