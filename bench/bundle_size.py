@@ -27,18 +27,8 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lipsdf.service.core.bundle import (DETAIL_FILE, MANIFEST_FILE, NETWORK_FILE, read_bundle,  # noqa: E402
-                                        write_bundle)
+                                        same_field, write_bundle)
 from lipsdf.service.core.engine import SdfModel  # noqa: E402
-
-
-def level_sets(bundle) -> list[np.ndarray]:
-    rows, start = [], 0
-    for level in bundle.levels:
-        block = np.column_stack([bundle.centers[start:start + level.count],
-                                 bundle.weights[start:start + level.count]]).astype(np.float64)
-        rows.append(block[np.lexsort(block.T[::-1])])
-        start += level.count
-    return rows
 
 
 def best_of(function, repeat: int = 3) -> tuple[object, float]:
@@ -58,7 +48,7 @@ def measure(bundle_dir: Path, mesh_path: Path, executor) -> dict:
         target = Path(scratch) / "bundle"
         written = write_bundle(target, source.manifest, source.network, source.centers, source.weights,
                                encoding=source.manifest["detail"].get("encoding", "float32"))
-        same = all(np.array_equal(a, b) for a, b in zip(level_sets(written), level_sets(source)))
+        same = same_field(written, source)
         _, read_seconds = best_of(lambda: read_bundle(target))
         _, engine_seconds = best_of(lambda: SdfModel(read_bundle(target), executor))
         sizes = {name: (target / name).stat().st_size for name in (MANIFEST_FILE, NETWORK_FILE, DETAIL_FILE)}

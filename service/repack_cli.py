@@ -21,19 +21,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from lipsdf.service.cli_support import EXIT_FAILED, OneLineParser
-
-
-def _level_rows(bundle) -> list[np.ndarray]:
-    rows, start = [], 0
-    for level in bundle.levels:
-        block = np.column_stack([bundle.centers[start:start + level.count],
-                                 bundle.weights[start:start + level.count]]).astype(np.float64)
-        rows.append(block[np.lexsort(block.T[::-1])])
-        start += level.count
-    return rows
 
 
 def repack(path: Path) -> str:
@@ -46,7 +34,7 @@ def repack(path: Path) -> str:
     """
     from lipsdf.service.core.bundle import (DETAIL_FILE, ENCODING_QUANTISED, FORMAT_VERSION,  # noqa: PLC0415
                                             PREVIEW_FILE, BundleError, bundle_files, parse_bundle, read_bundle,
-                                            write_bundle_files)
+                                            same_field, write_bundle_files)
 
     bundle = read_bundle(path)
     version = bundle.manifest["format_version"]
@@ -59,7 +47,7 @@ def repack(path: Path) -> str:
     extra = {PREVIEW_FILE: preview.read_bytes()} if preview.is_file() else None
     files = bundle_files(bundle.manifest, bundle.network, bundle.centers, bundle.weights, extra, encoding)
     repacked = parse_bundle(files)
-    if not all(np.array_equal(a, b) for a, b in zip(_level_rows(repacked), _level_rows(bundle))):
+    if not same_field(repacked, bundle):
         raise BundleError("the repacked field differs from the stored one: left as it is")
     before = (path / DETAIL_FILE).stat().st_size
     write_bundle_files(path, files)

@@ -1,5 +1,6 @@
 """The bundle format: round trips, and refusal of bad or tampered bundles."""
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -18,6 +19,7 @@ from lipsdf.service.core.bundle import (
     bundle_from_zip,
     bundle_to_zip,
     read_bundle,
+    same_field,
     write_bundle,
     write_bundle_files,
 )
@@ -243,12 +245,16 @@ def _with_detail(stored_manifest: dict, data: bytes, version: int | None = None)
     return {"manifest.json": json.dumps(manifest).encode(), "network.onnx": sphere_network(), "detail.npz": data}
 
 
-def test_format_3_quantised_bundles_with_plain_arrays_still_load(tmp_path):
-    rng = np.random.default_rng(3)
+def _stored_quantised(path, rng):
+    """A quantised two-level bundle written at ``path``: (its manifest as stored, centres, weights)."""
     centers, weights, manifest = _two_levels(rng)
     snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
-    stored = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded,
-                          encoding="quantised-16").manifest
+    stored = write_bundle(path, manifest, sphere_network(), snapped, rounded, encoding="quantised-16").manifest
+    return stored, snapped, rounded
+
+
+def test_format_3_quantised_bundles_with_plain_arrays_still_load(tmp_path):
+    stored, snapped, rounded = _stored_quantised(tmp_path / "q", np.random.default_rng(3))
     step = 2.0 * CENTER_RANGE / 65535
     scales = [2.0 ** np.ceil(np.log2(np.abs(part).max() / 32767)) for part in (rounded[:40], rounded[40:])]
     buffer = io.BytesIO()
@@ -267,10 +273,7 @@ def test_format_3_quantised_bundles_with_plain_arrays_still_load(tmp_path):
 
 def test_truncated_or_altered_packed_centres_are_refused(tmp_path):
     rng = np.random.default_rng(4)
-    centers, weights, manifest = _two_levels(rng)
-    snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
-    stored = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded,
-                          encoding="quantised-16").manifest
+    stored, _, _ = _stored_quantised(tmp_path / "q", rng)
     with np.load(tmp_path / "q" / "detail.npz", allow_pickle=False) as archive:
         arrays = {key: archive[key] for key in archive.files}
     codes = arrays["centers_packed"]
@@ -285,11 +288,7 @@ def test_truncated_or_altered_packed_centres_are_refused(tmp_path):
 
 
 def test_a_manifest_claiming_more_centres_than_a_bundle_may_decode_to_is_refused(tmp_path):
-    rng = np.random.default_rng(5)
-    centers, weights, manifest = _two_levels(rng)
-    snapped, rounded = quantise_centers(centers), quantise_weights(weights, [40, 300])
-    stored = write_bundle(tmp_path / "q", manifest, sphere_network(), snapped, rounded,
-                          encoding="quantised-16").manifest
+    stored, _, _ = _stored_quantised(tmp_path / "q", np.random.default_rng(5))
     huge = 200_000_000  # 3.2 GB as float32: a few MB of xz could claim it
     stored["detail"]["count"] = huge
     stored["detail"]["levels"][0]["count"] = huge - 300
@@ -342,3 +341,19 @@ def test_a_quantised_bundle_refuses_arrays_off_its_grid_and_tampered_arrays(tmp_
                  "detail.npz": (tmp_path / "q" / "detail.npz").read_bytes()}
         with pytest.raises(BundleError, match="encoding"):
             write_bundle_files(tmp_path / "bad", files)
+
+
+def test_same_field_compares_each_level_as_a_set(tmp_path):
+    _, snapped, rounded = _stored_quantised(tmp_path / "q", np.random.default_rng(6))
+    bundle = read_bundle(tmp_path / "q")
+    order = np.concatenate([np.random.default_rng(7).permutation(40), 40 + np.arange(300)[::-1]])
+    shuffled = dataclasses.replace(bundle, centers=bundle.centers[order], weights=bundle.weights[order])
+    assert same_field(bundle, shuffled)
+    changed = bundle.weights.copy()
+    changed[5] += 2.0 ** -20
+    assert not same_field(bundle, dataclasses.replace(bundle, weights=changed))
+    # a centre moved from one level to the other is another field, though the union is the same
+    swap = np.arange(340)
+    swap[[39, 40]] = [40, 39]
+    assert not same_field(bundle, dataclasses.replace(bundle, centers=bundle.centers[swap],
+                                                      weights=bundle.weights[swap]))

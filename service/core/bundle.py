@@ -402,6 +402,28 @@ def _decode_quantised(arrays: dict, counts: list[int]) -> tuple[np.ndarray, np.n
     return decode_centers(quantised, float(center_range)), weights
 
 
+def same_field(first: Bundle, second: Bundle) -> bool:
+    """Whether two bundles hold the same detail field: the same levels, each the same (centre, weight) set.
+
+    A level is a set (the field sums over it), and format 4 stores it in Morton order, so the order of the
+    centres within a level is not compared.
+    """
+    if [(level.sigma, level.kernel, level.count) for level in first.levels] != \
+            [(level.sigma, level.kernel, level.count) for level in second.levels]:
+        return False
+    start = 0
+    for level in first.levels:
+        rows = []
+        for bundle in (first, second):
+            block = np.column_stack([bundle.centers[start:start + level.count],
+                                     bundle.weights[start:start + level.count]]).astype(np.float64)
+            rows.append(block[np.lexsort(block.T[::-1])])
+        if not np.array_equal(rows[0], rows[1]):
+            return False
+        start += level.count
+    return True
+
+
 def parse_bundle(files: dict[str, bytes], path: Path | None = None) -> Bundle:
     """Validate a bundle given as ``{file name: bytes}`` and return it.
 
