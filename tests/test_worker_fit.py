@@ -4,6 +4,7 @@ import math
 import re
 
 import numpy as np
+import onnx
 import pytest
 
 from lipsdf.service.core.bundle import read_bundle
@@ -652,6 +653,23 @@ def test_a_quantised_bundle_is_half_the_detail_bytes_and_as_accurate(torus_fit, 
     q_quality, p_quality = quantised.manifest["quality"], plain.manifest["quality"]
     assert q_quality["surface_abs_F"]["mean"] <= p_quality["surface_abs_F"]["mean"] * 1.1 + 2e-6
     assert quantised.manifest["fit"]["max_abs_F_at_centers_normalised"] < 2e-5
+
+
+def test_float16_network_weights_halve_the_network_and_the_field_is_fitted_on_them(torus_fit, tmp_path):
+    """network_encoding float16 (the default and fast presets): the stored network is the rounded one, and the
+    detail field was solved on it, so F still vanishes at the centres of the bundle as read back."""
+    mesh, plain, _ = torus_fit
+    half = fit_mesh(mesh, tmp_path / "half", TINY.replace(network_encoding="float16")).bundle
+    assert plain.manifest["network"]["weights"] == "float32"
+    assert half.manifest["network"]["weights"] == half.manifest["network"]["weights_requested"] == "float16"
+    assert half.manifest["network"]["bytes"] == len(half.network) < 0.62 * len(plain.network)
+    graph = onnx.load_model_from_string(half.network).graph
+    square = [t for t in graph.initializer if list(t.dims) == [TINY.width, TINY.width]]
+    assert len(square) == TINY.layers and all(t.data_type == onnx.TensorProto.FLOAT16 for t in square)
+    _, full, _ = _fields(read_bundle(half.path))
+    assert np.abs(full(half.centers)[0]).max() < 2e-5
+    quality = half.manifest["quality"]["surface_abs_F"]["mean"]
+    assert quality <= plain.manifest["quality"]["surface_abs_F"]["mean"] * 1.5 + 2e-6
 
 
 @pytest.mark.parametrize("above, kept", [(0.0, (16, 3)), (10.0, (8, 2))])

@@ -156,12 +156,71 @@ def _square_products(network: bytes, width: int) -> int:
                for node in graph.node)
 
 
-def test_onnx_graph_skips_the_products_the_function_does_not_need():
+@pytest.mark.parametrize("weights", ["float32", "float16"])
+def test_onnx_graph_skips_the_products_the_function_does_not_need(weights):
     """6 layers: 10 full products a value (not 12: the first layer meets 3 input columns, the last folds
-    into the head) and 20 with the gradient (not 23)."""
+    into the head) and 20 with the gradient (not 23), whatever the weights' storage."""
     from lipsdf.service.core.engine import build_value_only_network
 
     model = LipschitzSDF(layers=6, width=64)
-    network = build_onnx(model.export_arrays())
+    model.round_weights_to_float16()
+    network = build_onnx(model.export_arrays(), weights=weights)
     assert _square_products(network, 64) == 20
     assert _square_products(build_value_only_network(network), 64) == 10
+
+
+def _folded_graph(network: bytes):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    optimised = Path(tempfile.mkdtemp()) / "optimised.onnx"
+    options.optimized_model_filepath = str(optimised)
+    ort.InferenceSession(network, options, providers=["CPUExecutionProvider"])
+    return onnx.load(str(optimised)).graph
+
+
+@pytest.mark.parametrize("groupsort", [False, True])
+def test_float16_weights_store_the_rounded_network_in_half_the_bytes(groupsort):
+    model = _random_network(groupsort, seed=6, layers=6)
+    x = torch.randn(20000, 3) * 2
+    with torch.no_grad():
+        before = model(x)
+    model.round_weights_to_float16()
+    for layer in model.layers:
+        assert torch.equal(layer.weight, layer.weight.half().float())
+    with torch.no_grad():
+        after = model(x)
+        y = x + torch.randn(20000, 3) * torch.rand(20000, 1)
+        ratio = (model(x) - model(y)).abs() / (x - y).norm(dim=1)
+    # a different function, by about float16's rounding, and still 1-Lipschitz: t follows the rounded W
+    assert 0.0 < (after - before).abs().max() < 1e-2
+    assert ratio.max() <= 1.0 + 1e-5
+    full, half = build_onnx(model.export_arrays()), build_onnx(model.export_arrays(), weights="float16")
+    square = [t for t in onnx.load_model_from_string(half).graph.initializer if list(t.dims) == [24, 24]]
+    assert len(square) == 6 and all(t.data_type == onnx.TensorProto.FLOAT16 for t in square)
+    assert len(half) < len(full) - 6 * 24 * 24 * 2 * 0.95
+    # the graph computes exactly the rounded network: the same outputs as float32 storage of the same values
+    points = np.random.default_rng(2).normal(size=(5000, 3)).astype(np.float32) * 2
+    outputs_full = onnx_session(full).run(["value", "gradient"], {"points": points})
+    outputs_half = onnx_session(half).run(["value", "gradient"], {"points": points})
+    assert np.array_equal(outputs_full[0], outputs_half[0]) and np.array_equal(outputs_full[1], outputs_half[1])
+    report = verify_export(model, half, np.random.default_rng(0), count=20000)
+    assert report["max_gradient_norm"] <= 1.0 + 1e-5
+    # the Casts fold into float32 constants when a session loads the graph: no conversion per query
+    folded = _folded_graph(half)
+    assert not any(node.op_type == "Cast" and all(i in {t.name for t in folded.initializer} for i in node.input)
+                   for node in folded.node)
+
+
+def test_float16_storage_refuses_weights_it_would_round():
+    model = _random_network(False, seed=7)
+    with pytest.raises(ValueError, match="not exactly float16"):
+        build_onnx(model.export_arrays(), weights="float16")
+    with pytest.raises(ValueError, match="weights must be"):
+        build_onnx(model.export_arrays(), weights="int8")
+    with torch.no_grad():
+        model.layers[1].weight[0, 0] = 1e5
+    kept = [layer.weight.clone() for layer in model.layers]
+    with pytest.raises(ValueError, match="float16's range"):
+        model.round_weights_to_float16()
+    assert all(torch.equal(layer.weight, w) for layer, w in zip(model.layers, kept))

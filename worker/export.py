@@ -19,6 +19,10 @@ that is 10 full products a value instead of 12 and 20 a gradient instead of
 Each W is stored once (with t); A and -B are graph nodes over initializers only,
 folded into constants by onnxruntime when a session loads the graph, so the
 file holds about 4 bytes per parameter and runs as fast as with A and B stored.
+With ``weights="float16"`` each W is stored in float16 (2 bytes a parameter)
+behind a Cast to float32, folded the same way: the graph computes in float32
+with exactly the rounded weights, which the network must already hold
+(:meth:`LipschitzSDF.round_weights_to_float16`).
 
 GroupSort2 between layers sorts channel pairs forward and routes each pair's
 gradient back through the same permutation. The output layer is a unit
@@ -96,14 +100,35 @@ def _first_columns(graph: _Graph, tensor: str, count: int) -> str:
     return graph.op1("Slice", [tensor, starts, ends, axes])
 
 
-def build_onnx(arrays: dict) -> bytes:
+WEIGHT_STORAGE = ("float32", "float16")
+
+
+def build_onnx(arrays: dict, weights: str = "float32") -> bytes:
     """Serialize the network given by :meth:`LipschitzSDF.export_arrays`.
+
+    Parameters
+    ----------
+    arrays : dict
+      The export arrays.
+    weights : str
+      Storage of the layers' square matrices W: ``float32`` or ``float16``
+      (then every W must be exactly a float16 value, or ValueError is raised:
+      the graph must compute the network that was checked, not a rounding of it).
 
     Returns
     -------
     model : bytes
       An ONNX model (opset 17) with input ``points`` and outputs ``value``, ``gradient``.
     """
+    if weights not in WEIGHT_STORAGE:
+        raise ValueError(f"weights must be one of {', '.join(WEIGHT_STORAGE)}, got {weights!r}")
+    if weights == "float16":
+        for index, weight in enumerate(arrays["weights"]):
+            weight = np.asarray(weight, dtype=np.float32)
+            with np.errstate(over="ignore"):
+                exact = np.array_equal(weight.astype(np.float16).astype(np.float32), weight)
+            if not exact:
+                raise ValueError(f"layer {index}'s W is not exactly float16: round the network's weights first")
     width = int(arrays["width"])
     groupsort = bool(arrays["groupsort"])
     head = arrays["head"].astype(np.float32)
@@ -118,7 +143,11 @@ def build_onnx(arrays: dict) -> bytes:
             z, in_order = _groupsort_forward(graph, z, width // 2)
         # W is stored once; A and -B are computed from it by nodes whose inputs are all initializers, which
         # onnxruntime folds into constants when it loads the graph (same float32 products as numpy's)
-        stored = graph.const(f"W{index}", weight.astype(np.float32))
+        if weights == "float16":
+            stored = graph.op1("Cast", [graph.const(f"W{index}_float16", weight.astype(np.float16))], f"W{index}",
+                               to=TensorProto.FLOAT)
+        else:
+            stored = graph.const(f"W{index}", weight.astype(np.float32))
         scaled = graph.op1("Mul", [graph.const(f"t{index}", t[:, None].astype(np.float32)), stored], f"A{index}")
         shift = graph.const(f"a{index}", (t * bias).astype(np.float32))
         negated = graph.op1("Mul", [stored, graph.const("minus_two", np.float32(-2.0))], f"minusB{index}")

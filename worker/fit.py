@@ -193,6 +193,23 @@ class _Timer:
             self._stage = None
 
 
+def _round_network_weights(model: "torch.nn.Module", encoding: str) -> str:
+    """Round the trained network's W to float16 where ``encoding`` asks for it; return the storage it gets.
+
+    Rounded before the export and the detail field, so that everything after
+    training (the export check, the projection, the solve, K, the quality
+    report) is computed on the network the bundle stores. A weight beyond
+    float16's range keeps the network in float32 (recorded in the manifest).
+    """
+    if encoding != "float16":
+        return "float32"
+    try:
+        model.round_weights_to_float16()
+    except ValueError:
+        return "float32"
+    return "float16"
+
+
 def _onnx_field(session, value_session=None) -> detail_fit.FieldFunction:
     """f and grad f from an onnxruntime session, in chunks of FIELD_CHUNK_POINTS rows.
 
@@ -1068,13 +1085,14 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
                                 if config.surface_weight > 0.0 else (None, None))
     model, history, trained, network_choice = _train_sized_network(tm, points, labels, surface, surface_normals,
                                                                    config, device, rng, reporter)
+    network_weights = _round_network_weights(model, config.network_encoding)
     surface_check = sample_surface(tm, 20_000, rng)
     _, surface_gradients = evaluate_network(model, surface_check)
     surface_grad_norm = np.linalg.norm(surface_gradients, axis=1)
 
     timer.start("exporting")
     reporter.update("exporting", 0.0, "ONNX with explicit gradient")
-    network = build_onnx(model.export_arrays())
+    network = build_onnx(model.export_arrays(), weights=network_weights)
     export_check = verify_export(model, network, rng)
     network_field = _onnx_field(onnx_session(network, threads=threads),
                                 onnx_session(build_value_only_network(network), threads=threads))
@@ -1123,6 +1141,8 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "choice": network_choice,
             "parameters": int(sum(p.numel() for p in model.parameters())),
             "lipschitz": 1.0,
+            "weights": network_weights,
+            "weights_requested": config.network_encoding,
             "export_check": export_check,
         },
         "detail": {

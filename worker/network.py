@@ -21,6 +21,9 @@ from torch import nn
 from torch.nn import functional as F
 
 
+FLOAT16_MAX = float(np.finfo(np.float16).max)
+
+
 class SLLLayer(nn.Module):
     """One SDP-based Lipschitz residual layer of width ``width``."""
 
@@ -140,6 +143,24 @@ class LipschitzSDF(nn.Module):
         if return_kink_margin:
             return values, grad[:, :3], margin
         return values, grad[:, :3]
+
+    @torch.no_grad()
+    def round_weights_to_float16(self) -> None:
+        """Round every layer's W to its nearest float16 value, in place, so the bundle can store it in half the bytes.
+
+        The normalisers t are computed from W itself, so the rounded network is
+        still 1-Lipschitz; it is a slightly different function (|f| moves by
+        about 2e-5 normalised on average, 1.4e-4 at most on the bunny's
+        network), which is why a fit rounds before it exports and fits the
+        detail field on the rounded network.
+
+        Raises ValueError, leaving every weight as it was, if one lies beyond
+        float16's range (65504).
+        """
+        if any(not bool((layer.weight.abs() <= FLOAT16_MAX).all()) for layer in self.layers):
+            raise ValueError("a weight lies beyond float16's range")
+        for layer in self.layers:
+            layer.weight.copy_(layer.weight.to(torch.float16).to(layer.weight.dtype))
 
     def export_arrays(self) -> dict:
         """Weights with the normalisers baked in, as float32 numpy arrays."""

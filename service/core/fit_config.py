@@ -58,6 +58,7 @@ class FitConfig:
     solver_regularisation: float = 0.0  # lambda of the finest level's (A + lambda I) w = -f (zero-set centres and anchors keep 0): damps the weights' oscillation that loosens every certified bound, at lambda |w| of error at the centres (0 = exact interpolation)
     max_matrix_entries: int = 40_000_000  # memory cap on A's non-zeros (~0.5 GB); beyond it centres are thinned
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
+    network_encoding: str = "float32"  # bundle storage of the network's square weight matrices: float32, or float16 (half the bytes: W rounded after training, so the network stays 1-Lipschitz and the detail field is fitted on the rounded one)
     detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (16-bit grids packed losslessly, 4.3-4.6 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
@@ -89,6 +90,8 @@ class FitConfig:
             raise ValueError(f"kernel must be one of {', '.join(FIT_KERNELS)}, got {self.kernel!r}")
         if self.detail_encoding not in ("float32", "quantised-16"):
             raise ValueError(f"detail_encoding must be float32 or quantised-16, got {self.detail_encoding!r}")
+        if self.network_encoding not in ("float32", "float16"):
+            raise ValueError(f"network_encoding must be float32 or float16, got {self.network_encoding!r}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         positive_floats = ("muon_lr", "adam_lr", "margin", "support_scale", "solver_tolerance", "surface_noise")
@@ -212,7 +215,7 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
                         zero_set_anchors=True, slope_anchors=0.7, coarse_levels=3, surface_weight=0.3,
-                        surface_phases=1, solver_regularisation=0.01, prune=1e-5)
+                        surface_phases=1, solver_regularisation=0.01, prune=1e-5, network_encoding="float16")
 # Pruning (paper 3.4) at |w| < 1e-5 drops 1-6% of the centres (fandisk 6.2%, the others 0.8-1.8%) with mean and
 # p99 |F|, the zero set, overestimation and K unchanged on every shared mesh, for up to 9 s more detail stage;
 # 3e-5 drops 2-17% but costs fandisk 5.6% of its mean |F|, 1e-4 drops 8-39% and doubles it (2.2 -> 4.6e-5)
@@ -259,7 +262,7 @@ USER_OPTIONS = {
     "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
     "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "neighbour_budget": float, "surface_weight": float, "surface_slope_weight": float, "region_box": list, "bf16": bool,
-    "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str,
+    "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str, "network_encoding": str,
 }
 
 
