@@ -9,6 +9,10 @@ padded input, one for the last layer, a Sub after every product) and written aga
 ``--rows`` points uniform in [-1, 1]^3 (normalised), the value-only graph (as the service derives it) and value +
 gradient; the largest differences between the two graphs' answers are reported.
 A markdown table goes to stdout.
+
+With ``--float16-storage`` the two graphs are instead today's export of the bundle's weights rounded to float16,
+stored in float32 ("previous") and in float16 behind a Cast ("now"): the same function, so the answers must agree
+exactly, and the rates show whether the Cast costs anything once onnxruntime has folded it.
 """
 
 from __future__ import annotations
@@ -38,8 +42,8 @@ def arrays_from_graph(network: bytes) -> dict:
     head = head_bias = None
     groupsort = any(node.op_type == "LessOrEqual" for node in graph.node)
     for tensor in graph.initializer:
-        array = numpy_helper.to_array(tensor)
-        match = re.fullmatch(r"([Wta])(\d+)_\d+", tensor.name)
+        array = numpy_helper.to_array(tensor).astype(np.float32)  # W may be stored in float16
+        match = re.fullmatch(r"([Wta])(\d+)(?:_float16)?_\d+", tensor.name)
         if match:
             found[match.group(1)][int(match.group(2))] = array
         elif re.fullmatch(r"head_\d+", tensor.name):
@@ -79,15 +83,21 @@ def main(argv=None) -> int:
     parser.add_argument("bundles", nargs="+", type=Path)
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--rows", type=int, default=1024, help="points per session call (the service's chunk)")
+    parser.add_argument("--float16-storage", action="store_true",
+                        help="compare float32 and float16 storage of the same float16-rounded weights")
     args = parser.parse_args(argv)
     points = np.random.default_rng(0).uniform(-1.0, 1.0, size=(args.points, 3)).astype(np.float32)
     print("| bundle | network | value: previous / now (M/s) | ratio | value + gradient: previous / now | ratio "
-          "| max diff value / gradient |")
-    print("|---|---|---|---|---|---|---|")
+          "| max diff value / gradient | file KB: previous / now |")
+    print("|---|---|---|---|---|---|---|---|")
     for path in args.bundles:
         previous = read_bundle(path).network
         arrays = arrays_from_graph(previous)
-        rebuilt = build_onnx(arrays)
+        if args.float16_storage:
+            arrays["weights"] = [weight.astype(np.float16).astype(np.float32) for weight in arrays["weights"]]
+            previous, rebuilt = build_onnx(arrays), build_onnx(arrays, weights="float16")
+        else:
+            rebuilt = build_onnx(arrays)
         sessions = {name: (onnx_session(graph), onnx_session(build_value_only_network(graph)))
                     for name, graph in (("previous", previous), ("now", rebuilt))}
         (value_a, gradient_a), (value_b, gradient_b) = (
@@ -99,7 +109,8 @@ def main(argv=None) -> int:
         (value_old, full_old), (value_new, full_new) = rates["previous"], rates["now"]
         print(f"| {path.name} | {size} | {value_old:.3f} / {value_new:.3f} | {value_new / value_old:.2f}x "
               f"| {full_old:.3f} / {full_new:.3f} | {full_new / full_old:.2f}x "
-              f"| {np.abs(value_a - value_b).max():.1e} / {np.abs(gradient_a - gradient_b).max():.1e} |", flush=True)
+              f"| {np.abs(value_a - value_b).max():.1e} / {np.abs(gradient_a - gradient_b).max():.1e} "
+              f"| {len(previous) / 1024:.0f} / {len(rebuilt) / 1024:.0f} |", flush=True)
     return 0
 
 

@@ -1,6 +1,7 @@
 """The Dockerfile: lint, pins shared with the README, and real builds of both targets with podman.
 
-The builds (marker ``docker``) use ../shared/tools/container_build.sh, which
+The builds (marker ``docker``; tests/image_builds.py, started in the background when
+the session begins, while these tests run last) use ../shared/tools/container_build.sh, which
 installs podman from Debian and maps python:3.11-slim onto a local stand-in;
 they need root and are skipped with the reason where that cannot run, or
 with LIPSDF_SKIP_DOCKER_TESTS=1. Cold (podman not yet installed, no base
@@ -9,7 +10,6 @@ image) they take several minutes; see the docker section of README.md.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import subprocess
@@ -22,11 +22,10 @@ import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
+from tests import image_builds
+from tests.image_builds import REPO, podman_unavailable
 from tests.service_fixtures import free_port, make_sphere_bundle
 
-REPO = Path(__file__).resolve().parents[1]
-BUILD_SCRIPT = REPO.parent / "shared" / "tools" / "container_build.sh"
-LOCAL_WHEELS = Path("/opt/wheels")  # the project machines' CPU torch wheel; the CPU index is not reachable here
 IMAGE_UID = "10001"
 
 
@@ -88,28 +87,17 @@ def test_dockerfile_and_readme_install_the_same_pins():
 
 
 # ------------------------------------------------------------------ podman builds (slow)
-def podman_unavailable() -> str | None:
-    if os.environ.get("LIPSDF_SKIP_DOCKER_TESTS"):
-        return "LIPSDF_SKIP_DOCKER_TESTS is set"
-    if not BUILD_SCRIPT.is_file():
-        return f"{BUILD_SCRIPT} is missing (it builds images with podman on machines without Docker)"
-    if os.name != "posix" or os.geteuid() != 0:
-        return "podman builds here need root (container_build.sh uses /var/lib/containers)"
-    if shutil.which("podman") is None and shutil.which("apt-get") is None:
-        return "podman is not installed and there is no apt-get to install it"
-    return None
-
-
 docker = pytest.mark.skipif(podman_unavailable() is not None, reason=str(podman_unavailable()))
 
 
-def build(target: str, tag: str, extra_args: str = "") -> str:
-    started = time.monotonic()
-    result = subprocess.run(["bash", str(BUILD_SCRIPT), str(REPO), target, tag], capture_output=True, text=True,
-                            env={**os.environ, "EXTRA_BUILD_ARGS": extra_args}, timeout=3600)
-    assert result.returncode == 0, f"building {target} failed:\n{result.stderr[-6000:]}"
-    print(f"built {target} in {time.monotonic() - started:.0f} s")
-    return tag
+@pytest.fixture(scope="module")
+def service_image():
+    return image_builds.image("service")
+
+
+@pytest.fixture(scope="module")
+def worker_image():
+    return image_builds.image("worker")
 
 
 def podman(*args: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -131,11 +119,6 @@ def run_flags() -> list[str]:
     pid_max = int(Path("/proc/sys/kernel/pid_max").read_text()) if Path("/proc/sys/kernel/pid_max").exists() else 32768
     nproc = min(32768, pid_max)
     return ["--network", "host", "--ulimit", f"nofile={nofile}:{nofile}", "--ulimit", f"nproc={nproc}:{nproc}"]
-
-
-@pytest.fixture(scope="module")
-def service_image():
-    return build("service", "localhost/lipsdf-test:service")
 
 
 @pytest.fixture()
@@ -188,11 +171,8 @@ def test_service_image_serves_queries_and_stops_cleanly(service_image, store_vol
 
 @pytest.mark.docker
 @docker
-def test_worker_image_has_the_fitting_stack_and_stops_on_sigterm(store_volume):
-    wheels = LOCAL_WHEELS if any(LOCAL_WHEELS.glob("torch-2.13.0*.whl")) else None
-    extra = (f"--volume {wheels}:/wheels:ro --build-arg TORCH_EXTRA_INDEX_URL= --build-arg TORCH_FIND_LINKS=/wheels"
-             if wheels else "")
-    image = build("worker", "localhost/lipsdf-test:worker", extra)
+def test_worker_image_has_the_fitting_stack_and_stops_on_sigterm(worker_image, store_volume):
+    image = worker_image
     versions = podman("run", "--rm", *run_flags(), "--entrypoint", "python", image, "-c",
                       "import torch, trimesh, igl, onnxruntime; print(torch.__version__, torch.version.cuda)")
     assert versions.stdout.split() == ["2.13.0+cpu", "None"]
