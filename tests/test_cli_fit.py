@@ -124,7 +124,7 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
 
     args = build_parser().parse_args(["mesh.obj", "--out", "x", "--coarse-levels", "0"])
     assert config_from_args(args).coarse_levels == 0
-    assert config_from_options({"preset": "default"}).coarse_levels == 3
+    assert config_from_options({"preset": "default"}).coarse_levels == 5
     assert config_from_options({"preset": "paper"}).coarse_levels == 0
     with pytest.raises(ValueError, match="coarse_levels"):
         config_from_options({"coarse_levels": 2.5})
@@ -134,6 +134,13 @@ def test_coarse_levels_reach_the_config_from_the_cli_and_a_job():
     assert config_from_options({"preset": "paper"}).surface_weight == 0.0
     with pytest.raises(ValueError, match="surface_weight"):
         config_from_options({"surface_weight": -1.0})
+    args = build_parser().parse_args(["mesh.obj", "--out", "x", "--network-encoding", "float32"])
+    assert config_from_args(args).network_encoding == "float32"
+    assert config_from_options({"preset": "default"}).network_encoding == "float16"
+    assert config_from_options({"preset": "fast"}).network_encoding == "float16"
+    assert config_from_options({"preset": "paper"}).network_encoding == "float32"
+    with pytest.raises(ValueError, match="network_encoding"):
+        config_from_options({"network_encoding": "int8"})
     args = build_parser().parse_args(["mesh.obj", "--out", "x", "--surface-slope-weight", "0.5"])
     assert config_from_args(args).surface_slope_weight == 0.5
     for bad in (-0.5, True, 101.0):

@@ -92,9 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "losslessly, 4.3-4.6 bytes a centre, the default; the fit solves and bounds the "
                              "decoded field) or float32 (16 bytes)")
     parser.add_argument("--network-encoding", choices=("float16", "float32"),
-                        help="storage of the network's weight matrices: float16 (half the bytes, the default of "
-                             "the default and fast presets; rounded after training, still 1-Lipschitz, the detail "
-                             "field fitted on the rounded network) or float32")
+                        help="storage of the network's weight matrices: float16 (half the bytes, the default and "
+                             "fast presets'; rounded after training, still 1-Lipschitz, the detail field fitted on "
+                             "the rounded network) or float32 (the paper preset's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars, summary only")
     return parser
 

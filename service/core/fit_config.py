@@ -214,8 +214,20 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
                         width=64, layers=6, network_fallback=((64, 10),), network_fallback_above=1.2e-3,
                         centers=200_000, kernel="auto", min_support_spacing=5.0, refine_rounds=1,
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
-                        zero_set_anchors=True, slope_anchors=0.7, coarse_levels=3, surface_weight=0.3,
-                        surface_phases=1, solver_regularisation=0.01, prune=1e-5, network_encoding="float16")
+                        zero_set_anchors=True, slope_anchors=0.7, coarse_levels=5, surface_weight=0.3,
+                        surface_phases=1, solver_regularisation=0.01, prune=1e-5,
+                        network_encoding="float16")
+# The network's weight matrices are stored in float16 (network_encoding): rounded right after training, so the
+# export check, the detail field and every bound are computed on the network the bundle holds, which stays
+# 1-Lipschitz (each normaliser follows from its rounded W). Rounding moves f by 2e-5 on average (1.4e-4 at most);
+# against float32 in the same run, `fast` kept its accuracy on every shared mesh to the digits reported with
+# bundles 23-25% smaller (the bunny 0.25x -> 0.19x of its binary PLY), `default` on every mesh with bundles 5-9%
+# smaller, at the same query speed (onnxruntime folds the Cast at load). Up to 5 coarse levels, not 3: the ogre
+# and suzanne needed all 3 and ended 1-2% inside the finest support's reach, so on the ogre the rounded network
+# left 4 centres beyond it after the third level, and those 4 set the finest sigma of 298k centres (0.0204 ->
+# 0.0237: K 771 -> 1117, neighbours near the surface 140 -> 180); a fourth level of 67 centres serves them and
+# the fit is the float32 one's again (K 767, 140 neighbours). A fit that needs at most 3 levels is unchanged
+# (bench/results/fit.md, session 27).
 # Pruning (paper 3.4) at |w| < 1e-5 drops 1-6% of the centres (fandisk 6.2%, the others 0.8-1.8%) with mean and
 # p99 |F|, the zero set, overestimation and K unchanged on every shared mesh, for up to 9 s more detail stage;
 # 3e-5 drops 2-17% but costs fandisk 5.6% of its mean |F|, 1e-4 drops 8-39% and doubles it (2.2 -> 4.6e-5)
