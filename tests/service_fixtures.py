@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.distance import cdist
+from scipy.spatial import cKDTree
 
 from lipsdf.service.core.analytic_network import sdf_network  # noqa: F401 - the tests' analytic graphs
 from lipsdf.service.core.analytic_network import sphere_network as analytic_sphere_network
@@ -97,16 +97,24 @@ def make_sphere_bundle(
 
 
 def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str = "quadratic", levels=None):
-    """F at normalised points by brute force over all centres (float64); ``levels`` as in make_sphere_bundle."""
+    """F at normalised points from every centre within its support (float64); ``levels`` as in make_sphere_bundle.
+
+    Independent of the engine's lookups: scipy's k-d tree lists every (point, centre) pair closer than the
+    level's sigma with its exact distance (phi vanishes beyond), and the sum runs over those pairs.
+    """
     x = np.asarray(x, dtype=np.float64)
     value = np.linalg.norm(x, axis=1) - SPHERE_RADIUS
     if centers is None or not len(centers):
         return value
     levels = [(sigma, kernel, len(centers))] if levels is None else list(levels)
+    points = cKDTree(x)
     start = 0
     for level_sigma, level_kernel, count in levels:
-        r = cdist(x, np.asarray(centers[start:start + count], np.float64)) / level_sigma
-        value = value + phi(r, level_kernel) @ np.asarray(weights[start:start + count], np.float64)
+        level_centers = np.asarray(centers[start:start + count], np.float64)
+        level_weights = np.asarray(weights[start:start + count], np.float64)
+        pairs = points.sparse_distance_matrix(cKDTree(level_centers), level_sigma, output_type="coo_matrix")
+        terms = phi(pairs.data / level_sigma, level_kernel) * level_weights[pairs.col]
+        value = value + np.bincount(pairs.row, weights=terms, minlength=len(x))
         start += count
     return value
 
