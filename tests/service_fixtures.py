@@ -119,6 +119,16 @@ def oracle_field(x, centers=None, weights=None, sigma: float = 0.1, kernel: str 
     return value
 
 
+def level_rows(centers, weights, counts) -> list[np.ndarray]:
+    """Each level's (centre, weight) rows in a canonical order: a level is a set, stored in Morton order."""
+    rows, start = [], 0
+    for count in counts:
+        block = np.column_stack([centers[start:start + count], weights[start:start + count]]).astype(np.float64)
+        rows.append(block[np.lexsort(block.T[::-1])])
+        start += count
+    return rows
+
+
 def ball_samples(centre, radius: float, count: int, rng: np.random.Generator) -> np.ndarray:
     """(count, 3) points uniform in the closed ball B(centre, radius)."""
     directions = rng.normal(size=(count, 3))

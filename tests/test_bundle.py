@@ -23,7 +23,7 @@ from lipsdf.service.core.bundle import (
     write_bundle,
     write_bundle_files,
 )
-from tests.service_fixtures import sphere_network
+from tests.service_fixtures import level_rows, sphere_network
 
 
 def _manifest():
@@ -193,19 +193,9 @@ def _two_levels(rng):
     return centers, weights, manifest
 
 
-def _level_rows(centers, weights, counts):
-    """Each level's (centre, weight) rows in a canonical order: a level is a set, stored in Morton order."""
-    rows, start = [], 0
-    for count in counts:
-        block = np.column_stack([centers[start:start + count], weights[start:start + count]]).astype(np.float64)
-        rows.append(block[np.lexsort(block.T[::-1])])
-        start += count
-    return rows
-
-
 def _same_field(bundle, centers, weights, counts) -> bool:
-    return all(np.array_equal(a, b) for a, b in zip(_level_rows(bundle.centers, bundle.weights, counts),
-                                                    _level_rows(centers, weights, counts)))
+    return all(np.array_equal(a, b) for a, b in zip(level_rows(bundle.centers, bundle.weights, counts),
+                                                   level_rows(centers, weights, counts)))
 
 
 def test_quantised_bundles_pack_their_centres_and_decode_to_what_was_bounded(tmp_path):

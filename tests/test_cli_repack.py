@@ -12,7 +12,7 @@ import pytest
 from lipsdf.service.core.bundle import (CENTER_RANGE, FORMAT_VERSION, quantise_centers, quantise_weights,
                                         read_bundle, write_bundle, write_bundle_files)
 from lipsdf.worker.cli import main
-from tests.service_fixtures import sphere_network
+from tests.service_fixtures import level_rows, sphere_network
 
 COUNTS = [60, 20_000]
 
@@ -49,15 +49,6 @@ def format_3_bundle(path, seed: int = 0):
     return centers, weights
 
 
-def level_rows(centers, weights):
-    rows, start = [], 0
-    for count in COUNTS:
-        block = np.column_stack([centers[start:start + count], weights[start:start + count]]).astype(np.float64)
-        rows.append(block[np.lexsort(block.T[::-1])])
-        start += count
-    return rows
-
-
 def test_repack_rewrites_a_format_3_bundle_smaller_with_the_same_field(tmp_path, capsys):
     centers, weights = format_3_bundle(tmp_path / "ball")
     before = (tmp_path / "ball" / "detail.npz").stat().st_size
@@ -66,7 +57,8 @@ def test_repack_rewrites_a_format_3_bundle_smaller_with_the_same_field(tmp_path,
     assert "format 3 -> 4" in capsys.readouterr().out
     repacked = read_bundle(tmp_path / "ball")
     assert repacked.manifest["format_version"] == FORMAT_VERSION
-    for got, expected in zip(level_rows(repacked.centers, repacked.weights), level_rows(centers, weights)):
+    for got, expected in zip(level_rows(repacked.centers, repacked.weights, COUNTS),
+                             level_rows(centers, weights, COUNTS)):
         np.testing.assert_array_equal(got, expected)
     assert (tmp_path / "ball" / "detail.npz").stat().st_size < 0.75 * before
     assert (tmp_path / "ball" / "preview.png").read_bytes() == b"\x89PNG picture"
