@@ -17,7 +17,9 @@ import trimesh
 from lipsdf.service.core.engine import SdfModel
 from lipsdf.service.core.fit_config import preset
 from lipsdf.service.core.mesh_input import NormalisedMesh
-from lipsdf.worker.coarse_levels import OFFSET, REGION_SPACINGS, SPACINGS_PER_SIGMA
+from lipsdf.worker import coarse_levels
+from lipsdf.worker.coarse_levels import (OFFSET, REGION_SPACINGS, SPACINGS_PER_SIGMA, STRAGGLER_LEVELS,
+                                         STRAGGLER_SHARE)
 from lipsdf.worker.export import onnx_session
 from lipsdf.worker.fit import Reporter, _onnx_field, fit_detail_field
 from lipsdf.worker.sampling import sample_surface
@@ -84,7 +86,7 @@ def test_the_large_support_is_confined_to_the_spike(fits, mesh):
         assert level.sigma > adaptive.sigma
     assert adaptive.coarse_levels[0].sigma > 3 * adaptive.sigma
     # the finest level keeps the support the centre spacing asks for, not the spike's
-    assert "spacing" in adaptive.sigma_rule and "distance" in single.sigma_rule
+    assert "distance" not in adaptive.sigma_rule and "distance" in single.sigma_rule
     assert adaptive.sigma < 0.25 * single.sigma
     assert adaptive.mean_neighbours < 0.2 * single.mean_neighbours
     assert max(level.sigma for level in adaptive.coarse_levels) <= single.sigma * 1.0001
@@ -110,6 +112,34 @@ def test_accuracy_on_the_thick_part_matches_a_fit_without_the_spike(fits, plain_
     assert adaptive_error.max() <= 3.0 * plain_error.max()
     # the spike is restored too: f is 0.1-0.4 off there
     assert abs_field(adaptive, spike).mean() < 0.01 * SPIKE_LENGTH
+
+
+def test_stragglers_past_the_level_cap_get_a_level_of_their_own(mesh, network_field, monkeypatch):
+    capped = CONFIG.replace(coarse_levels=1)
+    fit = fit_detail_field(mesh, network_field, capped, np.random.default_rng(0), Reporter())
+    monkeypatch.setattr(coarse_levels, "STRAGGLER_SHARE", 0.0)
+    cliff = fit_detail_field(mesh, network_field, capped, np.random.default_rng(0), Reporter())
+    # one level leaves a few of the spike's centres beyond the finest support's reach; without a level of their
+    # own, the paper's rule lets those few set the support of every centre
+    assert len(cliff.coarse_levels) == 1
+    beyond = cliff.coarse_levels[0].record["far_after"]
+    assert 0 < beyond <= STRAGGLER_SHARE * len(cliff.fine_distances)
+    assert "distance" in cliff.sigma_rule and f"set by {beyond} of {len(cliff.fine_distances)} centres" in cliff.sigma_rule
+    # with one: the cap's level as before, then a small level for the stragglers only
+    assert 2 <= len(fit.coarse_levels) <= 1 + STRAGGLER_LEVELS
+    assert [level.record["stragglers"] for level in fit.coarse_levels] == [False] + [True] * (len(fit.coarse_levels) - 1)
+    assert fit.coarse_levels[0].sigma == pytest.approx(cliff.coarse_levels[0].sigma)
+    straggler_level = fit.coarse_levels[1]
+    assert straggler_level.record["far_centers"] == beyond
+    assert len(straggler_level.weights) < 0.05 * len(fit.weights)
+    # the finest support is the spacing floor again, every centre within its reach, and fewer neighbours
+    assert "distance" not in fit.sigma_rule and fit.sigma < cliff.sigma / 1.05
+    assert fit.fine_distances.max() * CONFIG.support_scale <= fit.sigma * 1.0001
+    assert fit.mean_neighbours < 0.9 * cliff.mean_neighbours
+    surface = sample_surface(mesh.trimesh, 20_000, np.random.default_rng(5)).astype(np.float32)
+    errors = [np.abs(network_field.values(surface) + each.detail().evaluate(surface)) for each in (fit, cliff)]
+    assert errors[0].mean() <= 1.25 * errors[1].mean() + 1e-6
+    assert errors[0].max() <= 2.0 * errors[1].max()
 
 
 def test_every_bound_holds_under_dense_sampling(fits, tmp_path):

@@ -30,7 +30,14 @@ set, get coarse levels first:
 4. the fine centres whose projection can meet the new support are projected
    again onto the zero set of the corrected field (safe steps with the levels'
    rigorous gradient bounds), and the loop goes on while some are still far,
-   up to ``coarse_levels`` levels.
+   up to ``coarse_levels`` levels;
+5. past that cap, a few stragglers (at most STRAGGLER_SHARE of the centres)
+   still beyond reach get up to STRAGGLER_LEVELS more levels of their own.
+   Without them the paper's rule would let those few set the finest sigma of
+   every centre: the cliff the cap alone leaves (the ogre's float16 network
+   with 3 levels: 4 of 298k centres raised the finest sigma 0.0204 -> 0.0237,
+   neighbours 140 -> 180, K 771 -> 1117). Their levels are small (the
+   stragglers' region only), so they cost little of the time the cap bounds.
 
 The finest level is then fitted (by :func:`lipsdf.worker.fit.fit_detail_field`)
 on the residual field these levels leave, exactly as the single level was.
@@ -67,6 +74,11 @@ OFFSET = 0.5
 MIN_CLEARANCE = 0.8
 # Their target is the exact signed distance shrunk by this share.
 UNDERSHOOT = 0.2
+# Past the cap, centres still beyond the finest support's reach get levels of their own while they are at
+# most this share of the centres (the cliff's stragglers: 4 of 298k on the ogre), ...
+STRAGGLER_SHARE = 1e-3
+# ...at most this many such levels.
+STRAGGLER_LEVELS = 2
 
 
 @dataclass(frozen=True)
@@ -149,9 +161,12 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
     field = network_field
     if config.min_support_spacing <= 0.0:
         return CoarseLevels(levels, field, distances)
-    for number in range(config.coarse_levels):
+    for number in range(config.coarse_levels + STRAGGLER_LEVELS if config.coarse_levels else 0):
         far = distances > reach
         if not far.any():
+            break
+        straggling = number >= config.coarse_levels
+        if straggling and far.sum() > STRAGGLER_SHARE * len(distances):
             break
         farthest = float(distances[far].max())
         served = far
@@ -193,6 +208,7 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
             "surface_centers": int(len(on_surface)), "offset_normalised": offset,
             "offsets_left_out": int((~clear).sum()),
             "spacing_normalised": level_spacing, "far_centers": int(far.sum()), "served_centers": int(served.sum()),
+            "stragglers": straggling,
             "region_centers": int(near_far.sum()), "reach_normalised": reach,
             "max_distance_before_normalised": float(distances.max()),
             "mean_neighbours": system.mean_neighbours, "iterations": solve.iterations,

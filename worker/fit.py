@@ -269,7 +269,13 @@ def _support_radius(spacing: float, distances: np.ndarray, config: FitConfig) ->
     from_spacing = config.min_support_spacing * spacing
     if from_spacing > from_distance:
         return from_spacing, f"{config.min_support_spacing:.4g} x median centre spacing"
-    return from_distance, f"{config.support_scale} x max centre distance to f=0"
+    rule = f"{config.support_scale} x max centre distance to f=0"
+    if from_spacing > 0.0:
+        # what set every centre's support: how few centres lie beyond the spacing floor's reach
+        beyond = int((config.support_scale * np.asarray(distances) > from_spacing).sum())
+        rule += (f", set by {beyond} of {len(distances)} centres beyond the reach of "
+                 f"{config.min_support_spacing:.4g} x median centre spacing")
+    return from_distance, rule
 
 
 def _choose_kernel(spacing: float, sigma: float, config: FitConfig) -> tuple[str, str]:

@@ -180,7 +180,7 @@ def summary_lines(manifest: dict) -> list[str]:
                       if fit['solver'].get('regularisation') else "")),
     ]
     for number, level in enumerate(fit.get("coarse_levels") or []):
-        rows.append((f"coarse level {number + 1}",
+        rows.append((f"coarse level {number + 1}" + (" (stragglers past the cap)" if level.get("stragglers") else ""),
                      f"sigma {_fmt(level['sigma_normalised'], 4)}, {level['count']} centres ({_fmt(level['mean_neighbours'])} "
                      f"neighbours each) for {level['far_centers']} centres farther than {_fmt(level['reach_normalised'])} "
                      f"from the zero set; max distance {_fmt(level['max_distance_before_normalised'])} -> "

@@ -48,7 +48,7 @@ class FitConfig:
     kernel: str = "quadratic"  # radial kernel: quadratic (paper), wendland-c2, or auto (Wendland unless sigma is many spacings)
     support_scale: float = 1.1  # sigma = support_scale * max distance of a centre to f's zero set
     min_support_spacing: float = 3.0  # ...but at least this x the median centre spacing, so supports overlap (0 = off)
-    coarse_levels: int = 0  # up to this many coarser levels under the finest, only where centres are too far from f = 0 for it (0 = the paper's one sigma)
+    coarse_levels: int = 0  # up to this many coarser levels under the finest, only where centres are too far from f = 0 for it (0 = the paper's one sigma); past it, up to 2 more for a few stragglers (worker/coarse_levels.py)
     coarse_level_ratio: float = 0.0  # each coarse level but the last corrects only the centres within this factor of the farthest one's distance, so a smaller sigma serves the rest (0 = every far centre in the first level)
     fine_neighbours: float = 0.0  # finest level: supports shrink, in classes, where a centre's support holds more than about this many centres (0 = one sigma)
     neighbour_budget: float = 0.0  # finest level: fitted again with a smaller spacing floor (one sigma still) when its centres hold more than this many neighbours each (0 = off)
