@@ -415,7 +415,8 @@ class Model(_ModelBase, _Queries):
         """Whether the server (the replica that answers) holds the model loaded, with its certificates built.
 
         Returns ``{"model", "loaded", "ready", "certificates": {"zero_set_cover": {"state", ...},
-        "far_field_bound": {...}, "far_field": {...}, "far_field_shortcut": {...}}}``; states are ``not started``, ``building``, ``ready``, ``failed``
+        "far_field_bound": {...}, "far_field": {...}, "far_field_shortcut": {...},
+        "contact_witnesses": {...}}}``; states are ``not started``, ``building``, ``ready``, ``failed``
         (``disabled`` for a cover the server does not use). Loads and builds nothing.
         """
         return self._client._json(self._client._certificates_request(self.id))

@@ -63,10 +63,14 @@ class Settings(BaseSettings):
                                            "CPU cores divided among the processes).")
     onnx_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per chunk.")
     chunk_points: int = Field(1024, ge=1, le=1_000_000,
-                              description="Points per chunk of value, gradient and clearance queries (bounds memory "
-                                          "per thread; small chunks keep the network in cache).")
+                              description="Points per chunk of value and gradient queries (bounds memory per "
+                                          "thread; small chunks keep the network in cache).")
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
-                                    description="Rays or points per chunk of raycast and closest-point queries.")
+                                    description="Rays, points or segments per chunk of raycast, closest-point and "
+                                                "sweep queries.")
+    sphere_chunk_points: int = Field(16384, ge=1, le=1_000_000,
+                                     description="Spheres per chunk of clearance and collision queries (their "
+                                                 "certificates favour larger chunks).")
     closest_point_search: Literal["nearest", "descent"] = Field(
         "nearest", description="Closest point: 'nearest' projects queries far from the surface from the model's "
                                "zero-set cover's nearest possibly crossed leaf and moves answers by tangent "
@@ -84,6 +88,10 @@ class Settings(BaseSettings):
                           "gradient and clearance without the network where they prove the far field's "
                           "distance is the answer: the same answers, 1.3-2x faster on points away from "
                           "the surface.")
+    contact_witnesses: bool = Field(
+        True, description="With the zero-set cover on, find a point of negative F for each of its leaves (12 "
+                          "bytes a cover node, 1-2.5 MB a loaded model) and answer a collision flag without "
+                          "evaluating F where the sphere holds its leaf's point: the same flags and margins.")
     query_scheduling: Literal["small_first", "fifo"] = Field(
         "small_first", description="Order of the chunks waiting on the thread pool: small requests' first, "
                                    "sharing the threads with large ones (small_request_points, "

@@ -324,12 +324,17 @@ def test_clearance_exact(plain):
 def test_chunking_does_not_change_results(tmp_path, executor):
     bundle = read_bundle(make_sphere_bundle(tmp_path / "s", center=CENTER, scale=SCALE, centers=bumpy_detail()[0],
                                             weights=bumpy_detail()[1], sigma=bumpy_detail()[2]).path)
-    small = SdfModel(bundle, executor, EngineConfig(chunk_points=7))
-    large = SdfModel(bundle, executor, EngineConfig(chunk_points=100_000))
+    small = SdfModel(bundle, executor, EngineConfig(chunk_points=7, march_chunk_points=7, sphere_chunk_points=7))
+    large = SdfModel(bundle, executor, EngineConfig(chunk_points=100_000, march_chunk_points=100_000,
+                                                    sphere_chunk_points=100_000))
     rng = np.random.default_rng(8)
     points = random_points(rng, 100)
     directions = rng.normal(size=(100, 3))
+    spheres = np.column_stack([points, rng.uniform(0.0, 0.3, size=100)])
     np.testing.assert_array_equal(small.value(points), large.value(points))
+    for query in ("clearance", "collision"):
+        for a, b in zip(getattr(small, query)(spheres), getattr(large, query)(spheres)):
+            np.testing.assert_array_equal(a, b)
     for a, b in zip(small.closest_point(points), large.closest_point(points)):
         np.testing.assert_array_equal(a, b)
     for a, b in zip(small.raycast(points, directions), large.raycast(points, directions)):

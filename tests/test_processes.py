@@ -146,7 +146,7 @@ def test_every_child_warmed_the_model_before_serving(server):
             stopped.send_signal(signal.SIGCONT)
         states = {name: state["state"] for name, state in response.json()["certificates"].items()}
         assert states == {"zero_set_cover": "ready", "far_field_bound": "ready", "far_field": "ready",
-                          "far_field_shortcut": "ready"}, states
+                          "far_field_shortcut": "ready", "contact_witnesses": "ready"}, states
 
 
 def test_fit_workers_run_once_and_yield_to_every_child_s_queries(server):

@@ -51,6 +51,8 @@ def engine_config(settings: Settings) -> EngineConfig:
     """The engine configuration ``settings`` name (what every loaded model runs with)."""
     return EngineConfig(onnx_threads=settings.onnx_threads, chunk_points=settings.chunk_points,
                         march_chunk_points=settings.march_chunk_points,
+                        sphere_chunk_points=settings.sphere_chunk_points,
+                        contact_witnesses=settings.contact_witnesses,
                         closest_point_search=settings.closest_point_search, far_field=settings.far_field,
                         far_field_shortcut=settings.far_field_shortcut,
                         detail_index=settings.detail_index, chunks_per_request=settings.chunks_per_request,

@@ -32,6 +32,7 @@ import numpy as np
 
 from .background_build import BackgroundBuild
 from .bundle import ONNX_GRADIENT, ONNX_INPUT, ONNX_VALUE, Bundle
+from .contact_witnesses import ContactWitnesses
 from .load_limits import DeadlineExceeded, check_deadline, no_deadline, time_left
 from .far_field import FAR_FIELDS, FarField
 from .far_field_shortcut import FarFieldShortcut
@@ -195,12 +196,18 @@ class EngineConfig:
       onnxruntime intra-op threads per session (chunks already run in
       parallel on the executor, so 1 is usually best).
     chunk_points : int
-      Rows per chunk of the one-pass queries (value, gradient, clearance):
-      small chunks keep the network's activations in cache (bench/results/
-      query.md: 1024 rows ran 1.2-1.3x faster than 8192 on 2 cores).
+      Rows per chunk of value and gradient queries: small chunks kept the
+      network's activations in cache (bench/results/query.md, session 6:
+      1024 rows ran 1.2-1.3x faster than 8192 on 2 cores; within noise of
+      16384 on today's 6 x 64 and 10 x 64 networks, session 28).
     march_chunk_points : int
-      Rows per chunk of the iterative queries (raycast, closest point),
-      whose per-iteration overhead favours larger chunks.
+      Rows per chunk of the iterative queries (raycast, closest point,
+      sweep), whose per-iteration overhead favours larger chunks.
+    sphere_chunk_points : int
+      Rows per chunk of clearance and collision: their certificates are
+      many small array operations per chunk, which larger chunks amortise
+      (session 28: at 16384 rows instead of 1024, collision 1.7-2.1x and
+      clearance 1.1-1.7x faster on the default bundles).
     detail_index : str
       ``"grid"`` or ``"kdtree"`` (see ``DetailField``).
     zero_set_cover : bool
@@ -263,11 +270,18 @@ class EngineConfig:
       built after the far field, up to 9.8 MB a model) and answer value,
       gradient and clearance without the network at points where they prove
       that the far field's distance wins: the same answers, bit for bit.
+    contact_witnesses : bool
+      With the cover on, find a point of negative F for each of its leaves
+      (:mod:`.contact_witnesses`, built after the cover, 12 bytes a cover
+      node) and answer a collision flag without evaluating F where the sphere
+      holds its leaf's witness: such a sphere is not free; the same flags and
+      margins.
     """
 
     onnx_threads: int = 1
     chunk_points: int = 1024
     march_chunk_points: int = 8192
+    sphere_chunk_points: int = 16384
     detail_index: str = "grid"
     zero_set_cover: bool = True
     cover_levels: int = COVER_LEVELS
@@ -279,6 +293,7 @@ class EngineConfig:
     closest_point_search: str = "nearest"
     far_field: str = "cover"
     far_field_shortcut: bool = True
+    contact_witnesses: bool = True
 
 
 def chunk_bounds(n: int, rows: int, parallel: int = 1) -> list[tuple[int, int]]:
@@ -338,6 +353,7 @@ class SdfModel:
         self._executor = executor
         self._chunk_points = max(1, int(config.chunk_points))
         self._march_chunk_points = max(1, int(config.march_chunk_points))
+        self._sphere_chunk_points = max(1, int(config.sphere_chunk_points))
         options = ort.SessionOptions()
         options.intra_op_num_threads = max(1, int(config.onnx_threads))
         options.inter_op_num_threads = 1
@@ -373,6 +389,8 @@ class SdfModel:
         self._far_field = BackgroundBuild("far_field", self._build_far_field, FarField.describe)
         self._use_shortcut = self._tight_far_field and bool(config.far_field_shortcut)
         self._shortcut = BackgroundBuild("far_field_shortcut", self._build_shortcut, FarFieldShortcut.describe)
+        self._use_witnesses = self._use_cover and bool(config.contact_witnesses)
+        self._witnesses = BackgroundBuild("contact_witnesses", self._build_witnesses, ContactWitnesses.describe)
 
     def _domain_box(self, bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.manifest.get("bounds_world")
@@ -827,6 +845,7 @@ class SdfModel:
         builds = ([self._cover] if self._use_cover else []) + [self._far_bound]
         builds += [self._far_field] if self._tight_far_field else []
         builds += [self._shortcut] if self._use_shortcut else []
+        builds += [self._witnesses] if self._use_witnesses else []
         for build in builds:
             build.start()
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -843,8 +862,9 @@ class SdfModel:
         cover = self._cover.describe() if self._use_cover else {"state": "disabled"}
         far_field = self._far_field.describe() if self._tight_far_field else {"state": "disabled"}
         shortcut = self._shortcut.describe() if self._use_shortcut else {"state": "disabled"}
+        witnesses = self._witnesses.describe() if self._use_witnesses else {"state": "disabled"}
         return {"zero_set_cover": cover, "far_field_bound": self._far_bound.describe(), "far_field": far_field,
-                "far_field_shortcut": shortcut}
+                "far_field_shortcut": shortcut, "contact_witnesses": witnesses}
 
     @property
     def domain_box(self) -> tuple[np.ndarray, np.ndarray]:
@@ -880,6 +900,23 @@ class SdfModel:
         with no_deadline():
             return FarFieldShortcut(self._far_field.get(wait=True), self.detail.support_distance_lower_bound,
                                     self._network_values)
+
+    def contact_witnesses(self, wait: bool = True) -> ContactWitnesses | None:
+        """The model's :class:`ContactWitnesses` (built once, after the cover); None when the engine runs without them."""
+        if not self._use_witnesses:
+            return None
+        return self._witnesses.get(wait=wait)
+
+    def _build_witnesses(self) -> ContactWitnesses:
+        with no_deadline():
+            return ContactWitnesses(self._cover.get(wait=True),
+                                    lambda x: self._map_chunks(lambda chunk: (self.field(chunk),), x)[0])
+
+    def _witnesses_for_queries(self, cover: ZeroSetCover | None) -> ContactWitnesses | None:
+        """The contact witnesses once built, for queries that have the cover; None until then (not waited for)."""
+        if cover is None or not self._use_witnesses:
+            return None
+        return self._witnesses.get(wait=False)
 
     def _shortcut_for_queries(self, far_field: FarField | None) -> FarFieldShortcut | None:
         """The far-field shortcut once built, for queries that have the far field; None until then (not waited for)."""
@@ -1087,15 +1124,17 @@ class SdfModel:
                 value[rest] = far_field.tighten(c[rest], rest_value, found=(distance[rest], None))
             return value * self.scale - chunk[:, 3], free
 
-        return self._map_chunks(run, spheres, locality=spheres[:, :3])
+        return self._map_chunks(run, spheres, rows=self._sphere_chunk_points, locality=spheres[:, :3])
 
     def collision(self, spheres):
         """Certified collision flags of spheres, without the exact clearance (for planners).
 
         A sphere whose centre lies in a certified-free leaf of positive sign of
         the zero-set cover, farther from the zero set than its radius, is
-        settled from the cover alone, without evaluating F; the others are
-        certified as in :meth:`clearance`, so the flags are :meth:`clearance`'s.
+        settled from the cover alone, without evaluating F, and so is one that
+        holds its leaf's contact witness (a point of negative F: not free,
+        :mod:`.contact_witnesses`); the others are certified as in
+        :meth:`clearance`, so the flags are :meth:`clearance`'s.
 
         Parameters
         ----------
@@ -1114,6 +1153,7 @@ class SdfModel:
         spheres = self._check_spheres(spheres)
         far_field = self._far_field_for_queries()
         cover = self.zero_set_cover(wait=False) if self._use_cover else None
+        witnesses = self._witnesses_for_queries(cover)
 
         def run(chunk):
             c = self._to_normalised(chunk[:, :3])
@@ -1129,6 +1169,9 @@ class SdfModel:
                 margin[settled] = leaves.bound[settled] - radius[settled]
                 # a centre in a free leaf of negative sign is inside the model: no sphere there is free
                 undecided = ~settled & ~(leaves.free & (leaves.sign < 0.0))
+                if witnesses is not None:
+                    # nor is a sphere that holds a point of negative F
+                    undecided &= ~witnesses.hold(c, radius, leaves.node)
                 if far_field is not None:
                     # clearance's other proof: the ball misses every box that may hold a zero
                     distance = np.zeros(len(c))
@@ -1150,7 +1193,7 @@ class SdfModel:
                     free[rest[by_distance]] = True
             return free, margin * self.scale
 
-        return self._map_chunks(run, spheres, locality=spheres[:, :3])
+        return self._map_chunks(run, spheres, rows=self._sphere_chunk_points, locality=spheres[:, :3])
 
     def sweep(self, segments):
         """Spheres moving along straight segments: certified free over the whole motion, or where they may touch.

@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .zero_set_cover import ZeroSetCover
+from .zero_set_cover import ZeroSetCover, cover_leaves
 
 CLOSEST_POINT_SEARCHES = ("nearest", "descent")
 # Leaves whose centres are nearest to a query, among which the nearest box is
@@ -74,26 +74,9 @@ EIKONAL_SLACK = 1e-3
 
 def crossed_leaves(cover: ZeroSetCover) -> tuple[np.ndarray, np.ndarray]:
     """Lower corners (m, 3) and sides (m,) of the cover's possibly crossed leaves, level by level."""
-    shape = np.array(cover.root_nodes.shape)
-    cells = np.stack(np.meshgrid(*(np.arange(k) for k in shape), indexing="ij"), axis=-1).reshape(-1, 3)
-    nodes = cover.root_nodes.reshape(-1).astype(np.int64)
-    lower = cover.lo + cover.root_cell * cells.astype(np.float64)
-    size = float(cover.root_cell)
-    octants = np.array([[(o >> axis) & 1 for axis in range(3)] for o in range(8)], dtype=np.float64)
-    found_lower, found_size = [], []
-    for _ in range(cover.levels):
-        children = cover.first_child[nodes]
-        leaf = children < 0
-        crossed = leaf & (cover.sign[nodes] == 0)
-        found_lower.append(lower[crossed])
-        found_size.append(np.full(int(crossed.sum()), size))
-        inner = ~leaf
-        if not inner.any():
-            break
-        size *= 0.5
-        nodes = (children[inner][:, None] + np.arange(8)).reshape(-1)
-        lower = (lower[inner][:, None, :] + size * octants).reshape(-1, 3)
-    return np.concatenate(found_lower), np.concatenate(found_size)
+    nodes, lower, size = cover_leaves(cover)
+    crossed = cover.sign[nodes] == 0
+    return lower[crossed], size[crossed]
 
 
 class BoxIndex:

@@ -192,6 +192,39 @@ def _descend(x, lo, root_cell, root_nodes, first_child, levels, node_out, lower_
         inside_out[q] = inside
 
 
+def cover_leaves(cover: ZeroSetCover) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every leaf of the cover, level by level (root level first).
+
+    Returns
+    -------
+    nodes : (m,) int64
+      The leaves' node indices.
+    lower : (m, 3) float64
+      Their lower corners (normalised).
+    size : (m,) float64
+      Their sides.
+    """
+    shape = np.array(cover.root_nodes.shape)
+    cells = np.stack(np.meshgrid(*(np.arange(k) for k in shape), indexing="ij"), axis=-1).reshape(-1, 3)
+    nodes = cover.root_nodes.reshape(-1).astype(np.int64)
+    lower = cover.lo + cover.root_cell * cells.astype(np.float64)
+    size = float(cover.root_cell)
+    found_nodes, found_lower, found_size = [], [], []
+    for _ in range(cover.levels):
+        children = cover.first_child[nodes]
+        leaf = children < 0
+        found_nodes.append(nodes[leaf])
+        found_lower.append(lower[leaf])
+        found_size.append(np.full(int(leaf.sum()), size))
+        inner = ~leaf
+        if not inner.any():
+            break
+        size *= 0.5
+        nodes = (children[inner][:, None] + np.arange(8)).reshape(-1)
+        lower = (lower[inner][:, None, :] + size * OCTANTS).reshape(-1, 3)
+    return np.concatenate(found_nodes), np.concatenate(found_lower), np.concatenate(found_size)
+
+
 def _certify(centers: np.ndarray, half_diagonal: float, value: Callable, zero_free_radius: Callable):
     """(bound, sign) per cell: bound > 0 where the cell is certified free."""
     bound = np.zeros(len(centers), dtype=np.float32)
