@@ -53,6 +53,8 @@ CERTIFICATE_CHECKS = 20_000
 CERTIFICATE_SAMPLES = 32
 # The closest point's three kinds of steps are timed interleaved, this many rounds, best kept.
 CLOSEST_POINT_ROUNDS = 3
+# Rows per chunk of value, gradient, clearance and collision before session 28: the reference engine's.
+SESSION_27_CHUNK_ROWS = 1024
 
 
 def timed(function, *args, repeat: int = 1, **kwargs):
@@ -238,6 +240,11 @@ def main(argv=None) -> int:
     without_cover = SdfModel(bundle, executor, dataclasses.replace(engine, zero_set_cover=False))
     # the same bundle answering every point with the network (no far-field shortcut): the same answers
     without_shortcut = SdfModel(bundle, executor, dataclasses.replace(engine, far_field_shortcut=False))
+    # collision without the contact witnesses; and value, gradient, clearance and collision as before session 28
+    # (no witnesses, every query in chunks of 1024 rows): the same answers
+    without_witnesses = SdfModel(bundle, executor, dataclasses.replace(engine, contact_witnesses=False))
+    small_sphere_chunks = SdfModel(bundle, executor, dataclasses.replace(
+        engine, contact_witnesses=False, chunk_points=SESSION_27_CHUNK_ROWS, sphere_chunk_points=SESSION_27_CHUNK_ROWS))
     # the reference marcher's numpy steps (the cover on), against the compiled march steps of `model`
     numpy_steps = SdfModel(bundle, executor, dataclasses.replace(engine, compiled_march=False))
     # the closest point's other ways near the surface, against the nearest-point search with secant steps of
@@ -271,7 +278,8 @@ def main(argv=None) -> int:
     report["cover"] = dict(cover.describe(), wall=t_cover)
     # every engine's certificates built before anything is timed: no background build shares the cores, and a
     # query never runs on the paths used while one is missing (same answers, not bit for bit)
-    for engine in (model, without_cover, without_shortcut, numpy_steps, *projections.values()):
+    for engine in (model, without_cover, without_shortcut, without_witnesses, small_sphere_chunks, numpy_steps,
+                   *projections.values()):
         engine.warm(timeout=None)
     for label, points, points32 in (("uniform", uniform, uniform32), ("near", near, near32)):
         ours, t_value = timed(model.value, points, repeat=2)
@@ -280,10 +288,20 @@ def main(argv=None) -> int:
         (_, _), t_grad = timed(model.gradient, points, repeat=2)
         reference, t_value_ref = timed(without_shortcut.value, points, repeat=2)
         (_, _), t_grad_ref = timed(without_shortcut.gradient, points, repeat=2)
+        small_chunks, t_value_small = timed(small_sphere_chunks.value, points, repeat=2)
+        (_, _), t_grad_small = timed(small_sphere_chunks.gradient, points, repeat=2)
+        # once more each, alternating, so that the two chunkings see the same drift of this machine
+        for _ in range(2):
+            t_value = min(t_value, timed(model.value, points)[1])
+            t_value_small = min(t_value_small, timed(small_sphere_chunks.value, points)[1])
+            t_grad = min(t_grad, timed(model.gradient, points)[1])
+            t_grad_small = min(t_grad_small, timed(small_sphere_chunks.gradient, points)[1])
         report[label] = dict(value=rate(len(points), t_value), gradient=rate(len(points), t_grad),
                              o3d_sdf=rate(len(points), t_o3d), value_ref=rate(len(points), t_value_ref),
                              gradient_ref=rate(len(points), t_grad_ref),
-                             same_as_ref=bool(np.array_equal(ours, reference)))
+                             value_small_chunks=rate(len(points), t_value_small),
+                             gradient_small_chunks=rate(len(points), t_grad_small),
+                             same_as_ref=bool(np.array_equal(ours, reference) and np.array_equal(ours, small_chunks)))
         agree = np.mean(np.sign(ours) == np.sign(theirs))
         error = np.abs(ours - theirs) / bundle.scale
         notes.append(f"{label}: sign agreement with Open3D {agree:.4f}; |F - SDF_mesh| median "
@@ -348,6 +366,18 @@ def main(argv=None) -> int:
     (_, _), t_clear_again = timed(model.clearance, spheres)
     t_clear = min(t_clear, t_clear_again)
     (flags, margin), t_collision = timed(model.collision, spheres)
+    # the references interleaved with the model's own runs, best of two each (this machine drifts between runs)
+    (flags_nw, margin_nw), t_collision_nw = timed(without_witnesses.collision, spheres)
+    (flags_small, margin_small), t_collision_small = timed(small_sphere_chunks.collision, spheres)
+    (clear_small, free_small), t_clear_small = timed(small_sphere_chunks.clearance, spheres)
+    (_, _), t_collision_again = timed(model.collision, spheres)
+    (_, _), t_collision_nw_again = timed(without_witnesses.collision, spheres)
+    (_, _), t_collision_small_again = timed(small_sphere_chunks.collision, spheres)
+    (_, _), t_clear_small_again = timed(small_sphere_chunks.clearance, spheres)
+    t_collision, t_collision_nw = min(t_collision, t_collision_again), min(t_collision_nw, t_collision_nw_again)
+    t_collision_small, t_clear_small = min(t_collision_small, t_collision_small_again), min(t_clear_small,
+                                                                                           t_clear_small_again)
+    witnesses = model.certificates()["contact_witnesses"]
     exact, t_o3d_sdf = timed(scene.compute_signed_distance, Tensor(mix.astype(np.float32)))
     truly_free = exact.numpy() > spheres[:, 3]
     # the certificate is about the model: no certified sphere may hold a point where F <= 0 (checked on
@@ -366,6 +396,15 @@ def main(argv=None) -> int:
                                same_as_no_shortcut=bool(np.array_equal(clear_ours, clear_ref)
                                                         and np.array_equal(free, free_no_shortcut)),
                                collision=rate(len(spheres), t_collision), o3d=rate(len(spheres), t_o3d_sdf),
+                               collision_without_witnesses=rate(len(spheres), t_collision_nw),
+                               collision_small_chunks=rate(len(spheres), t_collision_small),
+                               clearance_small_chunks=rate(len(spheres), t_clear_small),
+                               same_as_before=bool(np.array_equal(flags, flags_nw) and np.array_equal(margin, margin_nw)
+                                                   and np.array_equal(flags, flags_small)
+                                                   and np.array_equal(margin, margin_small)
+                                                   and np.array_equal(clear_small, clear_ours)
+                                                   and np.array_equal(free_small, free)),
+                               witnesses=witnesses,
                                model_violations=int((lowest <= 0.0).sum()), checked=len(checked),
                                mesh_disagreements=int((free & ~truly_free).sum() + (flags & ~truly_free).sum()),
                                certified=np.mean(free[truly_free]), certified_ref=np.mean(free_ref[truly_free]),
@@ -444,7 +483,8 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{bundle.kernel}; K {bundle.lipschitz_bound:.3g}); mesh `{args.mesh}`. "
         f"{args.points:,} points per set, {args.closest_points:,} closest-point queries, {args.rays:,} rays, "
         f"{threads} threads (engine query threads; Open3D {o3d_version} uses the same cores), chunks of "
-        f"{args.chunk_points} ({EngineConfig.march_chunk_points} for raycast and closest point). Command: `python bench/query.py {args.bundle} {args.mesh} --points {args.points}`.",
+        f"{args.chunk_points} ({EngineConfig.march_chunk_points} for raycast and closest point, "
+        f"{EngineConfig.sphere_chunk_points} for clearance and collision). Command: `python bench/query.py {args.bundle} {args.mesh} --points {args.points}`.",
         "",
         "Throughput in M points/s (rays: k rays/s). HTTP: binary transport (.npy in, .npz out, 250k rows per "
         "request) to a uvicorn server in the same process; percentage of in-process.",
@@ -462,6 +502,10 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"{'same answers' if u['same_as_ref'] else 'ANSWERS DIFFER'} |",
         f"| gradient, far-field shortcut off (reference) | uniform | {u['gradient_ref']:.3f} | - | - | "
         f"shortcut on: {ratio(u['gradient'], u['gradient_ref'])} |",
+        *[f"| {query}, {SESSION_27_CHUNK_ROWS}-row chunks (reference, before session 28) | {label} | "
+          f"{points[query + '_small_chunks']:.3f} | - | - | {args.chunk_points}-row chunks: "
+          f"{ratio(points[query], points[query + '_small_chunks'])} |"
+          for query in ("value", "gradient") for label, points in (("uniform", u), ("near surface", n))],
         f"| gradient | near surface | {n['gradient']:.3f} | {http_cell('gradient', n['gradient'])} | "
         f"{n['o3d_sdf']:.3f} | {ratio(n['gradient'], n['o3d_sdf'])} |",
         f"| value, Open Inference Protocol (v2 infer, binary tensors) | near surface | - | "
@@ -491,8 +535,16 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"| clearance, far-field shortcut off (reference) | robotics mix | {cl['without_shortcut']:.3f} | - | - | "
         f"shortcut on: {ratio(cl['ours'], cl['without_shortcut'])}, "
         f"{'same answers' if cl['same_as_no_shortcut'] else 'ANSWERS DIFFER'} |",
+        f"| clearance, {SESSION_27_CHUNK_ROWS}-sphere chunks (reference, before session 28) | robotics mix | "
+        f"{cl['clearance_small_chunks']:.3f} | - | - | {EngineConfig.sphere_chunk_points}-sphere chunks: "
+        f"{ratio(cl['ours'], cl['clearance_small_chunks'])} |",
         f"| collision (flags + margin) | robotics mix | {cl['collision']:.3f} | - | {cl['o3d']:.3f} | "
         f"{ratio(cl['collision'], cl['o3d'])} |",
+        f"| collision, contact witnesses off (reference) | robotics mix | {cl['collision_without_witnesses']:.3f} | - "
+        f"| - | witnesses on: {ratio(cl['collision'], cl['collision_without_witnesses'])} |",
+        f"| collision, witnesses off, {SESSION_27_CHUNK_ROWS}-sphere chunks (reference, before session 28) | robotics "
+        f"mix | {cl['collision_small_chunks']:.3f} | - | - | now: {ratio(cl['collision'], cl['collision_small_chunks'])}, "
+        f"{'same answers' if cl['same_as_before'] else 'ANSWERS DIFFER'} |",
         "",
         "## Accuracy",
         "",
@@ -513,6 +565,10 @@ def render(args, bundle, report, http, notes, flops_value, flops_full, gflops, t
         f"- Zero-set cover: built in {cv['wall']:.2f} s, {cv['nodes']:,} nodes, {cv['free_leaves']:,} free and "
         f"{cv['crossed_leaves']:,} possibly crossed leaves (finest cell {cv['finest_cell']:.4f} normalised), "
         f"{cv['bytes'] / 2**20:.1f} MB.",
+        f"- Contact witnesses: {cl['witnesses'].get('witnesses', 0):,} of {cl['witnesses'].get('lattice_points', 0):,} "
+        f"lattice points of the crossed leaves, kept by {cl['witnesses'].get('leaves_with_witness', 0):,} leaves, "
+        f"built in {cl['witnesses'].get('build_seconds', 0.0):.2f} s after the cover, "
+        f"{cl['witnesses'].get('bytes', 0) / 2**20:.1f} MB.",
         *[f"- {note}" for note in notes],
         "",
         "## Detail field lookup (one thread, near-surface points, value and gradient)",

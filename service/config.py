@@ -62,9 +62,9 @@ class Settings(BaseSettings):
                                description="Worker threads the chunks of all queries run on, per process (default: "
                                            "CPU cores divided among the processes).")
     onnx_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per chunk.")
-    chunk_points: int = Field(1024, ge=1, le=1_000_000,
+    chunk_points: int = Field(4096, ge=1, le=1_000_000,
                               description="Points per chunk of value and gradient queries (bounds memory per "
-                                          "thread; small chunks keep the network in cache).")
+                                          "thread).")
     march_chunk_points: int = Field(8192, ge=1, le=1_000_000,
                                     description="Rays, points or segments per chunk of raycast, closest-point and "
                                                 "sweep queries.")

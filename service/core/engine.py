@@ -196,10 +196,12 @@ class EngineConfig:
       onnxruntime intra-op threads per session (chunks already run in
       parallel on the executor, so 1 is usually best).
     chunk_points : int
-      Rows per chunk of value and gradient queries: small chunks kept the
-      network's activations in cache (bench/results/query.md, session 6:
-      1024 rows ran 1.2-1.3x faster than 8192 on 2 cores; within noise of
-      16384 on today's 6 x 64 and 10 x 64 networks, session 28).
+      Rows per chunk of value and gradient queries. 1024 until session 28,
+      when small chunks kept the 10 x 128 network's activations in cache
+      (1.2-1.3x faster than 8192, session 6); with today's 6 x 64 and 10 x 64
+      networks 4096 answers every value and gradient query 1.01-1.29x faster
+      than 1024 on the default bundles, 8192 as fast, 16384 slower
+      (bench/results/query.md, session 28).
     march_chunk_points : int
       Rows per chunk of the iterative queries (raycast, closest point,
       sweep), whose per-iteration overhead favours larger chunks.
@@ -279,7 +281,7 @@ class EngineConfig:
     """
 
     onnx_threads: int = 1
-    chunk_points: int = 1024
+    chunk_points: int = 4096
     march_chunk_points: int = 8192
     sphere_chunk_points: int = 16384
     detail_index: str = "grid"
