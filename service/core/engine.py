@@ -832,10 +832,11 @@ class SdfModel:
         """
         return self._cover.get(wait=wait)
 
-    def _build_cover(self) -> ZeroSetCover:
-        def value(x):
-            return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
+    def _field_values(self, x: np.ndarray) -> np.ndarray:
+        """F at normalised points (m, 3), on the executor: what the cover and the contact witnesses evaluate."""
+        return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
 
+    def _build_cover(self) -> ZeroSetCover:
         def chunk_radius(chunk, abs_value, value):
             # F is the cover's own value at the cell centres; only the network's part is evaluated again
             return (self.zero_free_radius(chunk, abs_value, (value, self._network(chunk, False))),)
@@ -844,7 +845,7 @@ class SdfModel:
             return self._map_chunks(chunk_radius, x, abs_value, value)[0]
 
         with no_deadline():  # shared by every later query: not cut short by one query's deadline
-            return build_cover(self._domain_lo, self._domain_hi, value, radius, levels=self._cover_levels)
+            return build_cover(self._domain_lo, self._domain_hi, self._field_values, radius, levels=self._cover_levels)
 
     def warm(self, timeout: float | None = 0.0) -> dict:
         """Start building the cover (if the engine uses it) and the far-field bound; wait up to ``timeout`` s.
@@ -921,8 +922,7 @@ class SdfModel:
 
     def _build_witnesses(self) -> ContactWitnesses:
         with no_deadline():
-            return ContactWitnesses(self._cover.get(wait=True),
-                                    lambda x: self._map_chunks(lambda chunk: (self.field(chunk),), x)[0])
+            return ContactWitnesses(self._cover.get(wait=True), self._field_values)
 
     def _witnesses_for_queries(self, cover: ZeroSetCover | None) -> ContactWitnesses | None:
         """The contact witnesses once built, for queries that have the cover; None until then (not waited for)."""
