@@ -147,6 +147,7 @@ def test_clearance_with_the_cover_proves_more_and_never_a_colliding_sphere(model
 def test_collision_settles_free_space_without_the_network(models):
     model, _, _ = models
     model.zero_set_cover()
+    model.contact_witnesses()  # built (evaluating F) before the query's own evaluations are counted
     rows = []
     original = model.field
 
