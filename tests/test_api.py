@@ -41,6 +41,19 @@ def api(store):
         yield client
 
 
+@pytest.fixture(scope="module")
+def warm_api(tmp_path_factory):
+    """One server for the read-only comparisons, its certificates built once (each build takes seconds)."""
+    root = tmp_path_factory.mktemp("warm") / "store"
+    centers, weights, sigma = bumpy_detail(count=100)
+    make_sphere_bundle(root / "bumpy", name="bumpy", center=CENTER, scale=SCALE, centers=centers, weights=weights,
+                       sigma=sigma)
+    settings = Settings(store=root, query_threads=2, max_points=MAX_POINTS, chunk_points=64,
+                        max_request_bytes=200_000, max_upload_bytes=100_000)
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
 def store_snapshot(root):
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
@@ -125,7 +138,8 @@ def test_listing_and_manifest(api, store):
 
 
 @pytest.mark.parametrize("query", sorted(QUERIES))
-def test_json_and_binary_agree(api, query):
+def test_json_and_binary_agree(warm_api, query):
+    api = warm_api
     arrays, rows, options = QUERIES[query]
     # certificates built first: one finishing between the requests would move a ray hit or a sweep's contact
     # within the tolerance, and the answers are compared exactly

@@ -91,6 +91,9 @@ MIN_ORDERED_ROWS = 256
 # Chunks of a query are cut no smaller than this to fill the executor's threads (each chunk pays a few
 # onnxruntime calls and, in the marchers, per-step bookkeeping).
 MIN_SPLIT_ROWS = 1024
+# The certificates' builds (cover, contact witnesses, far field) evaluate millions of points once per model:
+# their chunks follow this, not a deployment's query chunks (a few hundred rows would make a build minutes).
+BUILD_CHUNK_POINTS = 16384
 
 
 def build_value_only_network(network: bytes) -> bytes:
@@ -834,7 +837,7 @@ class SdfModel:
 
     def _field_values(self, x: np.ndarray) -> np.ndarray:
         """F at normalised points (m, 3), on the executor: what the cover and the contact witnesses evaluate."""
-        return self._map_chunks(lambda chunk: (self.field(chunk),), x)[0]
+        return self._map_chunks(lambda chunk: (self.field(chunk),), x, rows=BUILD_CHUNK_POINTS)[0]
 
     def _build_cover(self) -> ZeroSetCover:
         def chunk_radius(chunk, abs_value, value):
@@ -842,7 +845,7 @@ class SdfModel:
             return (self.zero_free_radius(chunk, abs_value, (value, self._network(chunk, False))),)
 
         def radius(x, abs_value, value):
-            return self._map_chunks(chunk_radius, x, abs_value, value)[0]
+            return self._map_chunks(chunk_radius, x, abs_value, value, rows=BUILD_CHUNK_POINTS)[0]
 
         with no_deadline():  # shared by every later query: not cut short by one query's deadline
             return build_cover(self._domain_lo, self._domain_hi, self._field_values, radius, levels=self._cover_levels)
@@ -890,7 +893,7 @@ class SdfModel:
 
     def _network_values(self, x: np.ndarray) -> np.ndarray:
         """The network f alone at normalised points (m, 3), on the executor: what the far-field builds evaluate."""
-        return self._map_chunks(lambda chunk: (self._network(chunk, False),), x)[0]
+        return self._map_chunks(lambda chunk: (self._network(chunk, False),), x, rows=BUILD_CHUNK_POINTS)[0]
 
     def _build_far_field(self) -> FarField:
         with no_deadline():
