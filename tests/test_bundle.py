@@ -226,6 +226,31 @@ def test_quantised_bundles_pack_their_centres_and_decode_to_what_was_bounded(tmp
     assert _same_field(write_bundle_files(tmp_path / "copy", files), snapped, rounded, [40, 300])
 
 
+def test_a_coarser_centre_grid_is_the_same_format_in_fewer_bytes(tmp_path):
+    """quantise_centers(bits=12): the nearest point of every 16th grid step; stored and read back unchanged by
+    the same format 4 bundle, whose packed codes then have low bits of zero and take fewer bytes."""
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(20_000, 3))
+    on_sphere = 0.8 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    step = 2.0 * CENTER_RANGE / 65535
+    coarse = quantise_centers(on_sphere, bits=12)
+    assert np.abs(coarse - on_sphere).max() <= 8 * step + 1e-7
+    codes = (coarse.astype(np.float64) + CENTER_RANGE) / step
+    assert np.allclose(codes, 16 * np.rint(codes / 16), atol=1e-2)
+    assert np.array_equal(quantise_centers(coarse), coarse)  # a point of the coarse grid is one of the fine grid
+    assert np.array_equal(quantise_centers(coarse, bits=12), coarse)
+    weights = quantise_weights(rng.normal(size=20_000) * 0.003, [20_000])
+    fine_bytes = len(encode_detail(quantise_centers(on_sphere), weights, "quantised-16"))
+    assert len(encode_detail(coarse, weights, "quantised-16")) < fine_bytes - 20_000  # >= 1 byte a centre fewer
+    manifest = _two_levels(rng)[2]
+    manifest["detail"]["levels"] = [dict(manifest["detail"]["levels"][1], count=20_000)]
+    manifest["detail"]["count"], manifest["detail"]["sigma_normalised"] = 20_000, 0.1
+    write_bundle(tmp_path / "c", manifest, sphere_network(), coarse, weights, encoding="quantised-16")
+    assert _same_field(read_bundle(tmp_path / "c"), coarse, weights, [20_000])
+    with pytest.raises(ValueError, match="bits"):
+        quantise_centers(on_sphere, bits=0)
+
+
 def _with_detail(stored_manifest: dict, data: bytes, version: int | None = None) -> dict:
     """Bundle files of ``data`` as detail.npz under a copy of ``stored_manifest`` (checksum matching)."""
     manifest = json.loads(json.dumps(stored_manifest))

@@ -65,6 +65,8 @@ def test_bad_mesh_exits_1_with_one_line_and_writes_nothing(tmp_path, capsys, cas
         ["--epochs", "many"],
         ["--coarse-levels", "-1"],
         ["--coarse-levels", "9"],
+        ["--center-bits", "7"],
+        ["--center-bits", "12", "--detail-encoding", "float32"],
         ["--network-fallback", "big"],
         ["--network-fallback", "128x0"],
         ["--network-fallback-above", "-1"],

@@ -7,7 +7,7 @@ import numpy as np
 import onnx
 import pytest
 
-from lipsdf.service.core.bundle import read_bundle
+from lipsdf.service.core.bundle import CENTER_RANGE, read_bundle
 from lipsdf.service.core.detail import DetailField
 from lipsdf.worker.detail import lipschitz_bound, project_to_zero_set, prune_mask, rbf_matrix, solve_weights
 from lipsdf.worker.export import onnx_session
@@ -78,12 +78,36 @@ def test_bundle_reads_back_and_records_the_fit(torus_fit, tmp_path):
     assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
 
 
-def test_F_vanishes_at_the_centres(torus_fit):
-    _, bundle, _ = torus_fit
+def test_F_at_the_stored_centres_is_f_s_change_over_the_grid_s_offset(torus_fit):
+    """Each centre is solved where the bundle stores it (up to half a grid step from where it was placed on
+    the mesh) carrying the value d takes where it was placed, so F there is f's change over the offset: at most
+    the offset (f is 1-Lipschitz), and the fit's own check of F at the centres is the solver's residual."""
+    mesh, bundle, _ = torus_fit
     _, full, _ = _fields(bundle)
     values, _ = full(bundle.centers)
+    half_diagonal = math.sqrt(3.0) * CENTER_RANGE / 65535
+    assert mesh_distance(mesh.trimesh, bundle.centers.astype(np.float64)).max() <= half_diagonal
     # float32 weights and network: a few 1e-6 of the solver's 1e-6 relative residual
-    assert np.abs(values).max() < 2e-5
+    assert np.abs(values).max() < half_diagonal + 2e-5
+    assert bundle.manifest["fit"]["max_abs_F_at_centers_normalised"] < 2e-5
+
+
+def test_a_coarser_centre_grid_packs_smaller_at_the_same_accuracy(torus_fit, tmp_path):
+    """center_bits: centres on every 2^(16 - bits)-th step of the grid, 16x farther off the surface at 12 bits
+    than at 16, each carrying d's value from where it was placed: F on fresh surface points and its zero set as
+    accurate as on the fine grid, for at least a byte a centre less."""
+    mesh, fine, _ = torus_fit
+    coarse = fit_mesh(mesh, tmp_path / "coarse", TINY.replace(center_bits=12)).bundle
+    assert coarse.manifest["fit"]["config"]["center_bits"] == 12
+    steps = (coarse.centers.astype(np.float64) + CENTER_RANGE) / (2.0 * CENTER_RANGE / 65535)
+    assert np.allclose(steps, 16.0 * np.rint(steps / 16.0), atol=1e-2)
+    assert len(np.unique(coarse.centers, axis=0)) == len(coarse.centers)
+    assert mesh_distance(mesh.trimesh, coarse.centers.astype(np.float64)).max() > 4 * CENTER_RANGE / 65535
+    assert coarse.manifest["fit"]["max_abs_F_at_centers_normalised"] < 2e-5
+    assert coarse.manifest["detail"]["bytes_per_center"] < fine.manifest["detail"]["bytes_per_center"] - 1.0
+    coarse_quality, fine_quality = coarse.manifest["quality"], fine.manifest["quality"]
+    assert coarse_quality["surface_abs_F"]["mean"] <= 1.1 * fine_quality["surface_abs_F"]["mean"]
+    assert coarse_quality["zero_set_to_mesh"]["p99"] <= 1.1 * fine_quality["zero_set_to_mesh"]["p99"]
 
 
 def test_detail_field_corrects_the_network_on_fresh_surface_points(torus_fit):
@@ -556,7 +580,7 @@ def test_zero_set_refinement_brings_F_s_zero_set_closer_to_the_mesh(torus_fit):
 
 def test_zero_set_anchors_pin_F_to_the_signed_distance_off_the_surface(torus_fit):
     """Anchors: the stray zero-set points themselves become centres, pinned to the mesh's exact signed distance
-    (negative inside); they keep their distance from every centre, F still vanishes at the surface centres, and
+    (negative inside); they keep their distance from every centre, F still matches the surface centres' pins, and
     the worst stray of the zero set shrinks."""
     from scipy.spatial import cKDTree
 
@@ -573,12 +597,17 @@ def test_zero_set_anchors_pin_F_to_the_signed_distance_off_the_surface(torus_fit
     plain, anchored = fits[False], fits[True]
     record = anchored.zero_set_refinement["added"][0]
     assert plain.zero_set_refinement["added"][0]["anchors"] == 0 and record["anchors"] > 0
-    is_anchor = anchored.targets != 0.0
+    # surface centres are pinned to a few 1e-5 (the grid's offset), anchors to more than the deviation
+    is_anchor = np.abs(anchored.targets) > ZERO_SET_DEVIATION
     assert is_anchor.sum() == record["anchors"]
     anchors = anchored.centers[is_anchor].astype(np.float64)
     assert mesh_distance(mesh.trimesh, anchors).min() > ZERO_SET_DEVIATION
-    # the target is the exact signed distance at the stored (quantised) anchor, negative inside
-    assert np.allclose(anchored.targets[is_anchor], signed_mesh_distance(mesh.trimesh, anchors), atol=1e-9)
+    # the target is the exact signed distance where the anchor was placed, negative inside, plus f's change over
+    # the move to where it is stored: within twice the grid's half-diagonal of the distance there
+    stored_distance = signed_mesh_distance(mesh.trimesh, anchors)
+    assert np.allclose(anchored.targets[is_anchor], stored_distance, rtol=0.0,
+                       atol=2.0 * math.sqrt(3.0) * CENTER_RANGE / 65535)
+    assert (np.sign(anchored.targets[is_anchor]) == np.sign(stored_distance)).all()
     others = anchored.centers[~is_anchor].astype(np.float64)
     separation = ZERO_SET_SEPARATION * _median_spacing(plain.centers.astype(np.float64))
     assert cKDTree(others).query(anchors)[0].min() >= 0.99 * separation
@@ -697,3 +726,14 @@ def test_a_larger_network_is_trained_when_the_first_is_far_off_the_surface(tmp_p
     assert overall == sorted(overall)
     messages = [message for stage, _, message in stages if stage == "training"]
     assert any(message.startswith("3 x 16: epoch") for message in messages) == (above == 0.0)
+
+
+@pytest.mark.parametrize("spacing", [3e-4, 1e-3, 3.5e-3, 5.1e-3, 1.3e-2, 4e-2])
+def test_the_centre_grid_from_the_spacing_is_the_coarsest_within_a_sixth_of_it(spacing):
+    from lipsdf.worker.detail import CENTER_GRID_SPACINGS, center_grid_bits
+
+    bits = center_grid_bits(0, spacing)
+    step = 2.0 * CENTER_RANGE / 65535 * 2 ** (16 - bits)
+    assert 8 <= bits <= 16 and step <= spacing / CENTER_GRID_SPACINGS
+    assert bits == 16 or 2.0 * step > spacing / CENTER_GRID_SPACINGS
+    assert center_grid_bits(14, spacing) == 14

@@ -196,10 +196,16 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
         kernel, kernel_rule = choose_kernel(level_spacing, sigma, config)
         if progress is not None:
             progress(f"coarse level {number + 1}: {len(level_centers)} centres, sigma {sigma:.4g}")
+        rhs = target - field.values(level_centers)
+        center_bits = None
         if config.detail_encoding == ENCODING_QUANTISED:
-            level_centers = detail_fit.stored_centers(level_centers)  # solved where the bundle will put them
+            # solved where the bundle will put them, each carrying its value from where it was placed (see fit.py)
+            center_bits = detail_fit.center_grid_bits(config.center_bits, level_spacing)
+            level_centers = detail_fit.stored_centers(level_centers, center_bits)
+            distinct = detail_fit.first_of_equal_rows(level_centers)
+            level_centers, rhs = level_centers[distinct], rhs[distinct]
         system = detail_fit.RbfSystem(level_centers, sigma, kernel)
-        solve = system.solve(target - field.values(level_centers), tolerance=config.solver_tolerance)
+        solve = system.solve(rhs, tolerance=config.solver_tolerance)
         centers32 = level_centers.astype(np.float32)
         weights32 = (quantise_weights(solve.weights, [len(centers32)])
                      if config.detail_encoding == ENCODING_QUANTISED else solve.weights.astype(np.float32))
@@ -207,7 +213,8 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
             "sigma_normalised": sigma, "kernel": kernel, "kernel_rule": kernel_rule, "count": int(len(level_centers)),
             "surface_centers": int(len(on_surface)), "offset_normalised": offset,
             "offsets_left_out": int((~clear).sum()),
-            "spacing_normalised": level_spacing, "far_centers": int(far.sum()), "served_centers": int(served.sum()),
+            "spacing_normalised": level_spacing,
+            "center_bits": center_bits if config.detail_encoding == ENCODING_QUANTISED else None, "far_centers": int(far.sum()), "served_centers": int(served.sum()),
             "stragglers": straggling,
             "region_centers": int(near_far.sum()), "reach_normalised": reach,
             "max_distance_before_normalised": float(distances.max()),

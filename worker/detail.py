@@ -25,7 +25,7 @@ import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
 from lipsdf.service.core.detail import KERNEL_CODES, DetailField, kernel_terms
-from lipsdf.service.core.bundle import quantise_centers
+from lipsdf.service.core.bundle import CENTER_RANGE, CENTER_STEPS, quantise_centers
 from lipsdf.service.core.kernels import MAX_ABS_DPHI, check_kernel, phi
 
 from .sampling import cell_keys
@@ -575,16 +575,45 @@ def prune_mask(centers: np.ndarray, weights: np.ndarray, sigma: float, threshold
     return keep
 
 
-def stored_centers(centers: np.ndarray) -> np.ndarray:
+def stored_centers(centers: np.ndarray, bits: int = 16) -> np.ndarray:
     """Centres (float64) moved to where a quantised-16 bundle stores them, so that they are solved there.
 
-    Beyond the grid's range they stay as they are; the bundle is then written
-    in float32 (see ``fit_mesh``).
+    ``bits`` of the 16-bit grid are kept (:func:`quantise_centers`). Beyond
+    the grid's range they stay as they are; the bundle is then written in
+    float32 (see ``fit_mesh``).
     """
     try:
-        return quantise_centers(centers).astype(np.float64)
+        return quantise_centers(centers, bits=bits).astype(np.float64)
     except ValueError:
         return np.asarray(centers, dtype=np.float64)
+
+
+# center_bits 0: the coarsest grid whose step is at most the centres' median spacing over this. Measured on
+# spot's `default` fit (spacing 5.1e-3, bench/results/fit.md, session 29): mean |F| on the surface 2.39e-5 at
+# 16 bits, 2.40e-5 at 13 (10 steps a spacing), 2.44e-5 at 12 (5), 2.58e-5 at 11 (2.6).
+CENTER_GRID_SPACINGS = 6.0
+
+
+def center_grid_bits(bits: int, spacing: float) -> int:
+    """The bits of the centre grid a level keeps: ``bits``, or with 0 the coarsest grid fine enough for ``spacing``.
+
+    spacing : float, the level's median centre spacing (normalised) -> int in [8, 16]
+    """
+    if bits:
+        return int(bits)
+    full_step = 2.0 * CENTER_RANGE / CENTER_STEPS
+    stride = spacing / (CENTER_GRID_SPACINGS * full_step)
+    return int(np.clip(16 - math.floor(math.log2(stride)), 8, 16)) if stride >= 1.0 else 16
+
+
+def first_of_equal_rows(points: np.ndarray) -> np.ndarray:
+    """Mask of the first of each group of equal rows (centres a grid moved onto one point).
+
+    points : (n, 3) float -> (n,) bool
+    """
+    keep = np.zeros(len(points), dtype=bool)
+    keep[np.unique(np.asarray(points), axis=0, return_index=True)[1]] = True
+    return keep
 
 
 def lipschitz_bound(centers: np.ndarray, weights: np.ndarray, sigma: float, kernel: str) -> float:

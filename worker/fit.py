@@ -327,6 +327,7 @@ class DetailFit:
     local_supports: dict | None = None  # how the classes were chosen and solved, if they were tried
     neighbour_budget: dict | None = None  # the first pass's neighbours and the pass kept, under a neighbour budget
     placed_centers: np.ndarray | None = None  # (M, 3) the uniform centres as placed, before thinning and refinement
+    center_bits: int | None = None  # bits of the quantised grid the finest level's centres keep (None: float32)
 
     @property
     def lipschitz_bound_fine(self) -> float:
@@ -870,14 +871,29 @@ def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
             limit=max(memory_max, len(centers)))
     neighbours = system.mean_neighbours
     quantised = config.detail_encoding == ENCODING_QUANTISED
+    center_bits = None
     if quantised:
-        # the final system is solved at the centres the bundle stores (moved by <= 3.1e-5)
-        centers = detail_fit.stored_centers(centers)
-        anchored = targets != 0.0
-        if anchored.any():
-            targets[anchored] = signed_mesh_distance(tm, centers[anchored])
-        network_at_centers = network_field.values(centers) - targets
+        # The final system is solved at the centres the bundle stores, up to half a grid step a coordinate from
+        # where they were placed. Pinning F itself to its target at the stored point would ask d for f's whole
+        # slope across that offset (1e-5 of ripple on the surface at 16 bits, 10x at 13); instead each centre
+        # carries what d took where it was placed plus the last solve's own change of d over the move, so the
+        # final d is the last solve's d, sampled where the bundle stores it.
+        center_bits = detail_fit.center_grid_bits(config.center_bits, spacing)
+        stored = detail_fit.stored_centers(centers, center_bits)
+        distinct = detail_fit.first_of_equal_rows(stored)
+        if not distinct.all():
+            before_zero_set = int(distinct[:before_zero_set].sum())
+            exact_from = int(distinct[:exact_from].sum())
+        placed_detail = DetailField(centers, solve.weights, sigma, kernel)
+        stored = stored[distinct]
+        moved = placed_detail.evaluate(stored) - placed_detail.evaluate(centers[distinct])
+        network_at_centers = network_at_centers[distinct] - moved
+        # F at each stored centre as fitted: its target plus the last solve's change of F over the move
+        targets = network_field.values(stored) - network_at_centers
+        centers = stored
         system = detail_fit.RbfSystem(centers, sigma, kernel, regularisation())
+        if not distinct.all():
+            solve = dataclasses.replace(solve, weights=solve.weights[distinct])
     if round_tolerance > config.solver_tolerance or quantised:
         reporter.update("detail", 0.85, f"final solve, {len(centers)} centres")
         solve = system.solve(-network_at_centers, tolerance=config.solver_tolerance, initial=solve.weights,
@@ -947,7 +963,7 @@ def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
                      slope_anchors=slope,
                      total_iterations=total_iterations, coarse_levels=coarse.levels,
                      fine_distances=distances, fine_classes=fine_classes, local_supports=supports_record,
-                     placed_centers=placed_centers)
+                     placed_centers=placed_centers, center_bits=center_bits)
 
 
 def _train_sized_network(tm, points: np.ndarray, labels: np.ndarray, surface: np.ndarray | None,
@@ -1164,6 +1180,9 @@ def fit_mesh(mesh: NormalisedMesh, destination: str | Path, config: FitConfig, *
             "mean_neighbours": detail_result.mean_neighbours,
             "encoding_requested": config.detail_encoding,
             "bytes_per_center": detail_bytes / max(len(all_weights), 1),
+            # the finest level's centre grid (coarse levels record their own)
+            "center_bits": detail_result.center_bits if encoding == ENCODING_QUANTISED else None,
+            "center_bits_requested": config.center_bits,
         },
         "lipschitz_bound": detail_result.lipschitz_bound,
         "fit": {

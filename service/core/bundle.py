@@ -291,17 +291,24 @@ def decode_centers(quantised: np.ndarray, center_range: float) -> np.ndarray:
     return (quantised.astype(np.float64) * step - center_range).astype(np.float32)
 
 
-def quantise_centers(centers, center_range: float = CENTER_RANGE) -> np.ndarray:
+def quantise_centers(centers, center_range: float = CENTER_RANGE, bits: int = 16) -> np.ndarray:
     """Centres moved to the nearest point of the 16-bit grid: what a quantised bundle stores, as float32.
+
+    With ``bits`` < 16 the nearest point of the coarser grid of every
+    ``2 ** (16 - bits)``-th step, so the stored codes' low bits are zero
+    (and pack into fewer bytes); the format and its decoding are the same.
 
     Raises ValueError for a centre outside [-center_range, center_range].
     """
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     if centers.size and np.abs(centers).max() > center_range:
         raise ValueError(f"a centre lies beyond the quantised range +-{center_range} (normalised)")
+    if not 1 <= bits <= 16:
+        raise ValueError(f"bits must be in [1, 16], got {bits}")
+    stride = 1 << (16 - bits)
     step = 2.0 * center_range / CENTER_STEPS
-    return decode_centers(np.clip(np.rint((centers + center_range) / step), 0, CENTER_STEPS).astype(np.uint16),
-                          center_range)
+    strides = np.clip(np.rint((centers + center_range) / (step * stride)), 0, (CENTER_STEPS + 1) // stride - 1)
+    return decode_centers((strides * stride).astype(np.uint16), center_range)
 
 
 def _weight_scale(weights: np.ndarray) -> float:

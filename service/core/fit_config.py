@@ -60,6 +60,7 @@ class FitConfig:
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
     network_encoding: str = "float32"  # bundle storage of the network's square weight matrices: float32, or float16 (half the bytes: W rounded after training, so the network stays 1-Lipschitz and the detail field is fitted on the rounded one)
     detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (16-bit grids packed losslessly, 4.3-4.6 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
+    center_bits: int = 16  # quantised-16 only: bits of the 16-bit centre grid a centre keeps (16: steps of 6.1e-5 normalised; each bit fewer doubles the step and saves about 0.36 bytes a centre), 0 = from the centres' spacing (the coarsest grid whose step is at most 1/6 of it); each centre carries d's value from where it was placed, so the grid moves the centres, not the field
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
     preview: bool = True  # render preview.png (cutting plane, support, |grad F|, shaded surface) into the bundle
@@ -90,6 +91,11 @@ class FitConfig:
             raise ValueError(f"kernel must be one of {', '.join(FIT_KERNELS)}, got {self.kernel!r}")
         if self.detail_encoding not in ("float32", "quantised-16"):
             raise ValueError(f"detail_encoding must be float32 or quantised-16, got {self.detail_encoding!r}")
+        if (isinstance(self.center_bits, bool) or not isinstance(self.center_bits, int)
+                or not (self.center_bits == 0 or 8 <= self.center_bits <= 16)):
+            raise ValueError(f"center_bits must be 0 (from the spacing) or an integer in [8, 16], got {self.center_bits!r}")
+        if self.center_bits != 16 and self.detail_encoding != "quantised-16":
+            raise ValueError("center_bits below 16 needs detail_encoding quantised-16 (float32 centres have no grid)")
         if self.network_encoding not in ("float32", "float16"):
             raise ValueError(f"network_encoding must be float32 or float16, got {self.network_encoding!r}")
         if self.device not in DEVICES:
@@ -216,7 +222,7 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
                         refine_fraction=0.25, refine_target=3e-5, refine_cap=1.5, zero_set_rounds=1,
                         zero_set_anchors=True, slope_anchors=0.7, coarse_levels=5, surface_weight=0.3,
                         surface_phases=1, solver_regularisation=0.01, prune=1e-5,
-                        network_encoding="float16")
+                        network_encoding="float16", center_bits=0)
 # The network's weight matrices are stored in float16 (network_encoding): rounded right after training, so the
 # export check, the detail field and every bound are computed on the network the bundle holds, which stays
 # 1-Lipschitz (each normaliser follows from its rounded W). Rounding moves f by 2e-5 on average (1.4e-4 at most);
@@ -228,6 +234,11 @@ DEFAULT = PAPER.replace(samples=200_000, epochs=30, batch_size=1024, muon_lr=0.0
 # 0.0237: K 771 -> 1117, neighbours near the surface 140 -> 180); a fourth level of 67 centres serves them and
 # the fit is the float32 one's again (K 767, 140 neighbours). A fit that needs at most 3 levels is unchanged
 # (bench/results/fit.md, session 27).
+# Centres on a grid of about a sixth of their spacing (center_bits 0: 13 of the grid's 16 bits on the shared meshes'
+# `default` fits), each carrying d's value from where it was placed plus the last solve's change of d over the move:
+# on spot mean |F| 2.39e-5 at 16 bits, 2.40e-5 at 13, for 3.5 bytes a centre instead of 4.6. Before, each centre
+# pinned F to 0 where it was stored, up to half a 16-bit step off the surface, which cost 11% of mean |F| (2.69e-5)
+# (bench/results/fit.md, session 29).
 # Pruning (paper 3.4) at |w| < 1e-5 drops 1-6% of the centres (fandisk 6.2%, the others 0.8-1.8%) with mean and
 # p99 |F|, the zero set, overestimation and K unchanged on every shared mesh, for up to 9 s more detail stage;
 # 3e-5 drops 2-17% but costs fandisk 5.6% of its mean |F|, 1e-4 drops 8-39% and doubles it (2.2 -> 4.6e-5)
@@ -274,7 +285,8 @@ USER_OPTIONS = {
     "kernel": str, "support_scale": float, "prune": float, "solver_regularisation": float, "refine_rounds": int,
     "refine_target": float, "refine_cap": float,
     "zero_set_rounds": int, "zero_set_anchors": bool, "slope_anchors": float, "coarse_levels": int, "coarse_level_ratio": float, "fine_neighbours": float, "neighbour_budget": float, "surface_weight": float, "surface_slope_weight": float, "region_box": list, "bf16": bool,
-    "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str, "network_encoding": str,
+    "seed": int, "device": str, "threads": int, "preview": bool, "detail_encoding": str, "center_bits": int,
+    "network_encoding": str,
 }
 
 
