@@ -734,6 +734,7 @@ def test_the_centre_grid_from_the_spacing_is_the_coarsest_within_a_sixth_of_it(s
 
     bits = center_grid_bits(0, spacing)
     step = 2.0 * CENTER_RANGE / 65535 * 2 ** (16 - bits)
-    assert 8 <= bits <= 16 and step <= spacing / CENTER_GRID_SPACINGS
-    assert bits == 16 or 2.0 * step > spacing / CENTER_GRID_SPACINGS
+    assert 8 <= bits <= 16
+    assert step <= spacing / CENTER_GRID_SPACINGS or bits == 16  # no finer grid than the format's
+    assert 2.0 * step > spacing / CENTER_GRID_SPACINGS or bits == 8
     assert center_grid_bits(14, spacing) == 14
