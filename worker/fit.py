@@ -304,7 +304,7 @@ class DetailFit:
 
     centers: np.ndarray  # (N, 3) float32, normalised
     weights: np.ndarray  # (N,) float32
-    targets: np.ndarray  # (N,) float64: F at each centre as fitted (0 on the mesh, the signed distance at anchors)
+    targets: np.ndarray  # (N,) float64: F at each stored centre as fitted (its target where it was placed: 0 on the mesh, the signed distance at anchors; plus the last F's change over the move to the grid)
     sigma: float  # normalised
     sigma_rule: str
     kernel: str  # the kernel used ("auto" resolved)
@@ -875,7 +875,7 @@ def _fit_detail_pass(mesh: NormalisedMesh, network_field: detail_fit.FieldFuncti
     if quantised:
         # The final system is solved at the centres the bundle stores, up to half a grid step a coordinate from
         # where they were placed. Pinning F itself to its target at the stored point would ask d for f's whole
-        # slope across that offset (1e-5 of ripple on the surface at 16 bits, 10x at 13); instead each centre
+        # slope across that offset (11% of spot's mean |F| at 16 bits, more on coarser grids); instead each centre
         # carries what d took where it was placed plus the last solve's own change of d over the move, so the
         # final d is the last solve's d, sampled where the bundle stores it.
         center_bits = detail_fit.center_grid_bits(config.center_bits, spacing)
