@@ -193,8 +193,10 @@ def test_the_fit_shrinks_supports_where_the_refinement_made_centres_dense(fits, 
     assert local.detail().neighbour_count(surface).mean() < 0.8 * single.detail().neighbour_count(surface).mean()
     assert local.mean_neighbours < 0.8 * single.mean_neighbours
     assert _abs_F(local, network_field, surface).mean() <= 1.3 * _abs_F(single, network_field, surface).mean()
-    # F is pinned at every centre, whichever class holds it
-    assert _abs_F(local, network_field, local.centers).max() <= 1e-4
+    # F is pinned at every centre, whichever class holds it (to the value the fit carried there: its grid moved
+    # the centres by up to half a step of the coarse grid this sparse a fit takes)
+    pinned = network_field.values(local.centers.astype(np.float32)) + local.detail().evaluate(local.centers)
+    assert local.center_bits < 16 and np.abs(pinned - local.targets).max() <= 1e-4
 
 
 def test_the_fitted_classes_keep_every_bound(fits):

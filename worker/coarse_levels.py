@@ -196,16 +196,15 @@ def fit_coarse_levels(mesh: trimesh.Trimesh, network_field: detail_fit.FieldFunc
         kernel, kernel_rule = choose_kernel(level_spacing, sigma, config)
         if progress is not None:
             progress(f"coarse level {number + 1}: {len(level_centers)} centres, sigma {sigma:.4g}")
-        rhs = target - field.values(level_centers)
         center_bits = None
         if config.detail_encoding == ENCODING_QUANTISED:
-            # solved where the bundle will put them, each carrying its value from where it was placed (see fit.py)
-            center_bits = detail_fit.center_grid_bits(config.center_bits, level_spacing)
+            # solved where the bundle will put them, on the full 16-bit grid whatever ``center_bits`` says for
+            # the finest level: a coarse level holds 0.1-2% of the centres, and its d is steep where it serves
+            # far centres, so a coarser grid would move its values by |grad d| x the offset (tests/test_coarse_levels.py)
+            center_bits = 16
             level_centers = detail_fit.stored_centers(level_centers, center_bits)
-            distinct = detail_fit.first_of_equal_rows(level_centers)
-            level_centers, rhs = level_centers[distinct], rhs[distinct]
         system = detail_fit.RbfSystem(level_centers, sigma, kernel)
-        solve = system.solve(rhs, tolerance=config.solver_tolerance)
+        solve = system.solve(target - field.values(level_centers), tolerance=config.solver_tolerance)
         centers32 = level_centers.astype(np.float32)
         weights32 = (quantise_weights(solve.weights, [len(centers32)])
                      if config.detail_encoding == ENCODING_QUANTISED else solve.weights.astype(np.float32))
