@@ -92,9 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "losslessly, 4.3-4.6 bytes a centre, the default; the fit solves and bounds the "
                              "decoded field) or float32 (16 bytes)")
     parser.add_argument("--center-bits", type=int, metavar="BITS",
-                        help="bits of the quantised centre grid a centre keeps (16 = steps of 6.1e-5 normalised; "
-                             "each bit fewer doubles the step and saves about 0.36 bytes a centre; F is pinned to "
-                             "the mesh's signed distance at every stored centre)")
+                        help="bits of the quantised centre grid the finest level's centres keep: 0 = the coarsest "
+                             "grid within a sixth of their spacing (the default and fast presets), 16 = steps of "
+                             "6.1e-5 normalised; each bit fewer doubles the step and saves about 0.36 bytes a centre, "
+                             "and each centre carries d's value from where it was placed")
     parser.add_argument("--network-encoding", choices=("float16", "float32"),
                         help="storage of the network's weight matrices: float16 (half the bytes, the default and "
                              "fast presets'; rounded after training, still 1-Lipschitz, the detail field fitted on "

@@ -60,7 +60,7 @@ class FitConfig:
     projection_steps: int = 200  # cap on safe projection steps onto f's zero set
     network_encoding: str = "float32"  # bundle storage of the network's square weight matrices: float32, or float16 (half the bytes: W rounded after training, so the network stays 1-Lipschitz and the detail field is fitted on the rounded one)
     detail_encoding: str = "quantised-16"  # bundle storage of centres and weights: quantised-16 (16-bit grids packed losslessly, 4.3-4.6 bytes a centre; the fit solves and bounds the decoded field) or float32 (16)
-    center_bits: int = 16  # quantised-16 only: bits of the 16-bit centre grid a centre keeps (16: steps of 6.1e-5 normalised; each bit fewer doubles the step and saves about 0.36 bytes a centre), 0 = from the centres' spacing (the coarsest grid whose step is at most 1/6 of it); each centre carries d's value from where it was placed, so the grid moves the centres, not the field
+    center_bits: int = 16  # quantised-16 only: bits of the 16-bit centre grid the finest level's centres keep (coarse levels keep 16) (16: steps of 6.1e-5 normalised; each bit fewer doubles the step and saves about 0.36 bytes a centre), 0 = from the centres' spacing (the coarsest grid whose step is at most 1/6 of it); each centre carries d's value from where it was placed, so the grid moves the centres, not the field
     # --- quality report ---
     quality_samples: int = 50_000  # fresh points per quality measure
     preview: bool = True  # render preview.png (cutting plane, support, |grad F|, shaded surface) into the bundle
