@@ -484,7 +484,7 @@ def test_a_neighbour_budget_fits_the_finest_level_again_with_a_smaller_support(t
         d_values, d_gradients = detail.evaluate(points, gradient=True)
         return values + d_values, gradients + d_gradients
 
-    assert np.abs(F(budgeted, budgeted.centers)[0]).max() < 2e-5
+    assert np.abs(F(budgeted, budgeted.centers)[0] - budgeted.targets).max() < 2e-5
     assert np.abs(F(budgeted, surface)[0]).mean() <= 1.5 * np.abs(F(plain, surface)[0]).mean()
     rng = np.random.default_rng(5)
     near = surface + rng.normal(0, budgeted.sigma, size=surface.shape)
@@ -686,7 +686,8 @@ def test_a_quantised_bundle_is_half_the_detail_bytes_and_as_accurate(torus_fit, 
 
 def test_float16_network_weights_halve_the_network_and_the_field_is_fitted_on_them(torus_fit, tmp_path):
     """network_encoding float16 (the default and fast presets): the stored network is the rounded one, and the
-    detail field was solved on it, so F still vanishes at the centres of the bundle as read back."""
+    detail field was solved on it, so F at the centres of the bundle as read back is what the fit pinned there
+    (f's change over the grid's offset: at most the offset), and the fit's own check of it passes."""
     mesh, plain, _ = torus_fit
     half = fit_mesh(mesh, tmp_path / "half", TINY.replace(network_encoding="float16")).bundle
     assert plain.manifest["network"]["weights"] == "float32"
@@ -696,7 +697,8 @@ def test_float16_network_weights_halve_the_network_and_the_field_is_fitted_on_th
     square = [t for t in graph.initializer if list(t.dims) == [TINY.width, TINY.width]]
     assert len(square) == TINY.layers and all(t.data_type == onnx.TensorProto.FLOAT16 for t in square)
     _, full, _ = _fields(read_bundle(half.path))
-    assert np.abs(full(half.centers)[0]).max() < 2e-5
+    assert np.abs(full(half.centers)[0]).max() < math.sqrt(3.0) * CENTER_RANGE / 65535 + 2e-5
+    assert half.manifest["fit"]["max_abs_F_at_centers_normalised"] < 2e-5
     quality = half.manifest["quality"]["surface_abs_F"]["mean"]
     assert quality <= plain.manifest["quality"]["surface_abs_F"]["mean"] * 1.5 + 2e-6
 
