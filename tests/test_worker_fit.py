@@ -417,7 +417,7 @@ def test_refinement_places_centres_where_F_was_worst(torus_fit):
     assert np.quantile(results[2][1], 0.99) < np.quantile(results[0][1], 0.99)
     values, _ = network(refined.centers)
     at_centers = values + DetailField(refined.centers, refined.weights, refined.sigma, TINY.kernel).evaluate(refined.centers)
-    assert np.abs(at_centers).max() < 2e-5
+    assert np.abs(at_centers - refined.targets).max() < 2e-5  # the values the centres carried to the grid
 
 
 def test_refinement_target_adds_rounds_until_met_or_the_cap(torus_fit):
